@@ -1,0 +1,5 @@
+import sys
+
+from lasil_pyg.cli import main
+
+sys.exit(main())

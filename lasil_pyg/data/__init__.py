@@ -1,0 +1,1 @@
+"""Data layer: raw pNEUMA files, the prepared per-period cache, preparation."""

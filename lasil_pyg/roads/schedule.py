@@ -1,0 +1,114 @@
+"""Per-edge traffic-light schedules, the form the scene builder and simulator consume.
+
+A schedule assigns every network edge (index into ``RoadNetwork.edge_ids``) either no light
+or one fixed-time signal with a single green window per cycle. Times are *period time*:
+seconds since the start of the recording period's raw file (``time`` column of pNEUMA),
+which is also ``step * STEP_DT`` in the prepared cache.
+
+The state at time ``t`` of an edge with ``cycle > 0``::
+
+    phase = (t - green_start) mod cycle
+    green  if phase <  green_duration   (time since change = phase)
+    red    otherwise                    (time since change = phase - green_duration)
+
+Producers: :func:`lasil_pyg.roads.lights.schedule_from_network` (SUMO ``tlLogic``, the
+ground truth of synthetic data and of the per-period Athens nets) and
+:func:`lasil_pyg.roads.lights.estimate_schedule` (from observed start/stop events).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lasil_pyg.features import LIGHT_GREEN, LIGHT_NONE, LIGHT_RED
+
+
+@dataclass
+class LightSchedule:
+    """Fixed-time light per edge.
+
+    Attributes (``E`` = number of edges of the network):
+        cycle: [E] float32, cycle length in s; 0 means the edge has no light.
+        green_start: [E] float32, a period time (s) at which a green window starts.
+        green_duration: [E] float32, length of the green window in s (< cycle).
+    """
+
+    cycle: np.ndarray
+    green_start: np.ndarray
+    green_duration: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.cycle = np.asarray(self.cycle, dtype=np.float32)
+        self.green_start = np.asarray(self.green_start, dtype=np.float32)
+        self.green_duration = np.asarray(self.green_duration, dtype=np.float32)
+        n = len(self.cycle)
+        if len(self.green_start) != n or len(self.green_duration) != n:
+            raise ValueError("LightSchedule: cycle, green_start, green_duration differ in length")
+        for name in ("cycle", "green_start", "green_duration"):
+            if not np.isfinite(getattr(self, name)).all():
+                raise ValueError(f"LightSchedule: non-finite values in {name}")
+        if (self.cycle < 0).any():
+            raise ValueError("LightSchedule: negative cycle length")
+
+    @classmethod
+    def empty(cls, n_edges: int) -> LightSchedule:
+        z = np.zeros(n_edges, dtype=np.float32)
+        return cls(z, z.copy(), z.copy())
+
+    @property
+    def n_edges(self) -> int:
+        return len(self.cycle)
+
+    @property
+    def has_light(self) -> np.ndarray:
+        return self.cycle > 0
+
+    def state(self, edge: np.ndarray, t: float | np.ndarray) -> np.ndarray:
+        """Light features of edges at period time ``t``.
+
+        Args:
+            edge: [N] int edge indices; -1 (unknown edge) gives "no light".
+            t: scalar or [N] period time in s.
+
+        Returns:
+            [N, 4] float32: (state code LIGHT_NONE/RED/GREEN, time since last change,
+            cycle length, green duration); the three times are 0 where there is no light.
+        """
+        edge = np.asarray(edge, dtype=np.int64)
+        known = edge >= 0
+        e = np.where(known, edge, 0)
+        cycle = np.where(known, self.cycle[e], 0.0)
+        lit = cycle > 0
+        safe_cycle = np.where(lit, cycle, 1.0)
+        phase = np.mod(np.asarray(t, dtype=np.float64) - self.green_start[e], safe_cycle)
+        green_dur = self.green_duration[e]
+        green = phase < green_dur
+        since = np.where(green, phase, phase - green_dur)
+        out = np.zeros((len(edge), 4), dtype=np.float32)
+        out[:, 0] = np.where(lit, np.where(green, LIGHT_GREEN, LIGHT_RED), LIGHT_NONE)
+        out[:, 1] = np.where(lit, since, 0.0)
+        out[:, 2] = np.where(lit, cycle, 0.0)
+        out[:, 3] = np.where(lit, green_dur, 0.0)
+        return out
+
+    def save(self, path: str | Path) -> None:
+        np.savez(path, cycle=self.cycle, green_start=self.green_start,
+                 green_duration=self.green_duration)
+
+    @classmethod
+    def load(cls, path: str | Path) -> LightSchedule:
+        try:
+            with np.load(path) as f:
+                return cls(f["cycle"], f["green_start"], f["green_duration"])
+        except (OSError, KeyError, ValueError) as err:
+            raise ValueError(f"{path}: not a valid light schedule ({err})") from err
+
+
+def light_features(states: np.ndarray) -> np.ndarray:
+    """[N, 4] output of :meth:`LightSchedule.state` -> [N, 6] ctx block (one-hot + 3 times)."""
+    code = states[:, 0].astype(np.int64)
+    onehot = np.eye(3, dtype=np.float32)[code]
+    return np.concatenate([onehot, states[:, 1:4]], axis=1)
