@@ -38,8 +38,10 @@ Context ``ctx`` columns (C = 104 with the defaults):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import torch
+if TYPE_CHECKING:  # torch is imported lazily: road/data tools must not pay for it
+    import torch
 
 FEATURE_LAYOUT_VERSION = 1
 
@@ -135,11 +137,15 @@ LAYOUT = FeatureLayout()
 
 
 def _signed_log(x: torch.Tensor, scale: float) -> torch.Tensor:
+    import torch
+
     return torch.sign(x) * torch.log1p(x.abs() / scale)
 
 
 def normalise_past(past: torch.Tensor, past_mask: torch.Tensor) -> torch.Tensor:
     """[N, P, 2] past (m), [N, P] mask -> [N, 3P] network input (scaled xy, zeroed, + mask)."""
+    import torch
+
     m = past_mask.to(past.dtype)
     xy = past / POS_SCALE_M * m.unsqueeze(-1)
     return torch.cat([xy.flatten(1), m], dim=1)
