@@ -1,0 +1,331 @@
+"""Simulator step cost vs number of simultaneous vehicles, by stage, next to SUMO itself.
+
+Run by hand (prints a table, writes a PNG and a JSON)::
+
+    python benchmarks/bench_sim.py                      # default: a few minutes on 2 cores
+    python benchmarks/bench_sim.py --agents 100 1000 --hidden 128 --steps 10 --no-sumo
+
+What is measured, per (network, hidden, N):
+
+* ``straight``: N vehicles on a long straight multi-lane road (analytic surface), the
+  stand-in for the generated town (no SUMO needed);
+* ``athens``: N vehicles placed on the lanes of the real Athens network
+  (``../shared/data/athens/all.net.xml.gz``), projection on the real drivable surface
+  (:class:`~lasil_pyg.roads.network.RoadNetwork`).
+
+A freshly initialised :class:`~lasil_pyg.models.policy.GaussianPolicy` drives them with
+the full post-processing (sampling, projection, LQR). Per-step wall time is split into the
+simulator's stages (scene, neighbours, policy, projection, lqr, bookkeeping); the first
+``--warmup`` steps are discarded. A linear fit ``ms/step = a + b N`` shows the scaling.
+
+SUMO: libsumo runs the Athens network with the real test-day demand (``routes15``) at
+0.4 s steps for ``--sumo-seconds``; vehicle-steps per second of ``simulationStep`` wall time
+and the mean number of simultaneous vehicles are reported, and compared with the learned
+simulator's agent-steps per second at the closest N on the same network.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lasil_pyg.data.cache import PeriodData
+from lasil_pyg.roads.schedule import LightSchedule
+from lasil_pyg.sim.policies import LearnedPolicy
+from lasil_pyg.sim.simulator import STAGES, SimConfig, Simulator
+
+ROOT = Path(__file__).resolve().parents[1]
+ATHENS = ROOT.parent / "shared" / "data" / "athens"
+N_HIST = 10
+
+
+class BandSurface:
+    """Analytic straight multi-lane road ``0 <= x <= length``, ``|y| <= width / 2``."""
+
+    def __init__(self, length: float, width: float):
+        self.length, self.width = length, width
+
+    def project_to_road(self, p):
+        out = np.array(p, dtype=np.float64)
+        out[:, 0] = np.clip(out[:, 0], 0.0, self.length)
+        out[:, 1] = np.clip(out[:, 1], -self.width / 2, self.width / 2)
+        return out.astype(np.asarray(p).dtype)
+
+    def distance_to_road(self, p):
+        p = np.asarray(p, dtype=np.float64)
+        return np.linalg.norm(p - self.project_to_road(p), axis=1)
+
+
+def _resample(poly: np.ndarray, s0: float, s1: float, ds: float = 1.0) -> np.ndarray:
+    seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    q = np.arange(s0, s1 + 1e-9, ds)
+    return np.stack([np.interp(q, s, poly[:, 0]), np.interp(q, s, poly[:, 1])], axis=1)
+
+
+def make_period(hist: list[np.ndarray], routes: list[np.ndarray], n_total: int,
+                speed: float, seed: int = 0) -> PeriodData:
+    """A period whose vehicles are all present from step 0 (``hist`` [n_total, 2] each)."""
+    rng = np.random.default_rng(seed)
+    n = len(hist)
+    pos = np.concatenate(hist).astype(np.float32)
+    rlen = np.array([len(r) for r in routes])
+    # route progress of each recorded point: nearest route point (routes start at the vehicle)
+    prog = np.concatenate([np.argmin(((r[None, :, :] - h[:, None, :]) ** 2).sum(-1), axis=1)
+                           for h, r in zip(hist, routes)])
+    return PeriodData(
+        period_id="bench", n_total_steps=n_total,
+        track_id=np.arange(1, n + 1, dtype=np.int64),
+        vtype=rng.integers(0, 6, n).astype(np.int8),
+        first_step=np.zeros(n, np.int32), n_steps=np.full(n, n_total, np.int32),
+        offset=(np.arange(n) * n_total).astype(np.int64), pos=pos,
+        speed=np.full(len(pos), speed, np.float32), edge=np.zeros(len(pos), np.int32),
+        prog=prog.astype(np.int32),
+        route_offset=np.concatenate([[0], np.cumsum(rlen)]).astype(np.int64),
+        route_xy=np.concatenate(routes).astype(np.float32),
+        route_width=np.full(int(rlen.sum()), 3.2, np.float32),
+        route_edge=np.zeros(int(rlen.sum()), np.int32),
+        lights=LightSchedule(cycle=[90.0], green_start=[0.0], green_duration=[45.0]))
+
+
+def straight_scenario(n: int, n_total: int, speed: float = 8.0, seed: int = 0):
+    """N vehicles on a straight road: 20 m apart in lanes 3.5 m apart, 150 per lane."""
+    rng = np.random.default_rng(seed)
+    per_lane = 150
+    lanes = math.ceil(n / per_lane)
+    width = 3.5 * lanes
+    lane = np.arange(n) % lanes
+    slot = np.arange(n) // lanes
+    x0 = 50.0 + 20.0 * slot + rng.uniform(-3, 3, n)
+    y = (lane - (lanes - 1) / 2) * 3.5
+    dx = speed * 0.4
+    hist, routes = [], []
+    horizon = n_total * dx + 200.0
+    for i in range(n):
+        xs = x0[i] + dx * (np.arange(n_total) - (N_HIST - 1))
+        hist.append(np.stack([xs, np.full(n_total, y[i])], 1))
+        rx = np.arange(xs[0], xs[0] + horizon, 1.0)
+        routes.append(np.stack([rx, np.full(len(rx), y[i])], 1))
+    length = float(x0.max() + horizon + 50)
+    return make_period(hist, routes, n_total, speed, seed), BandSurface(length, width)
+
+
+def athens_scenario(net, n: int, n_total: int, speed: float = 3.0, seed: int = 0):
+    """N vehicles on random Athens lanes (>= 60 m long), driving along the lane."""
+    rng = np.random.default_rng(seed)
+    normal = np.flatnonzero((np.asarray(net.lane_edge) >= 0)
+                            & (np.asarray(net.lane_length) >= 60.0))
+    w = np.asarray(net.lane_length)[normal]
+    lanes = rng.choice(normal, size=n, p=w / w.sum())
+    dx = speed * 0.4
+    back = dx * (N_HIST - 1)
+    hist, routes = [], []
+    for li in lanes:
+        shape = np.asarray(net.lane_shape[li], dtype=np.float64)
+        length = float(np.linalg.norm(np.diff(shape, axis=0), axis=1).sum())
+        s0 = rng.uniform(back + 1.0, max(back + 2.0, length - 45.0))
+        s = s0 + dx * (np.arange(n_total) - (N_HIST - 1))
+        s = np.minimum(s, length)
+        seg = np.linalg.norm(np.diff(shape, axis=0), axis=1)
+        cs = np.concatenate([[0.0], np.cumsum(seg)])
+        hist.append(np.stack([np.interp(s, cs, shape[:, 0]), np.interp(s, cs, shape[:, 1])], 1))
+        routes.append(_resample(shape, s0 - back, length))
+    return make_period(hist, routes, n_total, speed, seed), net
+
+
+def bench_one(period, surface, hidden: int, steps: int, warmup: int, seed: int = 0) -> dict:
+    from lasil_pyg.models.policy import GaussianPolicy
+
+    from lasil_pyg.scene import SceneConfig
+
+    torch.manual_seed(seed)
+    scfg = SceneConfig()
+    pol = LearnedPolicy(GaussianPolicy(hidden=hidden), scfg)
+    cfg = SimConfig(memory_every=0, goal_threshold=-1.0, seed=seed)  # nobody exits by goal
+    sim = Simulator(period, surface, pol, cfg, scfg)
+    # warm-up run (allocator, first-call overheads), then the measured run
+    sim.run(N_HIST - 1, warmup)
+    t0 = time.perf_counter()
+    ro = sim.run(N_HIST - 1, steps)
+    wall = time.perf_counter() - t0
+    agents = ro.counters["agent_steps"] / max(steps, 1)
+    stage_ms = {k: 1e3 * v / steps for k, v in ro.timings.items()}
+    return {"hidden": hidden, "n": int(period.n_vehicles), "mean_active": agents,
+            "ms_per_step": 1e3 * wall / steps, "stage_ms": stage_ms,
+            "agent_steps_per_s": ro.counters["agent_steps"] / wall,
+            "nan_guard": ro.counters["nan_guard"], "offroad": ro.counters["offroad"]}
+
+
+def bench_sumo(seconds: float, period_routes: str = "routes15.rou.xml.gz") -> dict:
+    import libsumo
+
+    net = ATHENS / "all.net.xml.gz"
+    args = ["sumo", "-n", str(net), "-r", str(ATHENS / period_routes), "-a",
+            str(ATHENS / "vtypes.add.xml"), "--step-length", "0.4", "--begin", "0",
+            "--end", str(seconds + 1), "--no-step-log", "true", "--no-warnings", "true",
+            "--time-to-teleport", "300", "--collision.action", "none"]
+    t0 = time.perf_counter()
+    libsumo.start(args)
+    load_s = time.perf_counter() - t0
+    n_steps = int(round(seconds / 0.4))
+    veh_steps, step_wall, counts = 0, 0.0, []
+    inserted = arrived = teleports = 0
+    for _ in range(n_steps):
+        t = time.perf_counter()
+        libsumo.simulationStep()
+        step_wall += time.perf_counter() - t
+        c = libsumo.vehicle.getIDCount()
+        veh_steps += c
+        counts.append(c)
+        inserted += libsumo.simulation.getDepartedNumber()
+        arrived += libsumo.simulation.getArrivedNumber()
+        teleports += libsumo.simulation.getStartingTeleportNumber()
+    pending = libsumo.simulation.getMinExpectedNumber() - libsumo.vehicle.getIDCount()
+    libsumo.close()
+    return {"seconds": seconds, "steps": n_steps, "load_s": load_s, "step_wall_s": step_wall,
+            "vehicle_steps": veh_steps, "vehicle_steps_per_s": veh_steps / step_wall,
+            "mean_vehicles": float(np.mean(counts)), "max_vehicles": int(np.max(counts)),
+            "ms_per_step": 1e3 * step_wall / n_steps, "inserted": inserted, "arrived": arrived,
+            "teleports": teleports, "pending_insertion": int(pending)}
+
+
+def linear_fit(ns, ms) -> dict:
+    ns, ms = np.asarray(ns, float), np.asarray(ms, float)
+    b, a = np.polyfit(ns, ms, 1)
+    pred = a + b * ns
+    r2 = 1 - ((ms - pred) ** 2).sum() / max(((ms - ms.mean()) ** 2).sum(), 1e-12)
+    mid = len(ms) // 2
+    return {"intercept_ms": a, "ms_per_agent": b, "r2": r2,
+            "per_agent_ms_largest_vs_mid": (ms[-1] / ns[-1]) / (ms[mid] / ns[mid])}
+
+
+def plot(results: list[dict], path: Path, sumo: dict | None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    ax = axes[0]
+    for key in sorted({(r["network"], r["hidden"]) for r in results}):
+        rs = sorted((r for r in results if (r["network"], r["hidden"]) == key),
+                    key=lambda r: r["n"])
+        ax.plot([r["mean_active"] for r in rs], [r["ms_per_step"] for r in rs], "o-",
+                label=f"{key[0]}, hidden {key[1]}")
+    if sumo:
+        ax.plot([sumo["mean_vehicles"]], [sumo["ms_per_step"]], "k*", ms=12,
+                label="SUMO (libsumo), Athens routes15")
+    ax.axhline(20.0, color="grey", ls=":", lw=1)
+    ax.set_xlabel("simultaneous vehicles")
+    ax.set_ylabel("wall ms per 0.4 s step")
+    ax.set_title("learned simulator step cost (CPU)")
+    ax.legend(fontsize=8)
+    ax = axes[1]
+    sel = [r for r in results if r["network"] == results[-1]["network"]
+           and r["hidden"] == min(x["hidden"] for x in results)]
+    sel.sort(key=lambda r: r["n"])
+    bottom = np.zeros(len(sel))
+    xs = np.arange(len(sel))
+    for st in STAGES:
+        v = np.array([r["stage_ms"][st] for r in sel])
+        ax.bar(xs, v, bottom=bottom, label=st)
+        bottom += v
+    ax.set_xticks(xs, [str(r["n"]) for r in sel])
+    ax.set_xlabel("vehicles")
+    ax.set_ylabel("ms per step")
+    ax.set_title(f"stages: {sel[0]['network']}, hidden {sel[0]['hidden']}" if sel else "")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--agents", type=int, nargs="+", default=[100, 500, 1000, 2000, 5000])
+    ap.add_argument("--hidden", type=int, nargs="+", default=[128, 512])
+    ap.add_argument("--networks", nargs="+", default=["straight", "athens"])
+    ap.add_argument("--steps", type=int, default=10, help="measured steps per configuration")
+    ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--sumo-seconds", type=float, default=300.0)
+    ap.add_argument("--no-sumo", action="store_true")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads (default 1: on a shared 2-core machine more threads "
+                         "mostly spin against other processes); 0 keeps torch's default")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    n_total = N_HIST + max(args.steps, args.warmup) + 12
+    results = []
+    net = None
+    for network in args.networks:
+        if network == "athens":
+            from lasil_pyg.roads.network import RoadNetwork
+
+            if not (ATHENS / "all.net.xml.gz").is_file():
+                print(f"skip athens: {ATHENS} not found")
+                continue
+            t0 = time.perf_counter()
+            net = RoadNetwork.load(ATHENS / "all.net.xml.gz")
+            net.project_to_road(np.zeros((1, 2)))  # build the surface index once
+            print(f"athens network loaded in {time.perf_counter() - t0:.1f} s")
+        for n in args.agents:
+            if network == "straight":
+                period, surface = straight_scenario(n, n_total)
+            else:
+                period, surface = athens_scenario(net, n, n_total)
+            for hidden in args.hidden:
+                r = bench_one(period, surface, hidden, args.steps, args.warmup)
+                r["network"] = network
+                results.append(r)
+                st = " ".join(f"{k}={v:.1f}" for k, v in r["stage_ms"].items())
+                print(f"{network:8s} hidden={hidden:4d} N={n:5d} active={r['mean_active']:7.1f} "
+                      f"{r['ms_per_step']:8.1f} ms/step {r['agent_steps_per_s']:9.0f} agent-steps/s"
+                      f" | {st}", flush=True)
+    fits = {}
+    for key in sorted({(r["network"], r["hidden"]) for r in results}):
+        rs = sorted((r for r in results if (r["network"], r["hidden"]) == key),
+                    key=lambda r: r["n"])
+        if len(rs) >= 2:
+            f = linear_fit([r["mean_active"] for r in rs], [r["ms_per_step"] for r in rs])
+            fits[f"{key[0]}/{key[1]}"] = f
+            print(f"linear fit {key[0]} hidden {key[1]}: {f['intercept_ms']:.2f} ms + "
+                  f"{1e3 * f['ms_per_agent']:.2f} us/agent, R^2 = {f['r2']:.4f}, per-agent cost "
+                  f"largest/mid N = {f['per_agent_ms_largest_vs_mid']:.2f}")
+    sumo = None
+    if not args.no_sumo and (ATHENS / "routes15.rou.xml.gz").is_file():
+        sumo = bench_sumo(args.sumo_seconds)
+        print(f"SUMO libsumo Athens routes15, {args.sumo_seconds:.0f} s at 0.4 s: "
+              f"{sumo['vehicle_steps_per_s']:.0f} vehicle-steps/s, {sumo['ms_per_step']:.2f} "
+              f"ms/step, mean {sumo['mean_vehicles']:.0f} (max {sumo['max_vehicles']}) vehicles, "
+              f"inserted {sumo['inserted']}, arrived {sumo['arrived']}, teleports "
+              f"{sumo['teleports']}, waiting for insertion {sumo['pending_insertion']} "
+              f"(load {sumo['load_s']:.1f} s)")
+        for hidden in args.hidden:
+            cands = [r for r in results if r["network"] == "athens" and r["hidden"] == hidden]
+            if not cands:
+                continue
+            r = min(cands, key=lambda r: abs(r["mean_active"] - sumo["mean_vehicles"]))
+            ratio = sumo["vehicle_steps_per_s"] / r["agent_steps_per_s"]
+            print(f"  vs learned (athens, hidden {hidden}, N={r['n']}): "
+                  f"{r['agent_steps_per_s']:.0f} agent-steps/s -> SUMO is {ratio:.2f}x faster")
+            sumo[f"ratio_sumo_over_learned_h{hidden}"] = ratio
+    plot(results, out / "bench_sim.png", sumo)
+    (out / "bench_sim.json").write_text(json.dumps(
+        {"results": results, "fits": fits, "sumo": sumo,
+         "torch_threads": torch.get_num_threads()}, indent=1))
+    print(f"wrote {out / 'bench_sim.png'} and {out / 'bench_sim.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,127 @@
+"""``lasil-pyg simulate``: closed-loop rollout of a policy on one prepared period.
+
+Example::
+
+    lasil-pyg simulate --ckpt last.ckpt --cache CACHE --period P --start 60 --duration 800 \\
+        --out runs/sim --export pneuma,fcd,npz
+
+``--start`` and ``--duration`` are in seconds of period time (steps of 0.4 s). Writes to
+``--out``: ``rollout.npz`` (arrays of the :class:`~lasil_pyg.sim.simulator.Rollout`),
+``summary.json`` (removals by reason, counters, per-stage timings, memory samples) and the
+requested exports (``simulated.csv`` in raw pNEUMA format, ``simulated.fcd.xml``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+EXPORTS = ("npz", "pneuma", "fcd")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--cache", required=True, help="prepared cache directory")
+    parser.add_argument("--period", required=True, help="period id in the cache")
+    parser.add_argument("--start", type=float, default=0.0,
+                        help="start time in s of period time (default 0)")
+    parser.add_argument("--duration", type=float, default=800.0,
+                        help="simulated time in s (default 800)")
+    parser.add_argument("--out", required=True, help="output directory")
+    src = parser.add_mutually_exclusive_group()
+    src.add_argument("--ckpt", help="LASILModule checkpoint (the learned policy)")
+    src.add_argument("--policy", choices=("replay", "cv"),
+                     help="non-learned controller: log replay or constant velocity")
+    parser.add_argument("--mean", action="store_true",
+                        help="take the policy's mean instead of sampling")
+    parser.add_argument("--no-project", action="store_true",
+                        help="do not project plans onto the road")
+    parser.add_argument("--no-lqr", action="store_true", help="do not smooth plans with LQR")
+    parser.add_argument("--lqr-discretisation", choices=("paper", "exact"), default="paper")
+    parser.add_argument("--goal-threshold", type=float, default=10.0,
+                        help="exit distance to the final recorded position (m)")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--export", default="npz",
+                        help=f"comma-separated subset of {','.join(EXPORTS)} (default npz)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _exports(text: str) -> list[str]:
+    out = [e.strip() for e in text.split(",") if e.strip()]
+    bad = [e for e in out if e not in EXPORTS]
+    if bad:
+        raise SystemExit(f"lasil-pyg simulate: --export: unknown format(s) {bad}; "
+                         f"choose from {list(EXPORTS)}")
+    return out
+
+
+def build_policy(args, period):
+    """(policy, scene_cfg) from ``--ckpt`` or ``--policy`` (replay when neither is given)."""
+    from lasil_pyg.sim.policies import ConstantVelocityPolicy, LearnedPolicy, LogReplayPolicy
+
+    if args.ckpt:
+        from lasil_pyg.models.lasil_module import LASILModule
+
+        ckpt = Path(args.ckpt)
+        if not ckpt.is_file():
+            raise SystemExit(f"lasil-pyg simulate: --ckpt {ckpt}: no such file")
+        module = LASILModule.load_from_checkpoint(str(ckpt), map_location=args.device)
+        return (LearnedPolicy(module.policy, module.scene_cfg, sample=not args.mean,
+                              device=args.device), module.scene_cfg)
+    if args.policy == "cv":
+        return ConstantVelocityPolicy(), None
+    return LogReplayPolicy(period), None
+
+
+def run(args) -> int:
+    from lasil_pyg.data.cache import Cache
+    from lasil_pyg.roads.network import RoadNetwork
+    from lasil_pyg.sim.simulator import SimConfig, Simulator
+
+    exports = _exports(args.export)
+    cache = Cache(args.cache)
+    period = cache.period(args.period)
+    network = RoadNetwork.load(cache.network_path)
+    start = int(round(args.start / period.dt))
+    n_steps = int(round(args.duration / period.dt))
+    if not 0 <= start < period.n_total_steps:
+        raise SystemExit(f"lasil-pyg simulate: --start {args.start} s is outside period "
+                         f"{args.period!r} (0 .. {period.n_total_steps * period.dt:.1f} s)")
+    policy, scene_cfg = build_policy(args, period)
+    cfg = SimConfig(project=not args.no_project, lqr=not args.no_lqr, sample=not args.mean,
+                    goal_threshold=args.goal_threshold,
+                    lqr_discretisation=args.lqr_discretisation, seed=args.seed,
+                    device=args.device)
+    sim = Simulator(period, network, policy, cfg, scene_cfg)
+    t0 = time.perf_counter()
+    rollout = sim.run(start, n_steps, progress=not args.no_progress)
+    wall = time.perf_counter() - t0
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = rollout.summary()
+    summary.update({
+        "period": args.period, "cache": str(args.cache), "policy": args.ckpt or args.policy
+        or "replay", "config": vars(cfg), "wall_s": wall,
+        "agent_steps_per_s": rollout.counters["agent_steps"] / wall if wall > 0 else None,
+    })
+    if "npz" in exports:
+        rollout.save_npz(out / "rollout.npz")
+    if "pneuma" in exports:
+        from lasil_pyg.sim.export import rollout_to_pneuma_csv
+
+        if network.geo is None:
+            raise SystemExit(f"lasil-pyg simulate: {cache.network_path} has no geo-reference; "
+                             "cannot export pNEUMA lon/lat")
+        rollout_to_pneuma_csv(rollout, period, network.geo, out / "simulated.csv")
+    if "fcd" in exports:
+        from lasil_pyg.sim.export import rollout_to_fcd_xml
+
+        rollout_to_fcd_xml(rollout, period, out / "simulated.fcd.xml", network=network)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    rem = summary["removals"]
+    print(f"simulated {n_steps} steps ({args.duration:.0f} s) of period {args.period}: "
+          f"{summary['vehicles']} vehicles, removals {rem}, counters {summary['counters']}, "
+          f"{summary['agent_steps_per_s']:.0f} agent-steps/s -> {out}")
+    return 0

@@ -1,0 +1,541 @@
+"""The closed-loop multi-agent simulator.
+
+State (``V_w`` = vehicles of the period that are active at some step of the window, all
+kept as device tensors): position history ``[V_w, P, 2]`` with mask, route progress
+(index into each vehicle's own 1 m route polyline), type, destination, life-cycle flags.
+One :meth:`Simulator.run` step at period step ``s``, for all active vehicles at once:
+
+1. entries: vehicles whose first recorded step is ``s`` become active at their first
+   recorded position (history masked before it); vehicles already recorded at the start
+   step start from their recorded state with their recorded history;
+2. the state at ``s`` is recorded into the :class:`Rollout`;
+3. exits: a vehicle is removed (and the reason logged) when it is within
+   ``goal_threshold`` of its final recorded position (``'goal'``) or has run out of route
+   (``'end_of_route'``: its route progress is at the route's last point *and* it is past
+   that point along the route's final direction, i.e. it drove off the end of its route
+   without meeting its goal). A policy with a ``finished(agents, step)`` method (the log
+   replay) decides exits itself (``'end_of_log'``). Vehicles never disappear otherwise;
+4. observation gather (history, waypoints ahead of the route progress, light state of the
+   current edge) -> scene graph -> policy (``torch.inference_mode``) -> one sampled (or
+   mean) future per vehicle;
+5. NaN/inf guard: a plan with a non-finite value is replaced by holding the current
+   position, counted in ``counters['nan_guard']``;
+6. post-processing (policies with ``postprocess``): projection of every planned position
+   onto the nearest on-road point, LQR smoothing from the current position and velocity;
+7. every vehicle moves to its first planned position; progress, stuck and off-road
+   bookkeeping.
+
+No per-vehicle Python loop runs inside a step.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lasil_pyg.data.cache import PeriodData
+from lasil_pyg.features import LAYOUT, LIGHT_GREEN, LIGHT_NONE, LIGHT_RED
+from lasil_pyg.roads.surface import RoadSurface
+from lasil_pyg.sim.lqr import LQRSmoother
+from lasil_pyg.sim.policies import Observation, Policy
+
+REASONS = ("not_removed", "goal", "end_of_route", "end_of_log")
+"""Removal reason codes: ``Rollout.removal_code`` indexes this tuple."""
+STAGES = ("scene", "neighbours", "policy", "projection", "lqr", "bookkeeping")
+
+
+@dataclass
+class SimConfig:
+    """Simulator options (the post-processing switches are the paper's ablations).
+
+    Attributes:
+        project: project planned positions onto the road surface.
+        lqr: smooth plans with the LQR (see :mod:`lasil_pyg.sim.lqr`).
+        sample: sample one future per vehicle (False: take the policy's mean).
+        goal_threshold: exit distance to the final recorded position (m).
+        lqr_eta: LQR control weight ``eta_a``.
+        lqr_discretisation: ``'paper'`` (default, see :mod:`lasil_pyg.sim.lqr`) or ``'exact'``.
+        n_plan: planned steps used by the LQR (the policy's future length).
+        stuck_speed: a vehicle slower than this (m/s) ...
+        stuck_after_s: ... for this long is reported stuck.
+        offroad_distance: a vehicle farther than this from the road (m) is off-road.
+        seed: seed of the simulator's random generator.
+        device: torch device of the state and the observation.
+        record_scenes: keep a CPU copy of every step's scene (LASIL learner states).
+        progress_window: route progress search window (+- route points around the last).
+        waypoint_spacing: metres between waypoints; None takes the scene config's
+            ``waypoint_spacing`` (or 1 m when it has none).
+        memory_every: sample the process memory every this many steps (0: never).
+    """
+
+    project: bool = True
+    lqr: bool = True
+    sample: bool = True
+    goal_threshold: float = 10.0
+    lqr_eta: float = 1.0
+    lqr_discretisation: str = "paper"
+    n_plan: int = 10
+    stuck_speed: float = 0.1
+    stuck_after_s: float = 60.0
+    offroad_distance: float = 1.5
+    seed: int = 0
+    device: str = "cpu"
+    record_scenes: bool = False
+    progress_window: int = 20
+    waypoint_spacing: float | None = None
+    memory_every: int = 50
+
+
+@dataclass
+class Rollout:
+    """Result of :meth:`Simulator.run` (``T`` recorded steps, ``V_w`` window vehicles).
+
+    ``pos[k]`` is the state at period step ``steps[k] = start_step + k``; ``T = n_steps + 1``
+    (the initial state plus one state per simulated step).
+    """
+
+    start_step: int
+    steps: np.ndarray  # [T] int64
+    agents: np.ndarray  # [V_w] int64 period vehicle indices
+    pos: np.ndarray  # [T, V_w, 2] float32, NaN where not active
+    active: np.ndarray  # [T, V_w] bool
+    removal_step: np.ndarray  # [V_w] int64, last active step of removed vehicles, -1 otherwise
+    removal_code: np.ndarray  # [V_w] int8 into REASONS
+    entry_step: np.ndarray  # [V_w] int64, first active step in the window
+    stuck: np.ndarray  # [V_w] bool, was stuck at some step
+    offroad: np.ndarray  # [V_w] bool, was off-road at some step
+    counters: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+    memory_mb: list = field(default_factory=list)  # (step, resident MB) samples
+    scenes: list = field(default_factory=list)
+    dt: float = 0.4
+
+    @property
+    def removal_reason(self) -> list[str]:
+        return [REASONS[c] for c in self.removal_code]
+
+    @property
+    def n_steps(self) -> int:
+        return len(self.steps)
+
+    def recorded(self, period: PeriodData) -> np.ndarray:
+        """[T, V_w, 2] logged positions on the rollout grid (NaN where not recorded)."""
+        idx, valid = period.point_index(self.agents, self.steps)  # [V_w, T]
+        xy = np.asarray(period.pos)[idx].astype(np.float32)
+        xy[~valid] = np.nan
+        return xy.transpose(1, 0, 2)
+
+    def velocity(self, dt: float | None = None) -> np.ndarray:
+        """[T, V_w, 2] backward-difference velocity (m/s); NaN at each vehicle's first step."""
+        dt = self.dt if dt is None else dt
+        v = np.full_like(self.pos, np.nan)
+        v[1:] = (self.pos[1:] - self.pos[:-1]) / dt
+        return v
+
+    def summary(self) -> dict:
+        reasons = {r: int((self.removal_code == i).sum()) for i, r in enumerate(REASONS)}
+        return {
+            "start_step": int(self.start_step), "n_steps": int(self.n_steps - 1),
+            "vehicles": int(len(self.agents)), "removals": reasons,
+            "counters": {k: int(v) for k, v in self.counters.items()},
+            "timings_s": {k: float(v) for k, v in self.timings.items()},
+            "stuck_vehicles": int(self.stuck.sum()), "offroad_vehicles": int(self.offroad.sum()),
+            "memory_mb": self.memory_mb,
+        }
+
+    def save_npz(self, path: str | Path) -> None:
+        np.savez_compressed(path, start_step=self.start_step, steps=self.steps,
+                            agents=self.agents, pos=self.pos, active=self.active,
+                            removal_step=self.removal_step, removal_code=self.removal_code,
+                            entry_step=self.entry_step, stuck=self.stuck, offroad=self.offroad,
+                            dt=self.dt)
+
+
+def _rss_mb() -> float:
+    try:
+        with open("/proc/self/statm") as f:
+            pages = int(f.read().split()[1])
+        import os
+
+        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, AttributeError):
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+@contextlib.contextmanager
+def _time_neighbours():
+    """Measure the time spent in ``lasil_pyg.scene.neighbour_graph`` (the neighbour search).
+
+    ``build_scene`` calls the module-level function, so a temporary timing wrapper around it
+    splits the scene stage into scene features and neighbour search without duplicating work.
+    """
+    import lasil_pyg.scene as scene_mod
+
+    acc = [0.0]
+    orig = scene_mod.neighbour_graph
+
+    def timed(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return orig(*args, **kwargs)
+        finally:
+            acc[0] += time.perf_counter() - t0
+
+    scene_mod.neighbour_graph = timed
+    try:
+        yield acc
+    finally:
+        scene_mod.neighbour_graph = orig
+
+
+class _Timer:
+    """Accumulates wall time per stage; synchronises CUDA so stages are attributed right."""
+
+    def __init__(self, device: torch.device):
+        self.sync = device.type == "cuda"
+        self.total = dict.fromkeys(STAGES, 0.0)
+        self._t = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        if self.sync:
+            torch.cuda.synchronize()
+        now = time.perf_counter()
+        self.total[stage] += now - self._t
+        self._t = now
+
+
+class Simulator:
+    """Closed-loop rollout of ``policy`` on one recording period.
+
+    Args:
+        period: the recording period (vehicles, routes, lights).
+        surface: drivable surface for projection and the off-road check; None disables both.
+        policy: any :class:`~lasil_pyg.sim.policies.Policy`.
+        cfg: :class:`SimConfig`.
+        scene_cfg: ``SceneConfig`` for scene building (also gives the waypoint spacing).
+    """
+
+    def __init__(self, period: PeriodData, surface: RoadSurface | None, policy: Policy,
+                 cfg: SimConfig | None = None, scene_cfg=None):
+        self.period = period
+        self.surface = surface
+        self.policy = policy
+        self.cfg = cfg or SimConfig()
+        self.scene_cfg = scene_cfg if scene_cfg is not None else getattr(policy, "scene_cfg",
+                                                                         None)
+        self.device = torch.device(self.cfg.device)
+        self.lqr = LQRSmoother(self.cfg.n_plan, period.dt, self.cfg.lqr_eta,
+                               self.cfg.lqr_discretisation)
+        spacing = self.cfg.waypoint_spacing
+        if spacing is None:
+            spacing = float(getattr(self.scene_cfg, "waypoint_spacing", 1.0))
+        self.wp_step = max(1, int(round(spacing / period.route_ds)))
+        self.n_past = LAYOUT.n_past
+        self.n_wp = int(getattr(self.scene_cfg, "n_waypoints", LAYOUT.n_waypoints))
+        dev = self.device
+        lights = period.lights
+        self._cycle = torch.as_tensor(lights.cycle, dtype=torch.float64, device=dev)
+        self._gstart = torch.as_tensor(lights.green_start, dtype=torch.float64, device=dev)
+        self._gdur = torch.as_tensor(lights.green_duration, dtype=torch.float64, device=dev)
+
+    # ----------------------------------------------------------------- helpers
+    def light_state(self, edge: torch.Tensor, t: float) -> torch.Tensor:
+        """Torch twin of :meth:`LightSchedule.state`: [N] edges at time t -> [N, 4] float32."""
+        n_edges = self._cycle.shape[0]
+        known = (edge >= 0) & (edge < n_edges)
+        e = torch.where(known, edge, torch.zeros_like(edge))
+        if n_edges == 0:
+            return torch.zeros(edge.shape[0], 4, device=edge.device)
+        cycle = torch.where(known, self._cycle[e], torch.zeros_like(self._cycle[e]))
+        lit = cycle > 0
+        safe = torch.where(lit, cycle, torch.ones_like(cycle))
+        phase = torch.remainder(t - self._gstart[e], safe)
+        gdur = self._gdur[e]
+        green = phase < gdur
+        since = torch.where(green, phase, phase - gdur)
+        code = torch.where(lit, torch.where(green, float(LIGHT_GREEN), float(LIGHT_RED)),
+                           float(LIGHT_NONE))
+        zero = torch.zeros_like(cycle)
+        out = torch.stack([code, torch.where(lit, since, zero), torch.where(lit, cycle, zero),
+                           torch.where(lit, gdur, zero)], dim=1)
+        return out.float()
+
+    def _setup(self, start: int, n_steps: int) -> None:
+        """Gather the window's vehicles and their route arrays onto the device."""
+        p, dev = self.period, self.device
+        end = start + n_steps
+        last = p.first_step.astype(np.int64) + p.n_steps - 1
+        veh = np.flatnonzero((p.first_step <= end) & (last >= start)).astype(np.int64)
+        self.veh_np = veh
+        enter = np.maximum(p.first_step[veh].astype(np.int64), start)
+        # Recorded history up to each vehicle's entry step (masked where not recorded).
+        rel = np.arange(-self.n_past + 1, 1)
+        idx, valid = p.point_index(veh, enter[:, None] + rel)
+        past = np.where(valid[..., None], np.asarray(p.pos)[idx], 0.0).astype(np.float32)
+        past_mask = valid
+        here = idx[:, -1]
+        t = lambda a, dt=None: torch.as_tensor(np.ascontiguousarray(a), dtype=dt,  # noqa: E731
+                                               device=dev)
+        self.agents = t(veh, torch.long)
+        self.enter_step = t(enter, torch.long)
+        self.vtype = t(np.asarray(p.vtype)[veh].astype(np.int64), torch.long)
+        self.dest = t(p.destination[veh].astype(np.float32), torch.float32)
+        self.hist = t(past, torch.float32)
+        self.hist_mask = t(past_mask, torch.bool)
+        self.prog = t(np.asarray(p.prog)[here].astype(np.int64), torch.long)
+        self.entry_speed = t(np.asarray(p.speed)[here].astype(np.float32), torch.float32)
+        # Compact route arrays of the window vehicles.
+        r0 = p.route_offset[veh].astype(np.int64)
+        rlen = (p.route_offset[veh + 1] - p.route_offset[veh]).astype(np.int64)
+        roff = np.concatenate([[0], np.cumsum(rlen)])[:-1]
+        ridx = (np.repeat(r0 - roff, rlen) + np.arange(int(rlen.sum()))) if len(veh) else \
+            np.zeros(0, np.int64)
+        self.route_xy = t(np.asarray(p.route_xy)[ridx].astype(np.float32), torch.float32)
+        self.route_width = t(np.asarray(p.route_width)[ridx].astype(np.float32), torch.float32)
+        self.route_edge = t(np.asarray(p.route_edge)[ridx].astype(np.int64), torch.long)
+        self.route_off = t(roff, torch.long)
+        self.route_len = t(rlen, torch.long)
+        v = len(veh)
+        self.state = torch.zeros(v, dtype=torch.int8, device=dev)  # 0 pending 1 active 2 gone
+        self.still_s = torch.zeros(v, dtype=torch.float32, device=dev)
+
+    def waypoints(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Torch twin of :meth:`PeriodData.waypoints` for window slots ``idx`` [N].
+
+        Returns ``xy [N, W, 2]``, ``width [N, W]``, ``edge [N]`` (edge at the progress).
+        """
+        prog, rlen, roff = self.prog[idx], self.route_len[idx], self.route_off[idx]
+        k = torch.arange(1, self.n_wp + 1, device=idx.device) * self.wp_step
+        ahead = torch.minimum(prog[:, None] + k[None, :], rlen[:, None] - 1)
+        ri = (roff[:, None] + ahead).flatten()
+        here = roff + torch.minimum(prog, rlen - 1)
+        n = idx.shape[0]
+        # index_select on flat indices: much cheaper than 2-D advanced indexing on CPU
+        return (self.route_xy.index_select(0, ri).view(n, self.n_wp, 2),
+                self.route_width.index_select(0, ri).view(n, self.n_wp),
+                self.route_edge.index_select(0, here))
+
+    def _update_progress(self, idx: torch.Tensor, pos: torch.Tensor) -> None:
+        """Nearest route point within +-progress_window of the last progress (vectorised)."""
+        w = self.cfg.progress_window
+        prog, rlen, roff = self.prog[idx], self.route_len[idx], self.route_off[idx]
+        cand = prog[:, None] + torch.arange(-w, w + 1, device=idx.device)[None, :]
+        cand = torch.minimum(cand.clamp_min(0), rlen[:, None] - 1)
+        pts = self.route_xy.index_select(0, (roff[:, None] + cand).flatten())
+        d = (pts.view(*cand.shape, 2) - pos[:, None, :]).square().sum(-1)
+        self.prog[idx] = cand.gather(1, d.argmin(dim=1, keepdim=True)).squeeze(1)
+
+    def _past_route_end(self, idx: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        """[N] bool: progress at the last route point and past it along the final direction."""
+        prog, rlen, roff = self.prog[idx], self.route_len[idx], self.route_off[idx]
+        at_end = prog >= rlen - 1
+        last = self.route_xy[roff + rlen - 1]
+        prev = self.route_xy[roff + (rlen - 2).clamp_min(0)]
+        beyond = ((pos - last) * (last - prev)).sum(-1) > 0
+        # A one-point route has no direction: any position counts as past its end.
+        return at_end & (beyond | (rlen < 2))
+
+    def _project(self, plan: torch.Tensor) -> torch.Tensor:
+        flat = plan.reshape(-1, 2).detach().cpu().numpy()
+        proj = np.asarray(self.surface.project_to_road(flat), dtype=np.float32)
+        return torch.from_numpy(proj).to(plan.device).view_as(plan)
+
+    # --------------------------------------------------------------------- run
+    def run(self, start_step: int, n_steps: int, progress: bool = False,
+            callback: Callable[[int, Simulator], None] | None = None) -> Rollout:
+        """Simulate ``n_steps`` steps from period step ``start_step``.
+
+        ``callback(step, simulator)`` (optional) runs after each step, e.g. for a live view.
+        """
+        if n_steps < 0 or start_step < 0:
+            raise ValueError(f"Simulator.run: start_step {start_step} and n_steps {n_steps} "
+                             f"must be >= 0")
+        cfg, dev, dt = self.cfg, self.device, float(self.period.dt)
+        self._setup(start_step, n_steps)
+        v = len(self.veh_np)
+        T = n_steps + 1
+        gen = torch.Generator(device=dev)
+        gen.manual_seed(int(cfg.seed))
+        pos_out = torch.full((T, v, 2), float("nan"), device=dev)
+        act_out = torch.zeros(T, v, dtype=torch.bool, device=dev)
+        removal_step = torch.full((v,), -1, dtype=torch.long, device=dev)
+        removal_code = torch.zeros(v, dtype=torch.int8, device=dev)
+        stuck_any = torch.zeros(v, dtype=torch.bool, device=dev)
+        off_any = torch.zeros(v, dtype=torch.bool, device=dev)
+        counters = {"entries": 0, "initial": 0, "nan_guard": 0, "stuck": 0, "offroad": 0,
+                    "agent_steps": 0}
+        scenes: list = []
+        memory: list = []
+        finished = getattr(self.policy, "finished", None)
+        scene_cfg = getattr(self.policy, "scene_cfg", None)
+        post = bool(getattr(self.policy, "postprocess", True))
+        timer = _Timer(dev)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=n_steps, unit="step", dynamic_ncols=True)
+        n_active = 0
+        for k in range(T):
+            s = start_step + k
+            # 1. entries
+            entering = (self.state == 0) & (self.enter_step == s)
+            n_enter = int(entering.sum())
+            if n_enter:
+                self.state[entering] = 1
+                counters["initial" if k == 0 else "entries"] += n_enter
+            active = self.state == 1
+            # 2. record
+            cur = self.hist[:, -1]
+            pos_out[k] = torch.where(active[:, None], cur, pos_out[k])
+            act_out[k] = active
+            # 3. exits
+            idx = torch.nonzero(active).squeeze(1)
+            if idx.numel():
+                here = cur[idx]
+                if finished is not None:
+                    done = finished(self.agents[idx], s).to(dev)
+                    code = torch.full_like(idx, REASONS.index("end_of_log"))
+                else:
+                    goal = (here - self.dest[idx]).norm(dim=1) <= cfg.goal_threshold
+                    eor = self._past_route_end(idx, here) & ~goal
+                    done = goal | eor
+                    code = torch.where(goal, REASONS.index("goal"), REASONS.index("end_of_route"))
+                if bool(done.any()):
+                    gone = idx[done]
+                    self.state[gone] = 2
+                    removal_step[gone] = s
+                    removal_code[gone] = code[done].to(torch.int8)
+                    idx = idx[~done]
+            timer.lap("bookkeeping")
+            if k == n_steps:
+                break
+            n_active = int(idx.numel())
+            if n_active:
+                self._step(idx, s, dt, gen, scene_cfg, post, finished, counters, timer,
+                           scenes, stuck_any, off_any)
+            if cfg.memory_every and k % cfg.memory_every == 0:
+                memory.append((int(s), round(_rss_mb(), 1)))
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(active=n_active, refresh=False)
+            if callback is not None:
+                callback(s, self)
+            timer.lap("bookkeeping")
+        if bar is not None:
+            bar.close()
+        if cfg.memory_every:
+            memory.append((int(start_step + n_steps), round(_rss_mb(), 1)))
+        enter = self.enter_step.cpu().numpy()
+        return Rollout(
+            start_step=int(start_step),
+            steps=np.arange(start_step, start_step + T, dtype=np.int64),
+            agents=self.veh_np.copy(),
+            pos=pos_out.cpu().numpy(),
+            active=act_out.cpu().numpy(),
+            removal_step=removal_step.cpu().numpy(),
+            removal_code=removal_code.cpu().numpy(),
+            entry_step=np.where(enter <= start_step + n_steps, enter, -1),
+            stuck=stuck_any.cpu().numpy(),
+            offroad=off_any.cpu().numpy(),
+            counters=counters,
+            timings=dict(timer.total),
+            memory_mb=memory,
+            scenes=scenes,
+            dt=dt,
+        )
+
+    def observe(self, idx: torch.Tensor, s: int, gen: torch.Generator | None = None
+                ) -> Observation:
+        """Observation of window slots ``idx`` [N] at period step ``s``."""
+        wp, width, edge = self.waypoints(idx)
+        past, mask = self.hist[idx], self.hist_mask[idx]
+        has_prev = mask[:, -2]
+        speed = torch.where(has_prev, (past[:, -1] - past[:, -2]).norm(dim=1) / self.period.dt,
+                            self.entry_speed[idx])
+        return Observation(
+            step=int(s), agents=self.agents[idx], past_world=past, past_mask=mask,
+            vtype=self.vtype[idx], dest=self.dest[idx],
+            waypoints=wp, waypoint_width=width, light=self.light_state(edge, s * self.period.dt),
+            dt=float(self.period.dt), sample=self.cfg.sample, generator=gen, speed=speed)
+
+    def _step(self, idx, s, dt, gen, scene_cfg, post, finished, counters, timer, scenes,
+              stuck_any, off_any) -> None:
+        cfg = self.cfg
+        obs = self.observe(idx, s, gen)
+        cur = obs.current
+        timer.lap("bookkeeping")
+        if scene_cfg is not None:
+            with _time_neighbours() as nb:
+                obs.scene(scene_cfg)
+            timer.lap("scene")
+            timer.total["scene"] -= nb[0]
+            timer.total["neighbours"] += nb[0]
+        plan = self.policy.plan(obs).to(self.device, torch.float32)
+        timer.lap("policy")
+        if plan.ndim != 3 or plan.shape[0] != idx.numel() or plan.shape[2] != 2:
+            raise ValueError(f"policy {type(self.policy).__name__}: plan must be "
+                             f"[{idx.numel()}, F, 2], got {tuple(plan.shape)}")
+        bad = ~torch.isfinite(plan).all(dim=2).all(dim=1)
+        n_bad = int(bad.sum())
+        if n_bad:
+            plan = torch.where(bad[:, None, None], cur[:, None, :], plan)
+        if post and cfg.project and self.surface is not None:
+            plan = self._project(plan)
+        timer.lap("projection")
+        if post and cfg.lqr:
+            if plan.shape[1] != self.lqr.n_steps:
+                raise ValueError(f"policy plans {plan.shape[1]} steps but SimConfig.n_plan is "
+                                 f"{self.lqr.n_steps}")
+            # v0: backward difference; a just-entered vehicle (no history) has its recorded
+            # entry speed, pointing at its first planned position.
+            has_prev = obs.past_mask[:, -2:].all(dim=1, keepdim=True)
+            first = plan[:, 0] - cur
+            unit = first / first.norm(dim=1, keepdim=True).clamp_min(1e-6)
+            v0 = torch.where(has_prev, (cur - obs.past_world[:, -2]) / dt,
+                             unit * obs.speed[:, None])
+            plan = self.lqr(cur, v0, plan)
+        timer.lap("lqr")
+        new = plan[:, 0]
+        bad2 = ~torch.isfinite(new).all(dim=1)
+        if bool(bad2.any()):  # e.g. the surface or a non-finite velocity produced NaN
+            new = torch.where(bad2[:, None], cur, new)
+            n_bad += int((bad2 & ~bad).sum())
+        counters["nan_guard"] += n_bad
+        counters["agent_steps"] += int(idx.numel())
+        # move: shift the history, append the new position
+        self.hist[idx] = torch.cat([self.hist[idx, 1:], new[:, None]], dim=1)
+        self.hist_mask[idx] = torch.cat(
+            [self.hist_mask[idx, 1:], torch.ones_like(self.hist_mask[idx, :1])], dim=1)
+        self._update_progress(idx, new)
+        speed = (new - cur).norm(dim=1) / dt
+        still = torch.where(speed < cfg.stuck_speed, self.still_s[idx] + dt,
+                            torch.zeros_like(speed))
+        self.still_s[idx] = still
+        is_stuck = still >= cfg.stuck_after_s - 1e-6
+        counters["stuck"] += int(is_stuck.sum())
+        stuck_any[idx] |= is_stuck
+        if self.surface is not None:
+            d = self.surface.distance_to_road(new.detach().cpu().numpy())
+            off = torch.as_tensor(np.asarray(d) > cfg.offroad_distance, device=self.device)
+            counters["offroad"] += int(off.sum())
+            off_any[idx] |= off
+        if cfg.record_scenes and obs.has_scene:
+            with torch.inference_mode(False):
+                scenes.append(obs._scene.clone().to("cpu"))
+        timer.lap("bookkeeping")
+
+
+def agent_steps_per_second(rollout: Rollout) -> float:
+    """Simulated agent-steps per second of wall time over all stages."""
+    total = sum(rollout.timings.values())
+    return rollout.counters.get("agent_steps", 0) / total if total > 0 else math.nan

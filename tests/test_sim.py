@@ -1,0 +1,339 @@
+"""Closed-loop simulator: log replay, entries/exits, guards, switches, reproducibility."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from lasil_pyg.data.toy import make_toy_period
+from lasil_pyg.sim.policies import (
+    ConstantVelocityPolicy,
+    LearnedPolicy,
+    LogReplayPolicy,
+    Observation,
+)
+from lasil_pyg.sim.simulator import REASONS, SimConfig, Simulator
+
+
+@pytest.fixture(scope="module")
+def toy_mod():
+    return make_toy_period(n_vehicles=30, n_total_steps=200, seed=3)
+
+
+class NoisyCV(ConstantVelocityPolicy):
+    """Constant velocity plus Gaussian noise from the simulator's generator."""
+
+    def __init__(self, std=0.3, lateral=0.0):
+        super().__init__()
+        self.std, self.lateral = std, lateral
+
+    def plan(self, obs: Observation) -> torch.Tensor:
+        base = super().plan(obs)
+        noise = torch.randn(base.shape, generator=obs.generator, device=base.device)
+        base = base + self.std * noise
+        base[..., 1] += self.lateral
+        return base
+
+
+class NaNPolicy(ConstantVelocityPolicy):
+    """Returns NaN/inf plans for every other agent."""
+
+    def plan(self, obs):
+        out = super().plan(obs)
+        out[::2, 3] = float("nan")
+        out[1::4, 0, 0] = float("inf")
+        return out
+
+
+def _check_lifecycle(ro, period):
+    """Active runs are contiguous: entry .. removal (or the end); nobody vanishes."""
+    T = ro.n_steps
+    entered = ro.entry_step >= 0
+    assert entered.all()
+    for j in range(len(ro.agents)):
+        a = ro.active[:, j]
+        ks = np.flatnonzero(a)
+        assert len(ks) and ks[0] == ro.entry_step[j] - ro.start_step
+        assert (np.diff(ks) == 1).all(), "active run must be contiguous"
+        if ro.removal_code[j] == 0:
+            assert a[-1], "a vehicle not active at the end must have a removal reason"
+            assert ro.removal_step[j] == -1
+        else:
+            assert ks[-1] == ro.removal_step[j] - ro.start_step
+            assert ks[-1] < T
+    assert np.isfinite(ro.pos[ro.active]).all()
+    assert np.isnan(ro.pos[~ro.active]).all()
+
+
+def test_log_replay_reproduces_log_exactly(toy_mod):
+    period, road = toy_mod
+    sim = Simulator(period, road, LogReplayPolicy(period), SimConfig(goal_threshold=0.0))
+    ro = sim.run(0, period.n_total_steps - 1)
+    rec = ro.recorded(period)
+    np.testing.assert_array_equal(ro.active, ~np.isnan(rec[..., 0]))
+    assert np.array_equal(ro.pos[ro.active], rec[ro.active])  # exact, not approximate
+    assert len(ro.agents) == period.n_vehicles
+    _check_lifecycle(ro, period)
+    # everyone whose record ends inside the window left at its last recorded step
+    ended = period.last_step[ro.agents] < ro.steps[-1]
+    assert (ro.removal_step[ended] == period.last_step[ro.agents][ended]).all()
+    assert set(np.array(ro.removal_reason)[ended]) == {"end_of_log"}
+
+
+def test_log_replay_from_mid_period(toy_mod):
+    period, road = toy_mod
+    ro = Simulator(period, road, LogReplayPolicy(period)).run(60, 50)
+    rec = ro.recorded(period)
+    assert np.array_equal(ro.active, ~np.isnan(rec[..., 0]))
+    assert np.array_equal(ro.pos[ro.active], rec[ro.active])
+    assert ro.counters["initial"] == len(period.active_at(60))
+
+
+def test_entries_exits_constant_velocity(toy_mod):
+    period, road = toy_mod
+    ro = Simulator(period, road, ConstantVelocityPolicy()).run(0, 180)
+    _check_lifecycle(ro, period)
+    assert ro.counters["entries"] + ro.counters["initial"] == len(ro.agents)
+    assert (ro.removal_code > 0).any()
+    assert set(ro.removal_reason) <= set(REASONS)
+    gone = ro.removal_code == REASONS.index("goal")
+    # goal exits happen within the threshold of the destination
+    last = ro.pos[ro.removal_step[gone] - ro.start_step, np.flatnonzero(gone)]
+    assert (np.linalg.norm(last - period.destination[ro.agents[gone]], axis=1) <= 10.0).all()
+    v = ro.velocity()
+    both = ro.active[1:] & ro.active[:-1]
+    assert np.isfinite(v[1:][both]).all()
+
+
+def test_end_of_route_removal():
+    period, road = make_toy_period(n_vehicles=6, n_total_steps=120, seed=1)
+    # destinations far off the route: vehicles drive off its end instead of reaching the goal
+    period.pos = period.pos.copy()
+    last = period.offset + period.n_steps - 1
+    period.pos[last, 1] += 50.0
+    ro = Simulator(period, None, ConstantVelocityPolicy(), SimConfig(lqr=False)).run(0, 119)
+    _check_lifecycle(ro, period)
+    assert "end_of_route" in ro.removal_reason
+
+
+def test_nan_guard(toy_mod):
+    period, road = toy_mod
+    ro = Simulator(period, road, NaNPolicy()).run(0, 60)
+    assert ro.counters["nan_guard"] > 0
+    assert np.isfinite(ro.pos[ro.active]).all()
+    _check_lifecycle(ro, period)
+
+
+def test_constant_velocity_long_rollout_finite_and_flat_memory():
+    period, road = make_toy_period(n_vehicles=60, n_total_steps=800, seed=5)
+    ro = Simulator(period, road, ConstantVelocityPolicy(), SimConfig(memory_every=100)).run(
+        0, 799)
+    assert np.isfinite(ro.pos[ro.active]).all()
+    mem = [m for _, m in ro.memory_mb]
+    assert max(mem[1:]) - mem[1] < 30.0, mem
+
+
+def test_seeded_reproducibility(toy_mod):
+    period, road = toy_mod
+    runs = [Simulator(period, road, NoisyCV(), SimConfig(seed=s)).run(10, 40) for s in (7, 7, 8)]
+    np.testing.assert_array_equal(runs[0].pos, runs[1].pos)
+    assert not np.array_equal(np.nan_to_num(runs[0].pos), np.nan_to_num(runs[2].pos))
+
+
+@pytest.mark.parametrize("project", [True, False])
+def test_projection_switch(toy_mod, project):
+    period, road = toy_mod
+    cfg = SimConfig(project=project, lqr=False)
+    ro = Simulator(period, road, NoisyCV(std=0.5, lateral=3.0), cfg).run(0, 60)
+    d = road.distance_to_road(ro.pos[ro.active].reshape(-1, 2))
+    if project:
+        assert d.max() <= 1e-5
+        assert ro.counters["offroad"] == 0
+    else:
+        assert d.max() > 1.5
+        assert ro.counters["offroad"] > 0
+
+
+def test_lqr_switch_changes_motion(toy_mod):
+    period, road = toy_mod
+    a = Simulator(period, road, NoisyCV(std=1.0), SimConfig(lqr=True)).run(0, 40)
+    b = Simulator(period, road, NoisyCV(std=1.0), SimConfig(lqr=False)).run(0, 40)
+    # smoothing reduces the jerkiness of the noisy plans
+    def acc(ro):
+        v = ro.velocity()
+        a_ = np.diff(v, axis=0)
+        return np.nanmean(np.linalg.norm(a_, axis=-1))
+    assert acc(a) < acc(b)
+
+
+def test_torch_waypoints_and_lights_match_numpy(toy_mod):
+    period, road = toy_mod
+    from lasil_pyg.scene import SceneConfig
+
+    sim = Simulator(period, road, ConstantVelocityPolicy(), scene_cfg=SceneConfig())
+    sim._setup(20, 10)
+    idx = torch.arange(len(sim.veh_np))
+    sim.prog = torch.randint(0, 300, (len(idx),), generator=torch.Generator().manual_seed(0))
+    xy, w, e = sim.waypoints(idx)
+    rxy, rw, re = period.waypoints(sim.veh_np, sim.prog.numpy(), 30, 3.0)
+    np.testing.assert_array_equal(xy.numpy(), rxy)
+    np.testing.assert_array_equal(w.numpy(), rw)
+    np.testing.assert_array_equal(e.numpy(), re)
+    for t in (0.0, 13.2, 29.99, 30.0, 61.7):
+        np.testing.assert_allclose(sim.light_state(e, t).numpy(), period.lights.state(re, t),
+                                   atol=1e-4)
+
+
+class TinyGaussian(torch.nn.Module):
+    """A GaussianPolicy stand-in: mean = waypoints ahead in the frame, small Cholesky."""
+
+    def __init__(self):
+        super().__init__()
+        self.lin = torch.nn.Linear(30, 20)
+
+    def forward(self, data):
+        from lasil_pyg.features import normalise_past
+
+        n = data.past.shape[0]
+        mean = self.lin(normalise_past(data.past, data.past_mask)).view(n, 10, 2)
+        mean = mean + data.ctx[:, 6:36].view(n, 10, 3)[..., :2]
+        tril = 0.2 * torch.eye(2).expand(n, 10, 2, 2)
+        return mean, tril
+
+    @staticmethod
+    def sample(mean, scale_tril, k, generator=None):
+        eps = torch.randn((k,) + mean.shape, generator=generator, device=mean.device)
+        return mean + (scale_tril @ eps.unsqueeze(-1)).squeeze(-1)
+
+
+def test_learned_policy_wrapper_scenes_and_reproducible(toy_mod):
+    period, road = toy_mod
+    from lasil_pyg.scene import SceneConfig
+
+    torch.manual_seed(0)
+    net = TinyGaussian()
+    scfg = SceneConfig()
+    cfg = SimConfig(record_scenes=True)
+    ro = Simulator(period, road, LearnedPolicy(net, scfg), cfg, scfg).run(20, 15)
+    assert len(ro.scenes) == 15
+    assert np.isfinite(ro.pos[ro.active]).all()
+    s0 = ro.scenes[0]
+    assert s0.num_nodes == int(ro.active[0].sum()) - int(
+        (ro.removal_step == ro.start_step).sum())
+    # learner states are usable for training (not inference tensors), also when the caller
+    # ran the simulator under torch.inference_mode
+    out = net(s0)[0].sum()
+    out.backward()
+    with torch.inference_mode():
+        ro_inf = Simulator(period, road, LearnedPolicy(net, scfg), cfg, scfg).run(20, 3)
+    assert not ro_inf.scenes[0].past.is_inference()
+    net(ro_inf.scenes[0])[0].sum().backward()
+    assert ro.timings["policy"] > 0 and ro.timings["neighbours"] > 0
+    ro2 = Simulator(period, road, LearnedPolicy(net, scfg), cfg, scfg).run(20, 15)
+    np.testing.assert_array_equal(ro.pos, ro2.pos)
+    mean = Simulator(period, road, LearnedPolicy(net, scfg), SimConfig(sample=False), scfg)
+    assert not np.array_equal(np.nan_to_num(mean.run(20, 15).pos), np.nan_to_num(ro.pos))
+
+
+def test_bad_plan_shape_is_reported(toy_mod):
+    period, road = toy_mod
+
+    class Bad(ConstantVelocityPolicy):
+        def plan(self, obs):
+            return super().plan(obs)[:, :, :1]
+
+    with pytest.raises(ValueError, match="plan must be"):
+        Simulator(period, road, Bad()).run(60, 5)
+
+
+def test_export_round_trip(toy_mod, tmp_path):
+    period, road = toy_mod
+    from lasil_pyg.data.pneuma import read_pneuma_csv
+    from lasil_pyg.roads.geo import synthetic_georeference
+    from lasil_pyg.sim.export import SUMO_TYPE_NAMES, rollout_to_fcd_xml, rollout_to_pneuma_csv
+
+    ro = Simulator(period, road, ConstantVelocityPolicy()).run(40, 30)
+    geo = synthetic_georeference((0.0, -10.0, 400.0, 10.0))
+    path = rollout_to_pneuma_csv(ro, period, geo, tmp_path / "sim.csv")
+    tracks = read_pneuma_csv(path)
+    n_act = ro.active.sum(axis=0)
+    assert len(tracks) == int((n_act > 0).sum())
+    assert tracks.n_points == int(ro.active.sum())
+    x, y = geo.lonlat_to_xy(tracks.lon, tracks.lat)
+    v_idx, t_idx = np.nonzero(ro.active.T)
+    ref = ro.pos[t_idx, v_idx]
+    assert np.abs(np.stack([x, y], 1) - ref).max() < 0.2  # 6 decimals of a degree
+    np.testing.assert_allclose(tracks.time, ro.steps[t_idx] * 0.4, atol=1e-6)
+    np.testing.assert_array_equal(tracks.track_id, period.track_id[ro.agents[n_act > 0]])
+    assert np.isfinite(tracks.speed).all() and (tracks.speed >= 0).all()
+    # speeds are plausible against the positions (km/h)
+    assert 10 < np.median(tracks.speed) < 80
+
+    import sumolib
+
+    fcd = rollout_to_fcd_xml(ro, period, tmp_path / "sim.fcd.xml")
+    n = 0
+    for k, ts in enumerate(sumolib.xml.parse(str(fcd), "timestep")):
+        assert float(ts.time) == pytest.approx(ro.steps[k] * 0.4)
+        vehicles = ts.vehicle if ts.hasChild("vehicle") else []
+        assert len(vehicles) == int(ro.active[k].sum())
+        for veh in vehicles:
+            assert veh.type in SUMO_TYPE_NAMES
+            assert 0.0 <= float(veh.angle) < 360.0
+            n += 1
+    assert n == int(ro.active.sum())
+    # vehicles drive along +x: SUMO angle about 90 degrees
+    angles = [float(v.angle) for ts in sumolib.xml.parse(str(fcd), "timestep")
+              if ts.hasChild("vehicle") for v in ts.vehicle]
+    assert abs(np.median(angles) - 90.0) < 5.0
+
+
+def test_learned_gaussian_policy_rollout_finite_flat_memory(toy_mod):
+    period, road = toy_mod
+    from lasil_pyg.models.policy import GaussianPolicy
+
+    from lasil_pyg.scene import SceneConfig
+
+    torch.manual_seed(0)
+    scfg = SceneConfig()
+    pol = LearnedPolicy(GaussianPolicy(hidden=32), scfg)
+    ro = Simulator(period, road, pol, SimConfig(memory_every=20), scfg).run(40, 100)
+    assert np.isfinite(ro.pos[ro.active]).all()
+    assert ro.counters["nan_guard"] == 0
+    _check_lifecycle(ro, period)
+    mem = [m for _, m in ro.memory_mb]
+    assert max(mem[1:]) - mem[1] < 30.0, mem
+    for stage in ("scene", "neighbours", "policy", "projection", "lqr", "bookkeeping"):
+        assert ro.timings[stage] > 0
+
+
+@pytest.mark.slow
+def test_cli_simulate_smoke(tmp_path):
+    """`lasil-pyg simulate` on a tiny cache (toy period + a netgenerate grid network)."""
+    import json
+    import subprocess
+
+    import sumolib
+
+    from lasil_pyg.cli import main
+    from lasil_pyg.data.cache import CacheManifest, PeriodInfo
+
+    period, _ = make_toy_period(n_vehicles=12, n_total_steps=120, seed=2)
+    root = tmp_path / "cache"
+    period.save(root / "periods" / "toy")
+    subprocess.run([sumolib.checkBinary("netgenerate"), "--grid", "--grid.number", "2",
+                    "--grid.length", "400", "-o", str(root / "net.net.xml")], check=True,
+                   capture_output=True)
+    CacheManifest([PeriodInfo("toy", "d0", "test", "toy.csv", period.n_vehicles, 120)],
+                  network="net.net.xml").save(root / "manifest.json")
+    out = tmp_path / "out"
+    rc = main(["simulate", "--cache", str(root), "--period", "toy", "--start", "8",
+               "--duration", "20", "--out", str(out), "--policy", "cv", "--export", "npz,fcd",
+               "--no-progress"])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_steps"] == 50 and summary["counters"]["nan_guard"] == 0
+    with np.load(out / "rollout.npz") as f:
+        assert f["pos"].shape == (51, summary["vehicles"], 2)
+    assert (out / "simulated.fcd.xml").stat().st_size > 0
