@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 
@@ -15,3 +16,12 @@ def toy():
     from lasil_pyg.data.toy import make_toy_period
 
     return make_toy_period()
+
+
+@pytest.fixture(scope="session")
+def tiny_synth(tmp_path_factory) -> Path:
+    """A tiny synthetic raw dataset from SUMO (2 days x 2 one-minute periods, seed 3)."""
+    from lasil_pyg.synth import generate
+
+    return generate(preset="tiny", out=tmp_path_factory.mktemp("tiny_synth"), seed=3,
+                    quiet=True)

@@ -1,0 +1,72 @@
+"""Synthetic generator: time and size of the ``town`` preset, and a check on real Athens demand.
+
+    python benchmarks/bench_synth.py                       # both
+    python benchmarks/bench_synth.py --skip-town --athens-minutes 5
+
+The Athens part runs one shortened period of the real demand
+(``../shared/data/athens/all.net.xml.gz`` + ``routes15.rou.xml.gz``) with the generator's
+driver population and prints SUMO's counts: insertions, never inserted (pending), arrivals,
+teleports, collisions. Goal: teleports and collisions < 1 %, never inserted < 2 % of vehicles.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from lasil_pyg.synth import generate
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "athens"
+
+
+def _report(out: Path, seconds: float, label: str) -> None:
+    man = json.loads((out / "manifest.json").read_text())
+    tot = {"inserted": 0, "arrived": 0, "teleports": 0, "collisions": 0}
+    pend = 0
+    first_present = 0
+    for i, p in enumerate(man["periods"]):
+        for key in tot:
+            tot[key] += p["sumo"][key]
+        pend = max(pend, p["sumo"]["pending_at_end"])
+        if i == 0:
+            first_present = p["sumo"]["inserted_so_far"] - p["sumo"]["inserted"]
+    veh = first_present + tot["inserted"]
+    mean = [p["sumo"]["mean_vehicles"] for p in man["periods"]]
+    print(f"{label}: {len(man['periods'])} files, {man['total_bytes'] / 1e6:.1f} MB, "
+          f"{seconds:.1f} s wall; vehicles seen {veh} (mean at once "
+          f"{sum(mean) / len(mean):.0f}); {tot}; max pending at a period end {pend}")
+    if veh:
+        print(f"  teleports {100 * tot['teleports'] / veh:.2f} %, collisions "
+              f"{100 * tot['collisions'] / veh:.2f} %, pending {100 * pend / veh:.2f} %")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--skip-town", action="store_true")
+    ap.add_argument("--skip-athens", action="store_true")
+    ap.add_argument("--athens-minutes", type=int, default=5)
+    ap.add_argument("--out", type=Path, default=None, help="keep outputs here")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as d:
+        root = args.out or Path(d)
+        if not args.skip_town:
+            t = time.perf_counter()
+            out = generate("town", root / "town", seed=0)
+            _report(out, time.perf_counter() - t, "town preset")
+        if not args.skip_athens:
+            if not (SHARED / "all.net.xml.gz").is_file():
+                print(f"athens: {SHARED} not found, skipped")
+                return
+            t = time.perf_counter()
+            out = generate("net", root / "athens", seed=0, net=SHARED / "all.net.xml.gz",
+                           routes=SHARED / "routes15.rou.xml.gz", days=1, periods_per_day=1,
+                           period_minutes=args.athens_minutes, test_days=0, warmup_s=60.0,
+                           step_length=0.4, frame_dt=0.4)
+            _report(out, time.perf_counter() - t, f"athens routes15, {args.athens_minutes} min")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,68 @@
+"""``lasil-pyg synth``: generate a synthetic pNEUMA-format dataset with SUMO.
+
+Presets: ``town`` (netgenerate 7x5 downtown grid, 15 signalised junctions, mixed 1-2 lane
+streets, two one-way streets, ~150-250 vehicles at once, 4 days x 2 periods x 5 min; frames
+every 0.4 s by default so the dataset stays tens of MB), ``tiny`` (4x3 grid, 2 lights, tens
+of vehicles, 2 days x 2 periods x 1 min at 0.2 s frames: seconds, for tests), and any SUMO
+net with ``--net`` (pNEUMA's 0.04 s frames by default). Without ``--routes`` the demand is
+random origin/destination trips with pNEUMA's type mix.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from lasil_pyg.synth.presets import PRESETS
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = __doc__
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                        help="defaults to use (default: town, or 'net' when --net is given)")
+    parser.add_argument("--net", type=Path, default=None,
+                        help="any SUMO net (.net.xml[.gz]) instead of the preset's grid")
+    parser.add_argument("--routes", type=Path, default=None,
+                        help="SUMO route file with types car/taxi/motorcycle/bus/"
+                             "MediumVehicle/HeavyVehicle (default: generated trips)")
+    parser.add_argument("--out", type=Path, default=Path("data_out/synth"),
+                        help="output folder (raw/, ground_truth/, network.net.xml, manifest)")
+    parser.add_argument("--days", type=int, default=None, help="recording days (town: 4)")
+    parser.add_argument("--periods-per-day", type=int, default=None,
+                        help="consecutive recording periods per day (town: 2)")
+    parser.add_argument("--period-minutes", type=float, default=None,
+                        help="length of a period, whole minutes (town: 5)")
+    parser.add_argument("--frame-dt", type=float, default=None,
+                        help="frame spacing of the written files in s (pNEUMA: 0.04; "
+                             "town: 0.4 to stay tens of MB, tiny: 0.2, --net: 0.04)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of everything (default 0)")
+    parser.add_argument("--test-days", type=int, default=1,
+                        help="last days marked 'test' in the manifest (default 1)")
+    parser.add_argument("--warmup", type=float, default=None, dest="warmup_s",
+                        help="SUMO seconds simulated before the first period of a day")
+    parser.add_argument("--step-length", type=float, default=None,
+                        help="SUMO step length in s (default 0.2)")
+    parser.add_argument("--veh-per-hour", type=float, default=None,
+                        help="generated demand (trips per hour)")
+    parser.add_argument("--lateral-resolution", type=float, default=None,
+                        help="SUMO sublane width in m (default 0.8)")
+    parser.add_argument("--noise", type=float, default=None, dest="noise_sigma_m",
+                        help="std of the AR(1) position noise in m (default 0.15)")
+    parser.add_argument("--quiet", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from lasil_pyg.synth.generator import generate
+
+    preset = args.preset or ("net" if args.net is not None else "town")
+    if preset == "net" and args.net is None:
+        raise SystemExit("lasil-pyg synth: --preset net needs --net FILE")
+    generate(preset, args.out, args.seed, net=args.net, routes=args.routes, days=args.days,
+             periods_per_day=args.periods_per_day, period_minutes=args.period_minutes,
+             frame_dt=args.frame_dt, test_days=args.test_days, warmup_s=args.warmup_s,
+             step_length=args.step_length, veh_per_hour=args.veh_per_hour,
+             lateral_resolution=args.lateral_resolution, noise_sigma_m=args.noise_sigma_m,
+             quiet=args.quiet)
+    return 0
+

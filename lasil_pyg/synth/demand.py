@@ -1,0 +1,86 @@
+"""Generated demand: random origin/destination trips with pNEUMA's type mix.
+
+Trips start mostly on the edges entering the network from its fringe (dead ends) and end
+mostly on edges leaving it (``fringe_share``), the rest on random inner edges. Only
+connected origin/destination pairs are drawn (checked once with sumolib's router), so no
+trip is dropped for lack of a route; SUMO routes each trip by travel time at departure.
+Departures are a Poisson process of ``veh_per_hour``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from lasil_pyg.features import VEHICLE_TYPES
+from lasil_pyg.synth.drivers import SUMO_TYPE_IDS
+
+
+def od_candidates(net_file: Path, max_pairs: int = 4000,
+                  rng: np.random.Generator | None = None):
+    """(origins, destinations, reachable [O, D] bool, is_fringe_o, is_fringe_d) of a net."""
+    import sumolib
+
+    net = sumolib.net.readNet(str(net_file))
+    edges = [e for e in net.getEdges() if e.getFunction() != "internal"
+             and e.allows("passenger") and e.getLength() > 15.0]
+    fr_in = {e.getID() for e in edges if not e.getFromNode().getIncoming()
+             or len(e.getFromNode().getNeighboringNodes()) == 1}
+    fr_out = {e.getID() for e in edges if not e.getToNode().getOutgoing()
+              or len(e.getToNode().getNeighboringNodes()) == 1}
+    origins = sorted(e.getID() for e in edges if e.getID() not in fr_out)
+    dests = sorted(e.getID() for e in edges if e.getID() not in fr_in)
+    rng = rng or np.random.default_rng(0)
+    if len(origins) * len(dests) > max_pairs:  # keep the reachability check cheap
+        k = int(np.sqrt(max_pairs))
+        origins = sorted(rng.choice(origins, min(k, len(origins)), replace=False).tolist())
+        dests = sorted(rng.choice(dests, min(k, len(dests)), replace=False).tolist())
+    reach = np.zeros((len(origins), len(dests)), dtype=bool)
+    for i, o in enumerate(origins):
+        # one Dijkstra tree per origin: every reachable edge from o
+        seen = {o}
+        stack = [net.getEdge(o)]
+        while stack:
+            e = stack.pop()
+            for nxt in e.getOutgoing():
+                if nxt.getID() not in seen and nxt.getFunction() != "internal":
+                    seen.add(nxt.getID())
+                    stack.append(nxt)
+        reach[i] = [d in seen and d != o for d in dests]
+    fo = np.array([o in fr_in for o in origins])
+    fd = np.array([d in fr_out for d in dests])
+    return origins, dests, reach, fo, fd
+
+
+def write_trips(path: Path, net_file: Path, rng: np.random.Generator, end_s: float,
+                veh_per_hour: float, type_mix: dict[str, float], fringe_share: float) -> dict:
+    """Write a SUMO trips file for departures in ``[0, end_s)``; returns a summary dict."""
+    origins, dests, reach, fo, fd = od_candidates(net_file, rng=rng)
+    if not reach.any():
+        raise ValueError(f"{net_file}: no connected origin/destination edge pair")
+    n = int(rng.poisson(veh_per_hour * end_s / 3600.0))
+    depart = np.sort(rng.uniform(0.0, end_s, n))
+    probs = np.array([type_mix.get(t, 0.0) for t in VEHICLE_TYPES], dtype=np.float64)
+    if probs.sum() <= 0:
+        raise ValueError("type mix has no positive share")
+    vtype = rng.choice(len(VEHICLE_TYPES), size=n, p=probs / probs.sum())
+    # Pair weights: fringe origins/destinations get fringe_share of the mass (if any exist).
+    wo = np.where(fo, fringe_share / max(fo.sum(), 1), (1 - fringe_share) / max((~fo).sum(), 1))
+    wd = np.where(fd, fringe_share / max(fd.sum(), 1), (1 - fringe_share) / max((~fd).sum(), 1))
+    w = (wo[:, None] * wd[None, :]) * reach
+    flat = w.ravel() / w.sum()
+    pair = rng.choice(len(flat), size=n, p=flat)
+    oi, di = np.divmod(pair, len(dests))
+    lines = ["<routes>"]
+    for k in range(n):
+        o, d = origins[oi[k]], dests[di[k]]
+        dpos = "base" if fo[oi[k]] else "random_free"
+        lines.append(
+            f'    <trip id="v{k}" type="{SUMO_TYPE_IDS[vtype[k]]}" depart="{depart[k]:.2f}" '
+            f'from="{o}" to="{d}" departLane="best" departSpeed="max" departPos="{dpos}"/>')
+    lines.append("</routes>")
+    path.write_text("\n".join(lines) + "\n")
+    return {"n_trips": n, "n_origins": len(origins), "n_destinations": len(dests),
+            "connected_pairs": int(reach.sum()), "veh_per_hour": veh_per_hour,
+            "fringe_share": fringe_share}

@@ -1,0 +1,209 @@
+"""Raw pNEUMA reader/writer, resampling and file names (no ../shared data)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lasil_pyg.data.pneuma import (
+    HEADER,
+    PneumaTracks,
+    parse_pneuma_filename,
+    pneuma_filename,
+    read_pneuma_csv,
+    resample_track,
+    resample_tracks,
+    tracks_to_xy,
+    vehicle_type_code,
+    write_pneuma_csv,
+)
+
+HEAD = "; ".join(HEADER) + "\n"
+
+
+def _random_tracks(n=7, seed=0) -> PneumaTracks:
+    rng = np.random.default_rng(seed)
+    lens = rng.integers(1, 60, n)
+    offsets = np.concatenate([[0], np.cumsum(lens)])
+    start = rng.integers(0, 500, n)
+    time = np.concatenate([(s + np.arange(k)) * 0.04 for s, k in zip(start, lens)])
+    p = offsets[-1]
+    return PneumaTracks(
+        track_id=np.arange(1, n + 1) * 3, vtype=rng.integers(0, 6, n),
+        traveled_d=rng.uniform(0, 500, n), avg_speed=rng.uniform(0, 50, n), offsets=offsets,
+        lat=37.98 + rng.normal(0, 0.003, p), lon=23.73 + rng.normal(0, 0.003, p),
+        speed=rng.uniform(0, 60, p), lon_acc=rng.normal(0, 1, p), lat_acc=rng.normal(0, 1, p),
+        time=time,
+    )
+
+
+def _line(tid, typ, frames, sep="; ", trailing=True):
+    s = sep.join([str(tid), typ, "12.5", "30.1"] + [str(v) for v in frames])
+    return s + (sep if trailing else "") + "\n"
+
+
+def _frames(n, t0=0.0):
+    out = []
+    for k in range(n):
+        out += [37.977391, 23.737688, 4.9178, 0.0518, -0.0299, round(t0 + 0.04 * k, 2)]
+    return out
+
+
+def test_round_trip_exact(tmp_path):
+    tr = _random_tracks()
+    f1 = write_pneuma_csv(tmp_path / "a.csv", tr)
+    r1 = read_pneuma_csv(f1)
+    assert len(r1) == len(tr) and np.array_equal(r1.offsets, tr.offsets)
+    assert np.array_equal(r1.track_id, tr.track_id) and np.array_equal(r1.vtype, tr.vtype)
+    np.testing.assert_allclose(r1.lat, tr.lat, atol=5e-7)
+    np.testing.assert_allclose(r1.time, tr.time, atol=5e-3)
+    r2 = read_pneuma_csv(write_pneuma_csv(tmp_path / "b.csv", r1))
+    assert r2.equals(r1)
+    assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
+    # exact (shortest repr) mode reproduces arbitrary floats bit for bit
+    r3 = read_pneuma_csv(write_pneuma_csv(tmp_path / "c.csv", tr, decimals=None))
+    assert r3.equals(tr)
+    assert r1.skipped == {} and r1.errors == []
+
+
+def test_header_and_separators(tmp_path):
+    text = (tmp_path / "x.csv")
+    text.write_text("track_id;type;traveled_d;avg_speed;lat;lon;speed;lon_acc;lat_acc;time;\n"
+                    + _line(1, " Car", _frames(3), sep=";", trailing=False)
+                    + _line(2, "Medium Vehicle", _frames(2, 1.0), sep=" ;  ")
+                    + "\n")
+    tr = read_pneuma_csv(text)
+    assert list(tr.track_id) == [1, 2] and list(tr.vtype) == [0, 4]
+    assert list(tr.lengths) == [3, 2]
+    assert tr.track(1)["type"] == "medium_vehicle"
+    assert vehicle_type_code("HeavyVehicle") == 5 and vehicle_type_code("Heavy Vehicle") == 5
+
+
+def test_times_exact(tmp_path):
+    times = ["0.04", "1234.56", "0.1", "0.30000000000000004", "1e3"]
+    frames = []
+    for t in times:
+        frames += ["37.9", "23.7", "1", "0", "0", t]
+    (tmp_path / "t.csv").write_text(HEAD + "; ".join(["5", "Taxi", "1", "2", *frames]) + "\n")
+    with pytest.raises(ValueError, match="time"):  # 1234.56 then 0.1 goes backwards
+        read_pneuma_csv(tmp_path / "t.csv")
+    times = ["0.04", "0.1", "0.30000000000000004", "123.45678901234", "1e3"]
+    frames = []
+    for t in times:
+        frames += ["37.9", "23.7", "1", "0", "0", t]
+    (tmp_path / "t.csv").write_text(HEAD + "; ".join(["5", "Taxi", "1", "2", *frames]) + "\n")
+    tr = read_pneuma_csv(tmp_path / "t.csv")
+    assert tr.time.tolist() == [float(t) for t in times]
+
+
+@pytest.mark.parametrize("body, line, needle", [
+    ("track_id; type; traveled_d; avg_speed; lat; lon; speed; lon_acc; lat_acc\n", 1, "header"),
+    ("track_id; kind; traveled_d; avg_speed; lat; lon; speed; lon_acc; lat_acc; time\n", 1,
+     "field 2"),
+])
+def test_bad_header(tmp_path, body, line, needle):
+    f = tmp_path / "h.csv"
+    f.write_text(body + _line(1, "Car", _frames(2)))
+    with pytest.raises(ValueError, match=rf"h\.csv:{line}: .*{needle}"):
+        read_pneuma_csv(f)
+    with pytest.raises(ValueError):  # a wrong header is fatal in both modes
+        read_pneuma_csv(f, strict=False)
+
+
+BAD_LINES = {
+    "field_count": (_line(9, "Car", _frames(2)[:-2]), "cut short"),
+    "non_numeric": (_line(9, "Car", _frames(2)).replace("4.9178", "4.9x", 1), "field 7 .speed"),
+    "non_finite": (_line(9, "Car", _frames(2)).replace("0.0518", "nan", 1), "field 8 .lon_acc"),
+    "time_not_increasing": (_line(9, "Car", _frames(2)[:-1] + [0.0]), "time"),
+    "unknown_type": (_line(9, "Tram", _frames(2)), "unknown vehicle type"),
+    "duplicate_track_id": (_line(1, "Car", _frames(2)), "already used on line 2"),
+    "empty": (_line(9, "Car", _frames(1)).replace("4.9178", "", 1), "empty field"),
+    "bad_id": (_line("9a", "Car", _frames(1)), "track_id"),
+    "no_frames": ("9; Car; 1.0; 2.0; \n", "multiple of 6"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_LINES))
+def test_malformed_names_file_line_field(tmp_path, case):
+    bad, needle = BAD_LINES[case]
+    f = tmp_path / "m.csv"
+    f.write_text(HEAD + _line(1, "Car", _frames(3)) + bad + _line(2, "Bus", _frames(2)))
+    with pytest.raises(ValueError, match=rf"m\.csv:3: .*{needle}"):
+        read_pneuma_csv(f)
+    tr = read_pneuma_csv(f, strict=False)
+    assert list(tr.track_id) == [1, 2]
+    assert sum(tr.skipped.values()) == 1 and len(tr.errors) == 1
+    assert tr.errors[0].startswith(f"{f}:3: ")
+
+
+def test_non_strict_counts_and_pedestrians(tmp_path):
+    f = tmp_path / "p.csv"
+    f.write_text(HEAD + _line(1, "Car", _frames(3)) + _line(2, "Pedestrian", _frames(3))
+                 + _line(3, "Bicycle", _frames(2)) + _line(4, "Tram", _frames(2))
+                 + _line(5, "Car", _frames(2)[:-1]) + _line(6, "Motorcycle", _frames(2))
+                 + _line(7, "Bicycle", _frames(2)))
+    with pytest.raises(ValueError, match=r"p\.csv:5: .*Tram"):
+        read_pneuma_csv(f)
+    tr = read_pneuma_csv(f, strict=False)
+    assert list(tr.track_id) == [1, 6] and list(tr.vtype) == [0, 2]
+    assert tr.skipped == {"pedestrian": 1, "bicycle": 2, "unknown_type": 1, "field_count": 1}
+    assert len(tr.errors) == 2
+    # pedestrians/bicycles are skipped (counted) also in strict mode
+    g = tmp_path / "q.csv"
+    g.write_text(HEAD + _line(1, "Car", _frames(3)) + _line(2, "Pedestrian", _frames(3)))
+    tq = read_pneuma_csv(g)
+    assert len(tq) == 1 and tq.skipped == {"pedestrian": 1} and tq.errors == []
+
+
+def test_select_and_track():
+    tr = _random_tracks(6, seed=3)
+    sub = tr.select(np.array([True, False, True, False, False, True]))
+    assert list(sub.track_id) == [tr.track_id[0], tr.track_id[2], tr.track_id[5]]
+    for j, i in enumerate([0, 2, 5]):
+        assert np.array_equal(sub.track(j)["time"], tr.track(i)["time"])
+        assert np.array_equal(sub.track(j)["lat"], tr.track(i)["lat"])
+
+
+def test_resample_track_grid():
+    t = np.array([0.02, 0.5, 1.0, 1.21])
+    x = np.array([0.0, 4.8, 9.8, 11.9])
+    steps, xs, ys = resample_track(t, x, 2 * x, dt=0.4)
+    assert steps.tolist() == [1, 2, 3]
+    np.testing.assert_allclose(xs, np.interp(steps * 0.4, t, x))
+    np.testing.assert_allclose(ys, 2 * xs)
+    # grid times hit exactly despite float noise (3 * 0.4 = 1.2000000000000002)
+    s2, x2, _ = resample_track(np.array([0.4, 1.2]), np.array([1.0, 3.0]), np.zeros(2))
+    assert s2.tolist() == [1, 2, 3] and np.allclose(x2, [1, 2, 3])
+    assert len(resample_track(np.array([0.5, 0.7]), np.zeros(2), np.zeros(2))[0]) == 0
+
+
+def test_resample_tracks_matches_single():
+    tr = _random_tracks(9, seed=5)
+    vals = np.stack([tr.lat, tr.lon], 1)
+    off, steps, out = resample_tracks(tr.offsets, tr.time, vals, dt=0.4)
+    for i in range(len(tr)):
+        a, b = tr.offsets[i], tr.offsets[i + 1]
+        s, x, y = resample_track(tr.time[a:b], vals[a:b, 0], vals[a:b, 1], 0.4)
+        assert np.array_equal(steps[off[i]:off[i + 1]], s)
+        np.testing.assert_allclose(out[off[i]:off[i + 1], 0], x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(out[off[i]:off[i + 1], 1], y, rtol=0, atol=1e-9)
+
+
+def test_tracks_to_xy():
+    class Geo:
+        def lonlat_to_xy(self, lon, lat):
+            return lon * 2, lat * 3
+
+    tr = _random_tracks(2)
+    x, y = tracks_to_xy(tr, Geo())
+    assert np.array_equal(x, tr.lon * 2) and np.array_equal(y, tr.lat * 3)
+
+
+def test_filenames():
+    assert parse_pneuma_filename("20181024_d1_0830_0900.csv") == ("20181024", 1, "0830", "0900")
+    assert parse_pneuma_filename("/a/b/20181101_d10_1000_1030.csv").drone == 10
+    assert pneuma_filename("20181024", 2, "0800", "0805") == "20181024_d2_0800_0805.csv"
+    for bad in ("data.csv", "20181024_1_0830_0900.csv", "20181324_d1_0830_0900.csv",
+                "20181024_d1_0930_0900.csv", "20181024_d1_2460_2500.csv"):
+        with pytest.raises(ValueError, match="pNEUMA file name|invalid|not after"):
+            parse_pneuma_filename(bad)

@@ -1,0 +1,140 @@
+"""``lasil-pyg synth`` on the tiny preset: layout, reader round trip, on-road, determinism."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lasil_pyg.data.pneuma import parse_pneuma_filename, read_pneuma_csv
+from lasil_pyg.features import VEHICLE_TYPES
+
+pytestmark = pytest.mark.slow
+
+
+def _hashes(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_layout_and_manifest(tiny_synth):
+    man = json.loads((tiny_synth / "manifest.json").read_text())
+    assert man["seed"] == 3 and man["days"] == 2 and man["periods_per_day"] == 2
+    files = sorted(p.name for p in (tiny_synth / "raw").glob("*.csv"))
+    assert files == sorted(p["file"] for p in man["periods"]) and len(files) == 4
+    dates = sorted({parse_pneuma_filename(f).date for f in files})
+    assert dates == ["20181024", "20181025"]
+    assert {p["split"] for p in man["periods"] if p["day"] == 2} == {"test"}
+    assert {p["split"] for p in man["periods"] if p["day"] == 1} == {"train"}
+    starts = sorted(p["sumo_time_at_file_start"] for p in man["periods"] if p["day"] == 1)
+    assert starts[1] - starts[0] == pytest.approx(60.0)
+    assert (tiny_synth / "network.net.xml").is_file()
+    net = (tiny_synth / "network.net.xml").read_text()
+    assert "+proj=utm +zone=34" in net and "<tlLogic" in net
+    assert man["versions"]["sumo"] and man["population"]["pool"]
+    for p in man["periods"]:
+        c = p["sumo"]
+        assert c["teleports"] == 0 and c["collisions"] == 0 and c["pending_at_end"] <= 2
+        assert 10 <= c["mean_vehicles"] <= 80
+
+
+def test_reader_reads_generator_output(tiny_synth):
+    man = json.loads((tiny_synth / "manifest.json").read_text())
+    for p in man["periods"]:
+        tr = read_pneuma_csv(tiny_synth / "raw" / p["file"])
+        assert len(tr) == p["n_tracks"] > 5 and tr.n_points == p["n_points"]
+        assert tr.skipped == {} and tr.errors == []
+        assert tr.time.min() >= 0 and tr.time.max() < p["duration_s"]
+        steps = tr.time / 0.2
+        assert np.allclose(steps, np.round(steps))
+        assert np.all(np.abs(tr.lat - 37.98) < 0.05) and np.all(np.abs(tr.lon - 23.73) < 0.05)
+        assert 0 <= tr.speed.min() and tr.speed.max() < 120
+        gt = json.loads((tiny_synth / "ground_truth" / (p["file"][:-4] + ".routes.json"))
+                        .read_text())
+        assert gt["sumo_time_at_file_start"] == p["sumo_time_at_file_start"]
+        assert set(gt["tracks"]) == {str(t) for t in tr.track_id}
+        for t, v in zip(tr.track_id, tr.vtype):
+            g = gt["tracks"][str(t)]
+            assert g["type"] == VEHICLE_TYPES[v] and g["edges"]
+            assert not any(e.startswith(":") for e in g["edges"])
+
+
+def test_vehicles_on_road(tiny_synth):
+    from lasil_pyg.roads.geo import GeoReference
+    from lasil_pyg.synth.netgen import read_location
+
+    net_file = tiny_synth / "network.net.xml"
+    geo = GeoReference.from_location(read_location(net_file))
+    man = json.loads((tiny_synth / "manifest.json").read_text())
+    tr = read_pneuma_csv(tiny_synth / "raw" / man["periods"][1]["file"])
+    x, y = geo.lonlat_to_xy(tr.lon, tr.lat)
+    pts = np.stack([x, y], 1)
+    try:
+        from lasil_pyg.roads.network import RoadNetwork
+
+        dist = RoadNetwork.load(net_file, use_cache=False).distance_to_road(pts)
+    except (ImportError, AttributeError):
+        import shapely
+        import sumolib
+
+        net = sumolib.net.readNet(str(net_file), withInternal=True)
+        polys = [shapely.LineString(ln.getShape()).buffer(ln.getWidth() / 2)
+                 for e in net.getEdges(withInternal=True) for ln in e.getLanes()
+                 if len(ln.getShape()) >= 2]
+        polys += [shapely.Polygon(n.getShape()) for n in net.getNodes()
+                  if len(n.getShape()) >= 3]
+        surface = shapely.union_all(polys)
+        dist = shapely.distance(surface, shapely.points(pts))
+    sigma = man["noise"]["sigma_m"]
+    # noise (plus lat/lon rounding and the chord of a turn between 0.2 s steps)
+    assert np.quantile(dist, 0.99) < 2 * sigma and dist.max() < 5 * sigma + 0.3
+
+
+def test_deterministic(tiny_synth, tmp_path):
+    from lasil_pyg.synth import generate
+
+    again = generate(preset="tiny", out=tmp_path / "again", seed=3, quiet=True)
+    assert _hashes(again) == _hashes(tiny_synth)
+    other = generate(preset="tiny", out=tmp_path / "other", seed=4, days=2, quiet=True)
+    assert _hashes(other)["raw/20181024_d1_0800_0801.csv"] != \
+        _hashes(tiny_synth)["raw/20181024_d1_0800_0801.csv"]
+
+
+def test_type_mix_and_layout_options(tmp_path):
+    from lasil_pyg.synth import generate
+    from lasil_pyg.synth.presets import PNEUMA_TYPE_MIX
+
+    out = generate(preset="tiny", out=tmp_path / "mix", seed=5, days=3, periods_per_day=3,
+                   period_minutes=2, test_days=2, veh_per_hour=3000, warmup_s=40, quiet=True)
+    man = json.loads((out / "manifest.json").read_text())
+    assert len(man["periods"]) == 9
+    assert [p["split"] for p in man["periods"]] == ["train"] * 3 + ["test"] * 6
+    names = [p["file"] for p in man["periods"][:3]]
+    assert names == ["20181024_d1_0800_0802.csv", "20181024_d1_0802_0804.csv",
+                     "20181024_d1_0804_0806.csv"]
+    counts = np.zeros(len(VEHICLE_TYPES))
+    for p in man["periods"]:
+        gt = json.loads((out / "ground_truth" / (p["file"][:-4] + ".routes.json")).read_text())
+        ids = {v["sumo_id"]: v["type"] for v in gt["tracks"].values()}
+        for t in ids.values():
+            counts[VEHICLE_TYPES.index(t)] += 1
+    share = counts / counts.sum()
+    want = np.array([PNEUMA_TYPE_MIX[t] for t in VEHICLE_TYPES])
+    assert counts.sum() > 400
+    assert np.all(np.abs(share - want) < 0.06), (share, want)
+
+
+def test_bad_arguments(tmp_path):
+    from lasil_pyg.synth import generate
+
+    with pytest.raises(ValueError, match="whole number"):
+        generate(preset="tiny", out=tmp_path / "x", period_minutes=1.5, quiet=True)
+    with pytest.raises(ValueError, match="test-days"):
+        generate(preset="tiny", out=tmp_path / "x", days=2, test_days=2, quiet=True)
+    with pytest.raises(FileNotFoundError, match="--net"):
+        generate(preset="net", out=tmp_path / "x", net=tmp_path / "nope.net.xml", quiet=True)
+    with pytest.raises(ValueError, match="unknown preset"):
+        generate(preset="village", out=tmp_path / "x", quiet=True)
