@@ -1,0 +1,188 @@
+r"""VAEs of the past trajectory: the context-conditioned one of LASIL and a naive ablation.
+
+Both are trained (by ``LASILModule``) to model the *learner's* past trajectories; encoding an
+expert state and decoding it again yields a learner-aware reconstruction
+(:meth:`augment`), on which the policy is then supervised.
+
+Losses are in normalised units (positions / ``POS_SCALE_M``): ``recon_nll`` is the
+Gaussian negative log-likelihood summed over an agent's valid past entries (x and y of every
+observed step) and averaged over agents, ``kl`` is :math:`KL(q(z|\cdot) \Vert N(0, I))`
+summed over the latent dimensions and averaged over agents, so ``recon_nll + kl`` is the
+negative ELBO per agent.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from lasil_pyg.features import LAYOUT, POS_SCALE_M, FeatureLayout, normalise_ctx
+
+from .egat import EGAT, scene_edge_inputs, scene_node_inputs
+
+_LOG_STD_MIN, _LOG_STD_MAX = -6.0, 3.0  # normalised units: 5 cm .. 400 m at POS_SCALE 20 m
+_LOGVAR_MIN, _LOGVAR_MAX = -12.0, 8.0
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def gaussian_nll(x: Tensor, mean: Tensor, log_std: Tensor) -> Tensor:
+    """Element-wise -log N(x; mean, exp(log_std)^2)."""
+    return 0.5 * ((x - mean) * torch.exp(-log_std)) ** 2 + log_std + _HALF_LOG_2PI
+
+
+def kl_std_normal(mu: Tensor, logvar: Tensor) -> Tensor:
+    """[N] KL(N(mu, exp(logvar)) || N(0, I)) summed over the last dim."""
+    return 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).sum(dim=-1)
+
+
+class _PastVAE(torch.nn.Module):
+    """Shared pieces: encoder, reparameterisation, KL, masked past reconstruction, augment."""
+
+    layout: FeatureLayout
+    latent_dim: int
+    encoder: EGAT
+
+    def encode(self, data, past: Tensor | None = None,
+               past_mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """q(z | s_p, s_c): ``(mu, logvar)`` [N, latent_dim]; ``past`` replaces ``data.past``."""
+        x = scene_node_inputs(data, past, self.layout, past_mask)
+        out = self.encoder(x, data.edge_index, scene_edge_inputs(data.edge_attr))
+        mu, logvar = out.chunk(2, dim=-1)
+        return mu, logvar.clamp(_LOGVAR_MIN, _LOGVAR_MAX)
+
+    @staticmethod
+    def reparameterise(mu: Tensor, logvar: Tensor,
+                       generator: torch.Generator | None = None) -> Tensor:
+        eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+        return mu + torch.exp(0.5 * logvar) * eps
+
+    def _decode_raw(self, z: Tensor, data) -> Tensor:
+        raise NotImplementedError
+
+    def decode(self, z: Tensor, data) -> tuple[Tensor, Tensor]:
+        """p(s_p | ...): ``(mean [N, P, 2] m in the agent frame, log_std [N, P, 2] of metres)``."""
+        out = self._decode_raw(z, data)
+        P = self.layout.n_past
+        mean = out[:, : 2 * P].view(-1, P, 2)
+        log_std = out[:, 2 * P: 4 * P].view(-1, P, 2).clamp(_LOG_STD_MIN, _LOG_STD_MAX)
+        return mean * POS_SCALE_M, log_std + math.log(POS_SCALE_M)
+
+    def _past_nll(self, mean_m: Tensor, log_std_m: Tensor, past: Tensor,
+                  mask: Tensor) -> Tensor:
+        """[N] NLL (normalised units) summed over each agent's valid past entries."""
+        nll = gaussian_nll(past / POS_SCALE_M, mean_m / POS_SCALE_M,
+                           log_std_m - math.log(POS_SCALE_M))
+        return (nll.sum(-1) * mask.to(nll.dtype)).sum(-1)
+
+    @torch.no_grad()
+    def augment(self, data, generator: torch.Generator | None = None,
+                sample_decoder: bool = False) -> Tensor:
+        """A learner-aware reconstruction of ``data.past``: [N, P, 2] m, detached.
+
+        Samples ``z ~ q(z | s_p, s_c)`` and returns the decoder mean (or a decoder sample
+        with ``sample_decoder``); zero where ``data.past_mask`` is False.
+        """
+        mu, logvar = self.encode(data)
+        z = self.reparameterise(mu, logvar, generator)
+        mean, log_std = self.decode(z, data)
+        if sample_decoder:
+            eps = torch.randn(mean.shape, generator=generator, device=mean.device,
+                              dtype=mean.dtype)
+            mean = mean + log_std.exp() * eps
+        return (mean * data.past_mask.unsqueeze(-1).to(mean.dtype)).detach()
+
+
+class ContextConditionedVAE(_PastVAE):
+    r"""Encoder :math:`q(z \mid s_p, s_c)` and decoder :math:`p(s_p \mid z, s_c)`, both
+    :class:`EGAT` networks, diagonal Gaussians, prior :math:`N(0, I)`.
+
+    Args:
+        hidden: EGAT width (paper: 512). latent_dim: size of z (paper: 8).
+        num_layers: graph convolutions in encoder and decoder (paper: 1).
+        conv, conv_kwargs: graph convolution (see :class:`EGAT`).
+        layout: feature layout.
+
+    Shapes:
+        encode(data) -> mu, logvar [N, latent_dim]; decode(z [N, latent_dim], data) ->
+        mean, log_std [N, P, 2]; augment(data) -> [N, P, 2]
+    """
+
+    def __init__(self, hidden: int = 128, latent_dim: int = 8, num_layers: int = 1,
+                 conv: str = "egat", conv_kwargs: dict | None = None,
+                 layout: FeatureLayout = LAYOUT, mlp_layers: int = 2, dropout: float = 0.0,
+                 norm: bool = False):
+        super().__init__()
+        self.layout, self.latent_dim = layout, latent_dim
+        kw = dict(num_layers=num_layers, conv=conv, conv_kwargs=conv_kwargs,
+                  mlp_layers=mlp_layers, dropout=dropout, norm=norm)
+        self.encoder = EGAT(layout.past_dim + layout.ctx_dim, hidden, 2 * latent_dim,
+                            layout.edge_dim, **kw)
+        self.decoder = EGAT(latent_dim + layout.ctx_dim, hidden, 4 * layout.n_past,
+                            layout.edge_dim, **kw)
+
+    def _decode_raw(self, z: Tensor, data) -> Tensor:
+        x = torch.cat([z, normalise_ctx(data.ctx, self.layout)], dim=1)
+        return self.decoder(x, data.edge_index, scene_edge_inputs(data.edge_attr))
+
+    def loss(self, data, past: Tensor | None = None, past_mask: Tensor | None = None,
+             generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        """``dict(recon_nll, kl)`` scalars (see the module docstring for the units)."""
+        past = data.past if past is None else past
+        past_mask = data.past_mask if past_mask is None else past_mask
+        mu, logvar = self.encode(data, past, past_mask)
+        z = self.reparameterise(mu, logvar, generator)
+        mean, log_std = self.decode(z, data)
+        n = max(past.shape[0], 1)
+        recon = self._past_nll(mean, log_std, past, past_mask).sum() / n
+        return {"recon_nll": recon, "kl": kl_std_normal(mu, logvar).sum() / n}
+
+
+class NaiveVAE(_PastVAE):
+    r"""Ablation 'w/o context-conditioned': encoder :math:`q(z \mid s_p, s_c)`, decoder
+    :math:`p(s_p, s_c \mid z)` (sees only z and the graph) reconstructing the normalised past
+    and the normalised context. Same interface as :class:`ContextConditionedVAE`;
+    ``loss`` additionally returns ``recon_past`` and ``recon_ctx`` (``recon_nll`` = their sum).
+    """
+
+    def __init__(self, hidden: int = 128, latent_dim: int = 8, num_layers: int = 1,
+                 conv: str = "egat", conv_kwargs: dict | None = None,
+                 layout: FeatureLayout = LAYOUT, mlp_layers: int = 2, dropout: float = 0.0,
+                 norm: bool = False):
+        super().__init__()
+        self.layout, self.latent_dim = layout, latent_dim
+        kw = dict(num_layers=num_layers, conv=conv, conv_kwargs=conv_kwargs,
+                  mlp_layers=mlp_layers, dropout=dropout, norm=norm)
+        self.encoder = EGAT(layout.past_dim + layout.ctx_dim, hidden, 2 * latent_dim,
+                            layout.edge_dim, **kw)
+        self.decoder = EGAT(latent_dim, hidden, 4 * layout.n_past + 2 * layout.ctx_dim,
+                            layout.edge_dim, **kw)
+
+    def _decode_raw(self, z: Tensor, data) -> Tensor:
+        return self.decoder(z, data.edge_index, scene_edge_inputs(data.edge_attr))
+
+    def decode_ctx(self, z: Tensor, data) -> tuple[Tensor, Tensor]:
+        """Normalised-context reconstruction ``(mean, log_std)`` [N, C]."""
+        out = self._decode_raw(z, data)[:, 4 * self.layout.n_past:]
+        mean, log_std = out.chunk(2, dim=-1)
+        return mean, log_std.clamp(_LOG_STD_MIN, _LOG_STD_MAX)
+
+    def loss(self, data, past: Tensor | None = None, past_mask: Tensor | None = None,
+             generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        past = data.past if past is None else past
+        past_mask = data.past_mask if past_mask is None else past_mask
+        mu, logvar = self.encode(data, past, past_mask)
+        z = self.reparameterise(mu, logvar, generator)
+        out = self._decode_raw(z, data)
+        P = self.layout.n_past
+        mean = out[:, : 2 * P].view(-1, P, 2)
+        log_std = out[:, 2 * P: 4 * P].view(-1, P, 2).clamp(_LOG_STD_MIN, _LOG_STD_MAX)
+        c_mean, c_log_std = out[:, 4 * P:].chunk(2, dim=-1)
+        c_log_std = c_log_std.clamp(_LOG_STD_MIN, _LOG_STD_MAX)
+        n = max(past.shape[0], 1)
+        rp = self._past_nll(mean * POS_SCALE_M, log_std + math.log(POS_SCALE_M), past,
+                            past_mask).sum() / n
+        rc = gaussian_nll(normalise_ctx(data.ctx, self.layout), c_mean, c_log_std).sum() / n
+        return {"recon_nll": rp + rc, "recon_past": rp, "recon_ctx": rc,
+                "kl": kl_std_normal(mu, logvar).sum() / n}
