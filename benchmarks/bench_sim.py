@@ -141,7 +141,6 @@ def athens_scenario(net, n: int, n_total: int, speed: float = 3.0, seed: int = 0
 
 def bench_one(period, surface, hidden: int, steps: int, warmup: int, seed: int = 0) -> dict:
     from lasil_pyg.models.policy import GaussianPolicy
-
     from lasil_pyg.scene import SceneConfig
 
     torch.manual_seed(seed)

@@ -292,7 +292,6 @@ def test_export_round_trip(toy_mod, tmp_path):
 def test_learned_gaussian_policy_rollout_finite_flat_memory(toy_mod):
     period, road = toy_mod
     from lasil_pyg.models.policy import GaussianPolicy
-
     from lasil_pyg.scene import SceneConfig
 
     torch.manual_seed(0)
