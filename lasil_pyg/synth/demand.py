@@ -84,3 +84,50 @@ def write_trips(path: Path, net_file: Path, rng: np.random.Generator, end_s: flo
     return {"n_trips": n, "n_origins": len(origins), "n_destinations": len(dests),
             "connected_pairs": int(reach.sum()), "veh_per_hour": veh_per_hour,
             "fringe_share": fringe_share}
+
+
+_FREE_LANES = {"free", "random", "allowed", "first", "random_free"}
+
+
+def prepare_routes(src: Path, dst: Path) -> dict:
+    """Copy a SUMO route file to ``dst`` with sound insertion attributes; returns a summary.
+
+    Every ``vehicle`` / ``trip`` / ``flow`` keeps its ``depart``, ``departPos``, route and
+    arrival as given; only how it enters is fixed:
+
+    * ``departLane`` ``free``/``random``/``allowed``/``first`` (or none) becomes ``best``:
+      a lane from which the route continues. With ``free`` a vehicle inserted near the end
+      of an edge on a lane that does not lead to its next edge stops there, waits for a
+      lane change that never comes and blocks every later insertion at that point (on the
+      Athens demand most vehicles entering some fringe edges were never inserted).
+    * a missing ``departSpeed`` becomes ``max`` (the highest speed that is safe at the
+      insertion point): the drone-view boundary is crossed moving, not from standstill.
+
+    Reads plain or gzipped XML; ``src`` is not modified.
+    """
+    import gzip
+    import xml.etree.ElementTree as ET
+
+    raw = Path(src).read_bytes()
+    if raw[:2] == b"\x1f\x8b":
+        raw = gzip.decompress(raw)
+    try:
+        root = ET.fromstring(raw)
+    except ET.ParseError as err:
+        raise ValueError(f"{src}: not a readable SUMO route file ({err})") from None
+    n = lanes = speeds = 0
+    for el in root.iter():
+        if el.tag not in ("vehicle", "trip", "flow"):
+            continue
+        n += 1
+        if el.get("departLane", "first") in _FREE_LANES:
+            el.set("departLane", "best")
+            lanes += 1
+        if el.get("departSpeed") is None:
+            el.set("departSpeed", "max")
+            speeds += 1
+    if n == 0:
+        raise ValueError(f"{src}: no <vehicle>, <trip> or <flow> element")
+    ET.ElementTree(root).write(dst, encoding="utf-8", xml_declaration=True)
+    return {"routes_file": Path(src).name, "n_vehicles": n, "depart_lane_set_best": lanes,
+            "depart_speed_set_max": speeds}

@@ -3,7 +3,8 @@
 Deliberately *not* the IDM form of the SUMO baseline: drivers follow SUMO's Krauss model
 with driver imperfection ``sigma``, per-driver sampled acceleration, deceleration, time
 headway ``tau``, minimum gap and reaction time (``actionStepLength``), a per-vehicle
-desired-speed factor (``speedFactor`` distribution, sampled by SUMO at insertion), and the
+desired-speed factor (``speedFactor`` distribution, sampled by SUMO at insertion), gap
+acceptance at unsignalised minor links (``impatience``, ``jmTimegapMinor``), and the
 SL2015 sublane lane-change model: motorcycles align arbitrarily with a small lateral gap so
 they filter between lanes. Sizes are the pNEUMA-like sizes of ``features``.
 
@@ -28,44 +29,57 @@ SUMO_TYPE_IDS: tuple[str, ...] = ("car", "taxi", "motorcycle", "bus", "MediumVeh
 _VCLASS = ("passenger", "taxi", "motorcycle", "bus", "delivery", "truck")
 
 # Per class: (mean, sd, lo, hi) of normal draws clipped to [lo, hi].
-# accel/decel m/s^2, tau s, minGap m, sigma (Krauss imperfection, 0..1).
+# accel/decel m/s^2, tau s, minGap m, sigma (Krauss imperfection, 0..1), impatience (0..1:
+# how far a driver waiting at a minor link lowers the gap it accepts) and jmTimegapMinor s
+# (the time gap accepted in front of a prioritised foe). Headways and standstill gaps are
+# the short ones of dense downtown traffic: with longer ones (tau 1.3 s, minGap 2 m, rare
+# gap acceptance) the real Athens demand does not fit through its signalised entry links
+# (see benchmarks/bench_synth.py).
 _CLASS_PARAMS: dict[str, dict[str, tuple[float, float, float, float]]] = {
     "car": {"accel": (2.3, 0.4, 1.4, 3.2), "decel": (4.5, 0.5, 3.5, 5.5),
-            "tau": (1.3, 0.25, 0.9, 2.0), "minGap": (2.0, 0.4, 1.2, 3.0),
-            "sigma": (0.4, 0.12, 0.1, 0.7)},
+            "tau": (0.9, 0.15, 0.6, 1.3), "minGap": (1.2, 0.3, 0.8, 2.0),
+            "sigma": (0.3, 0.1, 0.05, 0.6), "impatience": (0.5, 0.15, 0.1, 0.9),
+            "jmTimegapMinor": (0.8, 0.15, 0.5, 1.2)},
     "taxi": {"accel": (2.6, 0.4, 1.6, 3.4), "decel": (4.8, 0.5, 3.8, 5.8),
-             "tau": (1.1, 0.2, 0.8, 1.6), "minGap": (1.8, 0.3, 1.2, 2.6),
-             "sigma": (0.45, 0.12, 0.15, 0.75)},
+             "tau": (0.85, 0.15, 0.6, 1.2), "minGap": (1.1, 0.3, 0.8, 1.8),
+             "sigma": (0.3, 0.1, 0.05, 0.6), "impatience": (0.6, 0.15, 0.1, 0.9),
+             "jmTimegapMinor": (0.7, 0.15, 0.5, 1.1)},
     "motorcycle": {"accel": (3.2, 0.5, 2.0, 4.2), "decel": (5.5, 0.5, 4.5, 6.5),
-                   "tau": (0.9, 0.15, 0.7, 1.3), "minGap": (1.0, 0.25, 0.5, 1.6),
-                   "sigma": (0.35, 0.12, 0.1, 0.7)},
+                   "tau": (0.7, 0.12, 0.5, 1.0), "minGap": (0.7, 0.2, 0.4, 1.2),
+                   "sigma": (0.25, 0.1, 0.05, 0.5), "impatience": (0.6, 0.15, 0.1, 0.9),
+                   "jmTimegapMinor": (0.6, 0.15, 0.4, 1.0)},
     "bus": {"accel": (1.2, 0.2, 0.8, 1.6), "decel": (3.5, 0.3, 3.0, 4.0),
-            "tau": (1.6, 0.2, 1.2, 2.0), "minGap": (2.5, 0.3, 2.0, 3.0),
-            "sigma": (0.3, 0.1, 0.1, 0.5)},
+            "tau": (1.2, 0.15, 0.9, 1.6), "minGap": (2.5, 0.3, 2.0, 3.0),
+            "sigma": (0.3, 0.1, 0.1, 0.5), "impatience": (0.4, 0.15, 0.1, 0.8),
+            "jmTimegapMinor": (1.0, 0.15, 0.7, 1.4)},
     "medium_vehicle": {"accel": (1.6, 0.3, 1.0, 2.2), "decel": (4.0, 0.4, 3.2, 4.8),
-                       "tau": (1.5, 0.2, 1.1, 2.0), "minGap": (2.3, 0.3, 1.8, 3.0),
-                       "sigma": (0.35, 0.1, 0.1, 0.6)},
+                       "tau": (1.1, 0.15, 0.8, 1.5), "minGap": (2.3, 0.3, 1.8, 3.0),
+                       "sigma": (0.35, 0.1, 0.1, 0.6), "impatience": (0.4, 0.15, 0.1, 0.8),
+                       "jmTimegapMinor": (0.9, 0.15, 0.6, 1.3)},
     "heavy_vehicle": {"accel": (1.1, 0.2, 0.7, 1.5), "decel": (3.5, 0.3, 3.0, 4.0),
-                      "tau": (1.7, 0.2, 1.3, 2.1), "minGap": (2.5, 0.3, 2.0, 3.0),
-                      "sigma": (0.3, 0.1, 0.1, 0.5)},
+                      "tau": (1.3, 0.15, 1.0, 1.7), "minGap": (2.5, 0.3, 2.0, 3.0),
+                      "sigma": (0.3, 0.1, 0.1, 0.5), "impatience": (0.4, 0.15, 0.1, 0.8),
+                      "jmTimegapMinor": (1.0, 0.15, 0.7, 1.4)},
 }
 # speedFactor distribution per class: SUMO "normc(mean, dev, min, max)", sampled per vehicle.
 _SPEED_FACTOR = {"car": (1.0, 0.12, 0.7, 1.3), "taxi": (1.08, 0.12, 0.75, 1.4),
                  "motorcycle": (1.15, 0.15, 0.8, 1.6), "bus": (0.85, 0.08, 0.65, 1.0),
                  "medium_vehicle": (0.92, 0.1, 0.7, 1.15),
                  "heavy_vehicle": (0.85, 0.08, 0.65, 1.0)}
-# Reaction time: actionStepLength = k * step_length with k drawn from these weights (k=1..3).
-_ACTION_K_WEIGHTS = (0.5, 0.35, 0.15)
+# Reaction time: actionStepLength = k * step_length with k drawn from these weights (k=1..2).
+_ACTION_K_WEIGHTS = (0.7, 0.3)
 
 
 def population_spec(step_length: float) -> dict:
     """The distributions the pool is drawn from (written into the dataset manifest)."""
     return {
         "car_following": "Krauss (sigma imperfection)",
+        "junction": "impatience + jmTimegapMinor (gap acceptance at minor links)",
         "lane_change": "SL2015 (sublane)",
         "clipped_normal_mean_sd_lo_hi": _CLASS_PARAMS,
         "speed_factor_normc": _SPEED_FACTOR,
-        "action_step_length": {"k_times_step": [1, 2, 3], "weights": list(_ACTION_K_WEIGHTS),
+        "action_step_length": {"k_times_step": list(range(1, len(_ACTION_K_WEIGHTS) + 1)),
+                               "weights": list(_ACTION_K_WEIGHTS),
                                "step_length": step_length},
         "tau_rule": "tau >= actionStepLength + step_length (no headway below the step)",
         "size_m": {t: [VEHICLE_LENGTH_M[i], VEHICLE_WIDTH_M[i]]
@@ -92,7 +106,8 @@ def sample_population(rng: np.random.Generator, types_per_class: int,
         p = _CLASS_PARAMS[name]
         n = types_per_class
         draws = {k: _clipped(rng, spec, n) for k, spec in p.items()}
-        ks = rng.choice(np.arange(1, 4), size=n, p=np.array(_ACTION_K_WEIGHTS))
+        ks = rng.choice(np.arange(1, len(_ACTION_K_WEIGHTS) + 1), size=n,
+                        p=np.array(_ACTION_K_WEIGHTS))
         sf = _SPEED_FACTOR[name]
         moto = name == "motorcycle"
         for j in range(n):
@@ -121,6 +136,8 @@ def sample_population(rng: np.random.Generator, types_per_class: int,
                 "lcPushy": "0.4" if moto else "0.1",
                 "lcAssertive": "1.5" if moto else "1.0",
                 "lcImpatience": f"{rng.uniform(0.0, 0.6):.3f}",
+                "impatience": f"{draws['impatience'][j]:.3f}",
+                "jmTimegapMinor": f"{draws['jmTimegapMinor'][j]:.3f}",
             }
             out.append(attrs)
     return out

@@ -5,7 +5,9 @@ Output layout (``OUT``)::
     raw/<date>_d1_<start>_<end>.csv      one raw pNEUMA file per (day, period)
     network.net.xml                      the net used (with its <location> geo-reference)
     ground_truth/<stem>.routes.json      per track: SUMO id, type, pool vType, edges driven
-    sumo/vtypes.add.xml, sumo/trips_day<d>.rou.xml   the SUMO inputs (reproducibility)
+    sumo/vtypes.add.xml, sumo/trips_day<d>.rou.xml   the SUMO inputs (reproducibility;
+                                         with --routes: sumo/routes.rou.xml, the given
+                                         demand with departLane="best", departSpeed="max")
     manifest.json                        seed, layout, splits, sizes, versions, population,
                                          SUMO counts per period
 
@@ -36,7 +38,7 @@ import numpy as np
 from lasil_pyg.data.pneuma import PneumaTracks, pneuma_filename, write_pneuma_csv
 from lasil_pyg.features import VEHICLE_TYPES
 from lasil_pyg.synth import drivers
-from lasil_pyg.synth.demand import write_trips
+from lasil_pyg.synth.demand import prepare_routes, write_trips
 from lasil_pyg.synth.netgen import build_grid_town, install_net
 from lasil_pyg.synth.presets import PRESETS
 
@@ -163,8 +165,9 @@ def run_synth(cfg: SynthConfig) -> Path:
         if cfg.routes is not None:
             if not cfg.routes.is_file():
                 raise FileNotFoundError(f"--routes: no such file: {cfg.routes}")
-            routes = cfg.routes
-            demand = {"routes_file": str(cfg.routes.name)}
+            routes = out / "sumo" / "routes.rou.xml"
+            if day == 1:  # the same demand every day (each day has its own SUMO seed)
+                demand = prepare_routes(cfg.routes, routes)
         else:
             routes = out / "sumo" / f"trips_day{day}.rou.xml"
             demand = write_trips(routes, net_file, np.random.default_rng([cfg.seed, 2, day]),
@@ -245,6 +248,9 @@ def _run_day(net: Path, routes: Path, vtypes: Path, step: float, total_s: float,
            "--end", f"{total_s:g}", "--seed", str(int(sumo_seed)),
            "--lateral-resolution", f"{lateral_resolution:g}",
            "--collision.action", "warn", "--collision.mingap-factor", "0",
+           # try every pending vehicle of an edge each step: one blocked departPos must not
+           # hold back the later vehicles entering the same edge elsewhere or on another lane
+           "--eager-insert", "true",
            "--time-to-teleport", "300", "--ignore-route-errors", "true",
            "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
            "--xml-validation", "never", "--device.rerouting.probability", "0"]
