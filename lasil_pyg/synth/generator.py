@@ -320,7 +320,10 @@ def _run_day(net: Path, routes: Path, vtypes: Path, step: float, total_s: float,
     if not chunks:
         cat = [np.empty(0, np.int32), np.empty(0, np.int64), np.empty((0, 2)), np.empty(0),
                np.empty(0), np.empty(0), np.empty(0, np.int32), np.empty(0)]
-    veh, ks, pos, ang, spd, acc, road, dist = cat
+    # libsumo reports INVALID_DOUBLE_VALUE (-2^30) positions for vehicles that are off the
+    # net (mid-teleport); drop those rows, which splits the track like a teleport should
+    ok = (np.abs(cat[2]) < 1e7).all(axis=1) if len(cat[2]) else np.ones(0, dtype=bool)
+    veh, ks, pos, ang, spd, acc, road, dist = (x[ok] for x in cat)
     type_class = np.array([drivers.class_of_sumo_type(t) for t in types], dtype=np.int8)
     road_names = [None] * len(roads)
     for nme, c in roads.items():
