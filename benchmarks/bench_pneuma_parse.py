@@ -8,6 +8,9 @@ format, reads it back and checks the values are identical.
 
     python benchmarks/bench_pneuma_parse.py --mb 100 \
         --sample ../shared/data/pneuma_sample/sample_long.csv
+
+Measured (100 MB, 2 shared CPU cores under load ~6): read_pneuma_csv 45-54 MB/s, 3.7-3.9x the
+csv loop (the per-line np.fromstring reader it replaced: ~11 MB/s, 1.1x).
 """
 
 from __future__ import annotations

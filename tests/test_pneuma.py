@@ -207,3 +207,134 @@ def test_filenames():
                 "20181024_d1_0930_0900.csv", "20181024_d1_2460_2500.csv"):
         with pytest.raises(ValueError, match="pNEUMA file name|invalid|not after"):
             parse_pneuma_filename(bad)
+
+
+# ----------------------------------------------------------- vectorised fast path vs exact path
+
+def _exact_frames(path) -> list[np.ndarray]:
+    """Reference: the exact per-line parser (float()/np.fromstring) on every data line."""
+    from lasil_pyg.data.pneuma import _parse_line
+
+    with open(path, encoding="utf-8", newline="") as fh:
+        lines = fh.read().splitlines()[1:]
+    return [_parse_line(ln)[4] for ln in lines if ln.strip()]
+
+
+def _assert_bits_equal(tr: PneumaTracks, frames: list[np.ndarray]):
+    ref = np.concatenate(frames)
+    got = np.stack([getattr(tr, n) for n in HEADER[4:]], axis=1)
+    assert got.shape == ref.shape
+    # int64 views: also tells -0.0 from 0.0
+    assert np.array_equal(got.view(np.int64), ref.view(np.int64))
+
+
+def _tricky_values(rng, n):
+    """Texts of numbers: fixed decimals, negatives, -0.0000, integers, long and odd forms."""
+    pool = ["-0.0000", "0", "-0", "007", "0.0", "-0.5", "12", "-12", "9007199254740992",
+            "999999999999999", "-99999999999999.9", "0.30000000000000004", "1e3", "-2.5E-3",
+            "123456789.123456789", "37.977391", "23.737688"]
+    out = []
+    for _ in range(n):
+        r = rng.random()
+        if r < 0.1:
+            out.append(pool[rng.integers(len(pool))])
+        else:
+            x = rng.normal(0, 10.0 ** rng.integers(-3, 6))
+            out.append(f"{x:.{rng.integers(0, 10)}f}")
+    return out
+
+
+def test_fast_path_bit_identical_to_exact_parser(tmp_path, monkeypatch):
+    import lasil_pyg.data.pneuma as pn
+
+    monkeypatch.setattr(pn, "_BATCH_BYTES", 2000)  # many batches, lines across their edges
+    slow = []
+    exact = pn._parse_line
+    monkeypatch.setattr(pn, "_parse_line", lambda ln: slow.append(ln) or exact(ln))
+    rng = np.random.default_rng(7)
+    body = []
+    for tid in range(1, 40):
+        n = int(rng.integers(1, 40))
+        vals = _tricky_values(rng, 6 * n)
+        for k in range(n):  # strictly increasing times, some with odd spellings
+            vals[6 * k + 5] = [f"{10 * k}", f"{10 * k + 0.04:.2f}", f"{10 * k + 1:.1e}",
+                               repr(10 * k + 0.1 + 0.2)][k % 4] if k else "-0.00"
+        sep = "; " if tid % 5 else ";"
+        body.append(sep.join([str(tid), "Car", "1.5", "-2"] + vals) + (sep if tid % 3 else ""))
+    for eol in ("\n", "\r\n"):
+        f = tmp_path / f"fast{len(eol)}.csv"
+        f.write_bytes((HEAD.rstrip("\n") + eol + eol.join(body) + eol).encode())
+        slow.clear()
+        tr = read_pneuma_csv(f)
+        assert 0 < len(slow) < 39  # both paths used (lines with 1e3 or 17 digits: exact)
+        assert len(tr) == 39 and tr.errors == []
+        _assert_bits_equal(tr, _exact_frames(f))
+        assert np.signbit(tr.time[0]) and tr.time[0] == 0.0  # "-0.00" stays -0.0
+    slow.clear()
+    f = write_pneuma_csv(tmp_path / "w.csv", _random_tracks(30, seed=2))
+    tr = read_pneuma_csv(f)
+    assert slow == [] and len(tr) == 30  # a canonical file never needs the exact parser
+    _assert_bits_equal(tr, _exact_frames(f))
+    # shortest-repr numbers (17 digits) are left to the exact parser, after a few batches
+    slow.clear()
+    tr40 = _random_tracks(40, seed=4)
+    tr = read_pneuma_csv(write_pneuma_csv(tmp_path / "x.csv", tr40, decimals=None))
+    assert tr.equals(tr40) and len(slow) == 40
+
+
+def test_decode_fields_matches_float():
+    from lasil_pyg.data.pneuma import _decode_fields
+
+    rng = np.random.default_rng(3)
+    texts = _tricky_values(rng, 20000) + [
+        "5.", ".5", "1.2.3", "-", " 3", "  -3.25", "3 ", "3 4", "--1", "-.5", "nan", "inf", "",
+        "+1", "1_0", "1-2", "- 1", "9007199254740993", "12345678901234567", "0x10", "1,5"]
+    buf = ";".join(["0" * 16, *texts]).encode()
+    vals, bad, sep = _decode_fields(buf)
+    vals, bad = vals[1:], bad[1:]
+    assert len(vals) == len(texts) and len(sep) == len(texts)
+    for t, v, b in zip(texts, vals, bad):
+        if not b:
+            assert np.float64(float(t)).view(np.int64) == np.float64(v).view(np.int64), t
+    taken = {t for t, b in zip(texts, bad) if not b}
+    for t in ("-0.0000", "0", "007", "12", " 3", "  -3.25", "9007199254740992", "999999999999999"):
+        assert t in taken
+    for t in ("5.", ".5", "1.2.3", "-", "3 ", "3 4", "--1", "-.5", "nan", "inf", "", "+1", "1_0",
+              "1-2", "- 1", "9007199254740993", "12345678901234567", "0x10", "1,5", "1e3",
+              "0.30000000000000004"):
+        assert t not in taken, t
+
+
+def test_fast_path_errors_same_as_exact(tmp_path, monkeypatch):
+    """Bad lines found by the vectorised decoder get the exact parser's messages."""
+    import lasil_pyg.data.pneuma as pn
+
+    monkeypatch.setattr(pn, "_BATCH_BYTES", 300)
+    for case, (bad, needle) in sorted(BAD_LINES.items()):
+        for eol in ("\n", "\r\n"):
+            f = tmp_path / "e.csv"
+            text = HEAD + _line(1, "Car", _frames(3)) + bad + _line(2, "Bus", _frames(2))
+            f.write_bytes(text.replace("\n", eol).encode())
+            with pytest.raises(ValueError, match=rf"e\.csv:3: .*{needle}"):
+                read_pneuma_csv(f)
+            tr = read_pneuma_csv(f, strict=False)
+            assert list(tr.track_id) == [1, 2] and len(tr.errors) == 1, case
+            assert tr.skipped == {case if case not in ("empty", "bad_id", "no_frames") else
+                                  {"empty": "non_numeric", "bad_id": "non_numeric",
+                                   "no_frames": "field_count"}[case]: 1}
+
+
+def test_text_fallback_non_ascii_and_old_mac_lines(tmp_path):
+    """Files the byte path does not take (non-ASCII, lone CR) read as before."""
+    f = tmp_path / "u.csv"
+    f.write_text("\ufeff" + HEAD + _line(1, "Car", _frames(2)) + _line(2, "Tramé", _frames(2)),
+                 encoding="utf-8")
+    with pytest.raises(ValueError, match=r"u\.csv:3: .*Tramé"):
+        read_pneuma_csv(f)
+    assert list(read_pneuma_csv(f, strict=False).track_id) == [1]
+    g = tmp_path / "r.csv"  # lone '\r' line breaks (splitlines semantics)
+    g.write_bytes((HEAD + _line(1, "Car", _frames(2)) + _line(2, "Bus", _frames(3)))
+                  .replace("\n", "\r").encode())
+    tr = read_pneuma_csv(g)
+    assert list(tr.track_id) == [1, 2] and list(tr.lengths) == [2, 3]
+    _assert_bits_equal(tr, _exact_frames(g))
