@@ -17,6 +17,14 @@ A freshly initialised :class:`~lasil_pyg.models.policy.GaussianPolicy` drives th
 the full post-processing (sampling, projection, LQR). Per-step wall time is split into the
 simulator's stages (scene, neighbours, policy, projection, lqr, bookkeeping); the first
 ``--warmup`` steps are discarded. A linear fit ``ms/step = a + b N`` shows the scaling.
+Process CPU time per step is reported next to wall time (on a shared machine wall time
+includes waiting for a core; with one torch thread CPU time is the step's own cost).
+
+``--plans``: ``random`` hands the random-init network's plans to the simulator (many far
+off-road points: the projection worst case); ``cv`` runs the same network (its cost is
+counted) but hands on the constant-velocity extrapolation, which stays on the road like a
+trained policy's plans (Athens only). ``--compare-unfused`` also times EGATConv's PyG
+``propagate``/``message`` path, the pre-optimisation reference, in the same run.
 
 SUMO: libsumo runs the Athens network with the real test-day demand (``routes15``) at
 0.4 s steps for ``--sumo-seconds``; vehicle-steps per second of ``simulationStep`` wall time
@@ -37,7 +45,7 @@ import torch
 
 from lasil_pyg.data.cache import PeriodData
 from lasil_pyg.roads.schedule import LightSchedule
-from lasil_pyg.sim.policies import LearnedPolicy
+from lasil_pyg.sim.policies import ConstantVelocityPolicy, LearnedPolicy
 from lasil_pyg.sim.simulator import STAGES, SimConfig, Simulator
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -139,25 +147,52 @@ def athens_scenario(net, n: int, n_total: int, speed: float = 3.0, seed: int = 0
     return make_period(hist, routes, n_total, speed, seed), net
 
 
-def bench_one(period, surface, hidden: int, steps: int, warmup: int, seed: int = 0) -> dict:
+class CVPlanLearnedPolicy(LearnedPolicy):
+    """The learned policy's full cost (scene, network, sampling), but the plan it hands to
+    the simulator is the constant-velocity extrapolation: plans that stay on the road, as
+    a trained policy's do, so projection costs what it costs in practice (a random-init
+    network plans many far-off-road points: the worst case)."""
+
+    def plan(self, obs):
+        super().plan(obs)
+        return ConstantVelocityPolicy(self.policy.layout.n_future, obs.dt).plan(obs)
+
+
+def set_fused(module: torch.nn.Module, fused: bool) -> None:
+    """Switch every EGATConv between the fused aggregation and PyG's propagate/message."""
+    from lasil_pyg.models.egat import EGATConv
+
+    for m in module.modules():
+        if isinstance(m, EGATConv):
+            m.fused = fused
+
+
+def bench_one(period, surface, hidden: int, steps: int, warmup: int, seed: int = 0,
+              plans: str = "random", fused: bool = True) -> dict:
     from lasil_pyg.models.policy import GaussianPolicy
     from lasil_pyg.scene import SceneConfig
 
     torch.manual_seed(seed)
     scfg = SceneConfig()
-    pol = LearnedPolicy(GaussianPolicy(hidden=hidden), scfg)
+    net = GaussianPolicy(hidden=hidden)
+    set_fused(net, fused)
+    cls = CVPlanLearnedPolicy if plans == "cv" else LearnedPolicy
+    pol = cls(net, scfg)
     cfg = SimConfig(memory_every=0, goal_threshold=-1.0, seed=seed)  # nobody exits by goal
     sim = Simulator(period, surface, pol, cfg, scfg)
     # warm-up run (allocator, first-call overheads), then the measured run
     sim.run(N_HIST - 1, warmup)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     ro = sim.run(N_HIST - 1, steps)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     agents = ro.counters["agent_steps"] / max(steps, 1)
     stage_ms = {k: 1e3 * v / steps for k, v in ro.timings.items()}
     return {"hidden": hidden, "n": int(period.n_vehicles), "mean_active": agents,
-            "ms_per_step": 1e3 * wall / steps, "stage_ms": stage_ms,
+            "plans": plans, "fused": fused,
+            "ms_per_step": 1e3 * wall / steps, "cpu_ms_per_step": 1e3 * cpu / steps,
+            "stage_ms": stage_ms,
             "agent_steps_per_s": ro.counters["agent_steps"] / wall,
+            "agent_steps_per_cpu_s": ro.counters["agent_steps"] / max(cpu, 1e-9),
             "nan_guard": ro.counters["nan_guard"], "offroad": ro.counters["offroad"]}
 
 
@@ -194,6 +229,10 @@ def bench_sumo(seconds: float, period_routes: str = "routes15.rou.xml.gz") -> di
             "teleports": teleports, "pending_insertion": int(pending)}
 
 
+def _key(r: dict) -> tuple:
+    return (r["network"], r["hidden"], r["plans"]) + (() if r["fused"] else ("unfused",))
+
+
 def linear_fit(ns, ms) -> dict:
     ns, ms = np.asarray(ns, float), np.asarray(ms, float)
     b, a = np.polyfit(ns, ms, 1)
@@ -212,11 +251,11 @@ def plot(results: list[dict], path: Path, sumo: dict | None) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     ax = axes[0]
-    for key in sorted({(r["network"], r["hidden"]) for r in results}):
-        rs = sorted((r for r in results if (r["network"], r["hidden"]) == key),
-                    key=lambda r: r["n"])
-        ax.plot([r["mean_active"] for r in rs], [r["ms_per_step"] for r in rs], "o-",
-                label=f"{key[0]}, hidden {key[1]}")
+    for key in sorted({_key(r) for r in results}):
+        rs = sorted((r for r in results if _key(r) == key), key=lambda r: r["n"])
+        ax.plot([r["mean_active"] for r in rs], [r["ms_per_step"] for r in rs],
+                "o-" if len(key) == 3 else "x--",
+                label=f"{key[0]}, hidden {key[1]}, {' '.join(key[2:])} plans")
     if sumo:
         ax.plot([sumo["mean_vehicles"]], [sumo["ms_per_step"]], "k*", ms=12,
                 label="SUMO (libsumo), Athens routes15")
@@ -226,7 +265,8 @@ def plot(results: list[dict], path: Path, sumo: dict | None) -> None:
     ax.set_title("learned simulator step cost (CPU)")
     ax.legend(fontsize=8)
     ax = axes[1]
-    sel = [r for r in results if r["network"] == results[-1]["network"]
+    sel = [r for r in results if r["network"] == results[-1]["network"] and r["fused"]
+           and r["plans"] == results[-1]["plans"]
            and r["hidden"] == min(x["hidden"] for x in results)]
     sel.sort(key=lambda r: r["n"])
     bottom = np.zeros(len(sel))
@@ -238,7 +278,8 @@ def plot(results: list[dict], path: Path, sumo: dict | None) -> None:
     ax.set_xticks(xs, [str(r["n"]) for r in sel])
     ax.set_xlabel("vehicles")
     ax.set_ylabel("ms per step")
-    ax.set_title(f"stages: {sel[0]['network']}, hidden {sel[0]['hidden']}" if sel else "")
+    ax.set_title(f"stages: {sel[0]['network']}, hidden {sel[0]['hidden']}, "
+                 f"{sel[0]['plans']} plans" if sel else "")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -254,6 +295,13 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--sumo-seconds", type=float, default=300.0)
     ap.add_argument("--no-sumo", action="store_true")
+    ap.add_argument("--plans", nargs="+", choices=["random", "cv"], default=["random", "cv"],
+                    help="'random': the random-init network's own (often far off-road) plans, "
+                         "the projection worst case; 'cv': the network still runs but hands "
+                         "on-road constant-velocity plans to the simulator (athens only)")
+    ap.add_argument("--compare-unfused", action="store_true",
+                    help="also time EGATConv's unfused PyG propagate/message path (the "
+                         "pre-optimisation reference) in the same run")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1: on a shared 2-core machine more threads "
                          "mostly spin against other processes); 0 keeps torch's default")
@@ -283,21 +331,27 @@ def main() -> int:
             else:
                 period, surface = athens_scenario(net, n, n_total)
             for hidden in args.hidden:
-                r = bench_one(period, surface, hidden, args.steps, args.warmup)
-                r["network"] = network
-                results.append(r)
-                st = " ".join(f"{k}={v:.1f}" for k, v in r["stage_ms"].items())
-                print(f"{network:8s} hidden={hidden:4d} N={n:5d} active={r['mean_active']:7.1f} "
-                      f"{r['ms_per_step']:8.1f} ms/step {r['agent_steps_per_s']:9.0f} agent-steps/s"
-                      f" | {st}", flush=True)
+                for plans in args.plans:
+                    if plans == "cv" and network != "athens":
+                        continue  # the straight road's projection is a clip either way
+                    for fused in ([True, False] if args.compare_unfused else [True]):
+                        r = bench_one(period, surface, hidden, args.steps, args.warmup,
+                                      plans=plans, fused=fused)
+                        r["network"] = network
+                        results.append(r)
+                        st = " ".join(f"{k}={v:.1f}" for k, v in r["stage_ms"].items())
+                        tag = f"{plans}{'' if fused else ',unfused'}"
+                        print(f"{network:8s} hidden={hidden:4d} plans={tag:14s} N={n:5d} "
+                              f"active={r['mean_active']:7.1f} {r['ms_per_step']:8.1f} ms/step "
+                              f"(cpu {r['cpu_ms_per_step']:7.1f}) "
+                              f"{r['agent_steps_per_s']:9.0f} agent-steps/s | {st}", flush=True)
     fits = {}
-    for key in sorted({(r["network"], r["hidden"]) for r in results}):
-        rs = sorted((r for r in results if (r["network"], r["hidden"]) == key),
-                    key=lambda r: r["n"])
+    for key in sorted({_key(r) for r in results}):
+        rs = sorted((r for r in results if _key(r) == key), key=lambda r: r["n"])
         if len(rs) >= 2:
             f = linear_fit([r["mean_active"] for r in rs], [r["ms_per_step"] for r in rs])
-            fits[f"{key[0]}/{key[1]}"] = f
-            print(f"linear fit {key[0]} hidden {key[1]}: {f['intercept_ms']:.2f} ms + "
+            fits["/".join(map(str, key))] = f
+            print(f"linear fit {'/'.join(map(str, key))}: {f['intercept_ms']:.2f} ms + "
                   f"{1e3 * f['ms_per_agent']:.2f} us/agent, R^2 = {f['r2']:.4f}, per-agent cost "
                   f"largest/mid N = {f['per_agent_ms_largest_vs_mid']:.2f}")
     sumo = None
@@ -310,14 +364,17 @@ def main() -> int:
               f"{sumo['teleports']}, waiting for insertion {sumo['pending_insertion']} "
               f"(load {sumo['load_s']:.1f} s)")
         for hidden in args.hidden:
-            cands = [r for r in results if r["network"] == "athens" and r["hidden"] == hidden]
-            if not cands:
-                continue
-            r = min(cands, key=lambda r: abs(r["mean_active"] - sumo["mean_vehicles"]))
-            ratio = sumo["vehicle_steps_per_s"] / r["agent_steps_per_s"]
-            print(f"  vs learned (athens, hidden {hidden}, N={r['n']}): "
-                  f"{r['agent_steps_per_s']:.0f} agent-steps/s -> SUMO is {ratio:.2f}x faster")
-            sumo[f"ratio_sumo_over_learned_h{hidden}"] = ratio
+            for plans in args.plans:
+                cands = [r for r in results if r["network"] == "athens" and r["fused"]
+                         and r["hidden"] == hidden and r["plans"] == plans]
+                if not cands:
+                    continue
+                r = min(cands, key=lambda r: abs(r["mean_active"] - sumo["mean_vehicles"]))
+                ratio = sumo["vehicle_steps_per_s"] / r["agent_steps_per_s"]
+                print(f"  vs learned (athens, hidden {hidden}, plans {plans}, N={r['n']}): "
+                      f"{r['agent_steps_per_s']:.0f} agent-steps/s -> SUMO/learned = "
+                      f"{ratio:.2f} ({'SUMO' if ratio > 1 else 'learned'} faster)")
+                sumo[f"ratio_sumo_over_learned_h{hidden}_{plans}"] = ratio
     plot(results, out / "bench_sim.png", sumo)
     (out / "bench_sim.json").write_text(json.dumps(
         {"results": results, "fits": fits, "sumo": sumo,

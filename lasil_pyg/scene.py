@@ -339,7 +339,9 @@ def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypo
     for name, t in (("past_world", past_w), ("dest_world", dest_w), ("waypoints_world", wp_w),
                     ("waypoint_width", wp_width), ("light_state", light),
                     ("future_world", fut_w)):
-        if not bool(torch.isfinite(t).all()):
+        # a float64 sum is finite iff every entry is (barring overflow of absurd values,
+        # which the exact test below then clears): one reduction, no [N, ...] bool tensor
+        if not bool(torch.isfinite(t.sum())) and not bool(torch.isfinite(t).all()):
             raise ValueError(f"build_scene: {name} contains NaN or inf")
 
     origin = past_w[:, -1].clone()

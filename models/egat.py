@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import warnings
 from typing import Any
 
 import torch
@@ -52,6 +53,14 @@ class EGATConv(MessagePassing):
     :math:`\mathbf{W}, \mathbf{a}`; outputs are concatenated or averaged. The outer
     non-linearity :math:`\sigma` of the paper is applied by :class:`EGAT` (PyG convention:
     convolutions are linear in their output).
+
+    Fused aggregation (``fused``, default True with ``aggr='add'``): the target and edge
+    terms are aggregated per node (:math:`(\sum_j \alpha_{ij}) \mathbf{W}_t \mathbf{x}_i`,
+    :math:`\mathbf{W}_e \sum_j \alpha_{ij} \mathbf{e}_{ij}`), ``lin_src``, ``lin_dst`` and
+    the node attention logits share one matmul, and without autograd on target-sorted
+    edges :math:`\sum_j \alpha_{ij} \mathbf{W}_s \mathbf{x}_j` is one CSR sparse-dense
+    product. Same function up to float rounding; set ``fused = False`` for PyG's
+    ``propagate``/``message`` path (also used automatically by explainers).
 
     Self loops: the scene graphs already contain ``i -> i`` edges (``edge_attr`` = 0), so
     ``add_self_loops`` defaults to ``False``; set it to ``True`` for graphs without them.
@@ -117,6 +126,8 @@ class EGATConv(MessagePassing):
         self.residual = residual
         self.add_self_loops = add_self_loops
         self.fill_value = fill_value
+        # fused 'add' aggregation (see _fused_aggregate); other aggregations use propagate
+        self.fused = kwargs["aggr"] == "add"
 
         src_ch, dst_ch = ((in_channels, in_channels) if isinstance(in_channels, int)
                           else in_channels)
@@ -195,22 +206,40 @@ class EGATConv(MessagePassing):
             if edge_attr.dim() == 1:
                 edge_attr = edge_attr.view(-1, 1)
 
-        # per-node attention logits  a_t . x_i  and  a_s . x_j  -> [N, H]
-        a_dst = (x_dst.unsqueeze(1) * self.att_dst).sum(dim=-1)
-        a_src = (x_src.unsqueeze(1) * self.att_src).sum(dim=-1)
+        merged = False
+        if not torch.jit.is_scripting():
+            merged = x_src is x_dst and _merge_ok(self)
+        if merged:
+            # one matmul for W_s x, W_t x and both attention logits (same node features)
+            hc = H * C
+            weight = torch.cat([self.lin_src.weight, self.lin_dst.weight,
+                                self.att_src.view(H, -1), self.att_dst.view(H, -1)], dim=0)
+            y = F.linear(x_src, weight)
+            h_src, h_dst = y[:, :hc].view(-1, H, C), y[:, hc:2 * hc].view(-1, H, C)
+            a_src, a_dst = y[:, 2 * hc:2 * hc + H], y[:, 2 * hc + H:]
+        else:
+            # per-node attention logits  a_t . x_i  and  a_s . x_j  -> [N, H]
+            a_dst = (x_dst.unsqueeze(1) * self.att_dst).sum(dim=-1)
+            a_src = (x_src.unsqueeze(1) * self.att_src).sum(dim=-1)
+            h_src = self.lin_src(x_src).view(-1, H, C)
+            h_dst = self.lin_dst(x_dst).view(-1, H, C)
 
         # edge_updater_type: (alpha: PairTensor, edge_attr: OptTensor)
         alpha = self.edge_updater(edge_index, alpha=(a_src, a_dst), edge_attr=edge_attr)
 
-        h_src = self.lin_src(x_src).view(-1, H, C)
-        h_dst = self.lin_dst(x_dst).view(-1, H, C)
-        h_edge: OptTensor = None
-        if self.lin_edge is not None and edge_attr is not None:
-            h_edge = self.lin_edge(edge_attr).view(-1, H, C)
+        fused = self.fused
+        if not torch.jit.is_scripting():  # explainers hook into message(): use propagate
+            fused = fused and not self._explain
+        if fused and isinstance(edge_index, Tensor) and edge_index.layout == torch.strided:
+            out = self._fused_aggregate(edge_index, h_src, h_dst, edge_attr, alpha)
+        else:
+            h_edge: OptTensor = None
+            if self.lin_edge is not None and edge_attr is not None:
+                h_edge = self.lin_edge(edge_attr).view(-1, H, C)
 
-        # propagate_type: (x: PairTensor, h_edge: OptTensor, alpha: Tensor)
-        out = self.propagate(edge_index, x=(h_src, h_dst), h_edge=h_edge, alpha=alpha,
-                             size=(x_src.size(0), x_dst.size(0)))
+            # propagate_type: (x: PairTensor, h_edge: OptTensor, alpha: Tensor)
+            out = self.propagate(edge_index, x=(h_src, h_dst), h_edge=h_edge, alpha=alpha,
+                                 size=(x_src.size(0), x_dst.size(0)))
 
         if self.concat:
             out = out.view(-1, H * C)
@@ -236,6 +265,44 @@ class EGATConv(MessagePassing):
         alpha = F.dropout(alpha, p=self.dropout, training=self.training)
         return alpha
 
+    def _fused_aggregate(self, edge_index: Tensor, h_src: Tensor, h_dst: Tensor,
+                         edge_attr: OptTensor, alpha: Tensor) -> Tensor:
+        r"""The ``'add'`` aggregation with only one edge-level ``[E, H, C]`` tensor.
+
+        :math:`\sum_j \alpha_{ij} (W_t x_i + W_e e_{ij} + W_s x_j)
+        = (\sum_j \alpha_{ij}) W_t x_i + W_e (\sum_j \alpha_{ij} e_{ij})
+        + \sum_j \alpha_{ij} W_s x_j`: the target and edge terms are applied per node after
+        aggregating the (scalar, resp. ``edge_dim``-wide) weights, so neither ``x_i`` nor
+        ``W_e e_{ij}`` is materialised per edge. Equal to :meth:`message` + ``propagate`` up
+        to float rounding (attention dropout included: the dropped weights enter every sum).
+
+        Shapes: h_src [N_s, H, C], h_dst [N_t, H, C], alpha [E, H] -> [N_t, H, C].
+        """
+        H, C = self.heads, self.out_channels
+        src, dst = edge_index[0], edge_index[1]
+        n_dst = h_dst.size(0)
+        w = alpha.unsqueeze(-1)  # [E, H, 1]
+        # node-level terms first: (sum_j alpha_ij) W_t x_i  [+ W_e sum_j alpha_ij e_ij]
+        wsum = torch.zeros(n_dst, H, dtype=alpha.dtype, device=alpha.device)
+        wsum = wsum.index_add_(0, dst, alpha)
+        base = h_dst * wsum.unsqueeze(-1)  # [N_t, H, C]
+        if self.lin_edge is not None and edge_attr is not None:
+            D = edge_attr.size(-1)
+            we = (edge_attr.unsqueeze(1) * w).view(-1, H * D)  # [E, H * D]
+            agg = torch.zeros(n_dst, H * D, dtype=we.dtype, device=we.device)
+            agg = agg.index_add_(0, dst, we).view(n_dst, H, D)
+            weight = self.lin_edge.weight.view(H, C, D)
+            if H == 1:
+                base = torch.addmm(base.view(n_dst, C), agg.view(n_dst, D),
+                                   weight[0].t()).view(n_dst, 1, C)
+            else:
+                base = base + torch.einsum("nhd,hcd->nhc", agg, weight)
+        # + sum_j alpha_ij W_s x_j: the only edge-level product
+        if not torch.jit.is_scripting() and _csr_ok(dst, H, h_src, alpha):
+            return _csr_aggregate(src, dst, alpha, h_src, base)
+        msg = (h_src.index_select(0, src) * w).view(-1, H * C)
+        return base.view(n_dst, H * C).index_add(0, dst, msg).view(n_dst, H, C)
+
     def message(self, x_i: Tensor, x_j: Tensor, h_edge: OptTensor, alpha: Tensor) -> Tensor:
         msg = x_i + x_j
         if h_edge is not None:
@@ -245,6 +312,44 @@ class EGATConv(MessagePassing):
     def __repr__(self) -> str:
         return (f"{self.__class__.__name__}({self.in_channels}, {self.out_channels}, "
                 f"edge_dim={self.edge_dim}, heads={self.heads})")
+
+
+def _merge_ok(conv: EGATConv) -> bool:
+    """Whether ``lin_src``, ``lin_dst`` and the attention vectors can share one matmul (fused
+    mode, materialised weights: not lazily initialised)."""
+    if not conv.fused:
+        return False
+    return not any(isinstance(w, torch.nn.parameter.UninitializedParameter)
+                   for w in (conv.lin_src.weight, conv.lin_dst.weight))
+
+
+def _csr_ok(dst: Tensor, heads: int, h_src: Tensor, alpha: Tensor) -> bool:
+    """Whether :meth:`EGATConv._fused_aggregate` may use a CSR sparse-dense product: one
+    head, no autograd, edges sorted by target (as scene graphs are), float32/64."""
+    if heads != 1 or dst.numel() == 0 or h_src.dtype not in (torch.float32, torch.float64):
+        return False
+    if torch.is_grad_enabled() and (h_src.requires_grad or alpha.requires_grad):
+        return False
+    return bool((dst[1:] >= dst[:-1]).all())
+
+
+def _csr_aggregate(src: Tensor, dst: Tensor, alpha: Tensor, h_src: Tensor,
+                   base: Tensor) -> Tensor:
+    """``base_i + sum_j alpha_ij h_j`` as one CSR sparse-dense ``addmm``: the attention
+    matrix ``[N_t, N_s]`` built from target-sorted edges, no ``[E, C]`` message tensor.
+
+    Shapes: src, dst [E] (dst sorted), alpha [E, 1], h_src [N_s, 1, C], base [N_t, 1, C]
+    -> [N_t, 1, C].
+    """
+    n_dst, n_src = base.size(0), h_src.size(0)
+    ptr = torch._convert_indices_from_coo_to_csr(dst, n_dst)
+    with warnings.catch_warnings():  # "sparse CSR support is in beta"
+        warnings.simplefilter("ignore")
+        adj = torch.sparse_csr_tensor(ptr, src, alpha.view(-1), (n_dst, n_src),
+                                      dtype=alpha.dtype, device=alpha.device,
+                                      check_invariants=False)
+        out = torch.addmm(base.reshape(n_dst, -1), adj, h_src.reshape(n_src, -1))
+    return out.view(n_dst, 1, -1)
 
 
 # --------------------------------------------------------------------------- network

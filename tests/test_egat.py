@@ -172,3 +172,23 @@ def test_egat_network_errors_and_mlp_only():
     x, ei, ea = tiny_graph()
     net = EGAT(8, 16, 5, edge_dim=3, num_layers=0)
     assert torch.allclose(net(x, ei, ea)[:2], net(x[:2], ei[:, :0], ea[:0]))
+
+
+@pytest.mark.parametrize("heads", [1, 2])
+def test_fused_aggregation_matches_propagate(heads):
+    """The fused node-level path equals PyG's edge-level propagate/message path."""
+    x, ei, ea = tiny_graph()
+    order = torch.argsort(ei[1], stable=True)  # scene graphs are sorted by target
+    ei, ea = ei[:, order], ea[order]
+    conv = EGATConv(8, 4, edge_dim=3, heads=heads)
+    x.requires_grad_(True)
+    fused = conv(x, ei, ea)
+    (g_fused,) = torch.autograd.grad(fused.sum(), x)
+    conv.fused = False
+    ref = conv(x, ei, ea)
+    (g_ref,) = torch.autograd.grad(ref.sum(), x)
+    assert torch.allclose(fused, ref, atol=1e-5)
+    assert torch.allclose(g_fused, g_ref, atol=1e-5)
+    conv.fused = True
+    with torch.inference_mode():
+        assert torch.allclose(conv(x.detach(), ei, ea), ref.detach(), atol=1e-5)

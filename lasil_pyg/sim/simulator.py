@@ -485,8 +485,13 @@ class Simulator:
         if plan.ndim != 3 or plan.shape[0] != idx.numel() or plan.shape[2] != 2:
             raise ValueError(f"policy {type(self.policy).__name__}: plan must be "
                              f"[{idx.numel()}, F, 2], got {tuple(plan.shape)}")
-        bad = ~torch.isfinite(plan).all(dim=2).all(dim=1)
-        n_bad = int(bad.sum())
+        # one float64 reduction decides the common all-finite case (no [N, F, 2] bool tensor)
+        if bool(torch.isfinite(plan.sum(dtype=torch.float64))):
+            bad = torch.zeros(plan.shape[0], dtype=torch.bool, device=plan.device)
+            n_bad = 0
+        else:
+            bad = ~torch.isfinite(plan).all(dim=2).all(dim=1)
+            n_bad = int(bad.sum())
         if n_bad:
             plan = torch.where(bad[:, None, None], cur[:, None, :], plan)
         if post and cfg.project and self.surface is not None:
@@ -506,7 +511,10 @@ class Simulator:
             plan = self.lqr(cur, v0, plan)
         timer.lap("lqr")
         new = plan[:, 0]
-        bad2 = ~torch.isfinite(new).all(dim=1)
+        if not bool(torch.isfinite(new.sum(dtype=torch.float64))):
+            bad2 = ~torch.isfinite(new).all(dim=1)
+        else:
+            bad2 = torch.zeros(new.shape[0], dtype=torch.bool, device=new.device)
         if bool(bad2.any()):  # e.g. the surface or a non-finite velocity produced NaN
             new = torch.where(bad2[:, None], cur, new)
             n_bad += int((bad2 & ~bad).sum())
