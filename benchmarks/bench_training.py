@@ -1,0 +1,157 @@
+"""Training throughput of LASILModule on this machine, with and without learner rollouts.
+
+For the demo config (width 128, scenes cropped to 60 m / 48 agents) and the paper config
+(width 512, batches of 4 whole scenes of about 515 agents, the size of the authors' runs)
+it measures, after a warm-up:
+
+- samples/s (scenes per second) and s per 1,000 training steps, rollout callback off;
+- the same with :class:`LearnerRolloutCallback` on at the paper schedule (refill every 50
+  steps with 50 simulation steps), and the rollout's share of the training wall time;
+- peak resident memory of the process.
+
+Reference (the authors' implementation, 4 scenes of ~515 agents, width 512, 2 cores):
+1.21 s per training step without its rollout (3.3 samples/s), 19.5 s with the rollout it runs
+inside every step. Targets: >= 3x their samples/s at equal model size without the rollout,
+rollout share < 20% at the paper schedule.
+
+Data: an analytic straight-road cache (lasil_pyg.data.toy), sized so that a whole-network
+scene holds about ``--agents`` vehicles. Usage::
+
+    python benchmarks/bench_training.py                 # both configs
+    python benchmarks/bench_training.py --only demo --steps 150
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import sys
+import tempfile
+import time
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import Callback
+
+from lasil_pyg.callbacks import LearnerRolloutCallback
+from lasil_pyg.datamodules.pneuma import PneumaDataModule, active_counts, make_toy_cache
+from lasil_pyg.models.lasil_module import LASILModule
+
+AUTHORS_S_PER_STEP = 1.21
+AUTHORS_SAMPLES_PER_S = 3.3
+AUTHORS_S_PER_STEP_WITH_ROLLOUT = 19.5
+
+
+class StepTimer(Callback):
+    def __init__(self, warmup: int):
+        self.warmup = warmup
+        self.t0 = None
+        self.t1 = None
+        self.steps = 0
+        self.agents = 0
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        if trainer.global_step == self.warmup and self.t0 is None:
+            self.t0 = time.perf_counter()
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        if self.t0 is not None:
+            self.steps += 1
+            self.agents += int(batch.num_nodes)
+            self.t1 = time.perf_counter()
+
+
+def peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def run(cache: str, *, hidden: int, crop, max_agents, batch: int, steps: int, warmup: int,
+        rollout: bool, rollout_every: int, rollout_steps: int) -> dict:
+    pl.seed_everything(0)
+    m = LASILModule(variant="lasil", hidden=hidden, buffer_capacity=4 * rollout_steps)
+    dm = PneumaDataModule(cache, batch_size=batch, crop_radius=crop, max_agents=max_agents,
+                          val_max_scenes=1)
+    timer = StepTimer(warmup)
+    cbs: list = [timer]
+    roll = None
+    if rollout:
+        roll = LearnerRolloutCallback(every_n_steps=rollout_every, rollout_steps=rollout_steps)
+        cbs.append(roll)
+    else:
+        # the learner term still needs a buffer: one rollout before timing, then none
+        roll0 = LearnerRolloutCallback(every_n_steps=10**9, rollout_steps=rollout_steps)
+        cbs.append(roll0)
+    t = pl.Trainer(max_steps=warmup + steps, accelerator="cpu", logger=False,
+                   enable_checkpointing=False, limit_val_batches=0, callbacks=cbs,
+                   enable_progress_bar=False, enable_model_summary=False)
+    t.fit(m, dm)
+    wall = timer.t1 - timer.t0
+    out = {"steps": timer.steps, "wall_s": wall, "s_per_step": wall / timer.steps,
+           "samples_per_s": batch * timer.steps / wall,
+           "agents_per_step": timer.agents / timer.steps, "peak_mb": peak_mb()}
+    if roll is not None:
+        out["rollout_s"] = roll.rollout_seconds
+        out["rollout_share"] = roll.share
+        out["refills"] = roll.n_refills
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", choices=["demo", "paper"], default=None)
+    ap.add_argument("--steps", type=int, default=100, help="timed steps per measurement")
+    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--agents", type=int, default=515, help="agents per whole scene (paper)")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    tmp = tempfile.mkdtemp(prefix="bench_training_")
+    # 1 km toy road: a vehicle stays ~250 steps, so ~n_vehicles * 250 / 660 are active at once
+    cache = str(make_toy_cache(tmp, n_train=1, n_test=1, n_vehicles=int(args.agents * 2.7),
+                               n_total_steps=700, length=1000.0, seed=0))
+    from lasil_pyg.data.cache import Cache
+
+    p = Cache(cache).period("toy0")
+    counts = active_counts(p)
+    print(f"cache: {tmp}, active vehicles per step: median {int(np.median(counts))}, "
+          f"max {counts.max()}  (torch threads {torch.get_num_threads()})")
+    configs = {
+        "demo": dict(hidden=128, crop=60.0, max_agents=48, batch=4),
+        "paper": dict(hidden=512, crop=None, max_agents=args.agents, batch=4),
+    }
+    rows = []
+    for name, c in configs.items():
+        if args.only and name != args.only:
+            continue
+        for rollout in (False, True):
+            r = run(cache, **c, steps=args.steps, warmup=args.warmup, rollout=rollout,
+                    rollout_every=50, rollout_steps=50)
+            r.update(config=name, rollout=rollout)
+            rows.append(r)
+            extra = (f", rollout {r['rollout_s']:.1f} s over {r['refills']} refills = "
+                     f"{100 * r['rollout_share']:.1f}% of training" if rollout else "")
+            print(f"{name:5s} rollout={'on ' if rollout else 'off'}: "
+                  f"{r['samples_per_s']:.2f} samples/s, {1000 * r['s_per_step']:.0f} s/1000 steps, "
+                  f"{r['agents_per_step']:.0f} agents/step, peak {r['peak_mb']:.0f} MB{extra}",
+                  flush=True)
+    for r in rows:
+        if r["config"] == "paper" and not r["rollout"]:
+            print(f"paper, no rollout: {r['samples_per_s'] / AUTHORS_SAMPLES_PER_S:.2f}x the "
+                  f"authors' {AUTHORS_SAMPLES_PER_S} samples/s (target >= 3x); "
+                  f"{r['s_per_step']:.3f} s/step vs {AUTHORS_S_PER_STEP}")
+        if r["rollout"]:
+            off = next(o for o in rows if o["config"] == r["config"] and not o["rollout"])
+            per = r["rollout_s"] / max(1, r["refills"])
+            steady = per / (50 * off["s_per_step"] + per)
+            print(f"{r['config']}: {per:.2f} s per refill (50 sim steps); steady-state share at "
+                  f"one refill per 50 steps = {100 * steady:.1f}%")
+        if r["config"] == "paper" and r["rollout"]:
+            print(f"paper, rollout every 50 steps x 50 sim steps: {r['s_per_step']:.3f} s/step "
+                  f"(authors {AUTHORS_S_PER_STEP_WITH_ROLLOUT} s with a rollout every step), "
+                  f"rollout share {100 * r['rollout_share']:.1f}% (target < 20%)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,166 @@
+"""`lasil-pyg fit|validate|test` (LightningCLI): configs, overrides, runs, resume after a kill."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from lasil_pyg.datamodules.pneuma import make_toy_cache
+from lasil_pyg.train_cli import main
+
+CONFIGS = sorted((Path(__file__).parents[1] / "configs").glob("*.yaml"))
+SMALL = ["--data.crop_radius", "30", "--data.max_agents", "8", "--data.batch_size", "2",
+         "--model.hidden", "32", "--trainer.enable_progress_bar", "false",
+         "--trainer.limit_val_batches", "1"]
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return make_toy_cache(tmp_path_factory.mktemp("cache"), n_train=2, n_test=1, n_vehicles=16,
+                          n_total_steps=90)
+
+
+def test_all_configs_present():
+    names = {p.name for p in CONFIGS}
+    assert {"lasil.yaml", "bc.yaml", "no_context.yaml", "no_projection.yaml", "no_lqr.yaml",
+            "demo_lasil.yaml", "demo_bc.yaml"} <= names
+
+
+@pytest.mark.parametrize("cfg", CONFIGS, ids=lambda p: p.stem)
+def test_print_config(cfg, capsys):
+    assert main(["fit", "--config", str(cfg), "--model.lr", "0.001", "--print_config"]) == 0
+    out = capsys.readouterr().out
+    assert "variant:" in out and "lr: 0.001" in out and "cache_dir:" in out
+
+
+def test_ablation_switches_in_configs(capsys):
+    def printed(name):
+        main(["fit", "--config", str(CONFIGS[0].parent / name), "--print_config"])
+        return capsys.readouterr().out
+
+    assert "project: false" in printed("no_projection.yaml")
+    assert "lqr: false" in printed("no_lqr.yaml")
+    assert "variant: naive_vae" in printed("no_context.yaml")
+    assert "variant: bc" in printed("bc.yaml")
+    assert "hidden: 512" in printed("lasil.yaml")
+
+
+def test_bad_arguments_and_inputs(cache_dir, tmp_path, capsys):
+    cfg = str(CONFIGS[0].parent / "demo_bc.yaml")
+    assert main(["fit", "--config", cfg, "--logger", "nope"]) != 0
+    assert main(["fit", "--config", cfg, "--model.variant", "gail"]) != 0
+    bad = tmp_path / "bad"
+    shutil.copytree(cache_dir, bad)
+    m = json.loads((bad / "manifest.json").read_text())
+    m["feature_layout"]["n_waypoints"] = 20
+    (bad / "manifest.json").write_text(json.dumps(m))
+    rc = main(["fit", "--config", cfg, "--data.cache_dir", str(bad), "--logger", "none",
+               "--run_root", str(tmp_path / "runs"), *SMALL])
+    assert rc == 2
+    assert "n_waypoints" in capsys.readouterr().err
+    rc = main(["fit", "--config", cfg, "--data.cache_dir", str(tmp_path / "missing"),
+               "--logger", "none", "--run_root", str(tmp_path / "runs")])
+    assert rc == 2
+
+
+def _metrics(run_dir: Path) -> list[dict]:
+    path = next(run_dir.glob("csv/version_*/metrics.csv"))
+    return list(csv.DictReader(path.open()))
+
+
+def _series(rows, key):
+    return [float(r[key]) for r in rows if r.get(key)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["demo_bc", "demo_lasil"])
+def test_demo_configs_train_and_losses_go_down(cache_dir, tmp_path, name):
+    cfg = str(CONFIGS[0].parent / f"{name}.yaml")
+    runs = tmp_path / "runs"
+    args = ["fit", "--config", cfg, "--data.cache_dir", str(cache_dir), "--run_root", str(runs),
+            "--logger", "csv", "--trainer.max_steps", "60", "--trainer.val_check_interval",
+            "30", "--trainer.log_every_n_steps", "2", "--model.lr", "0.002", *SMALL]
+    assert main(args) == 0
+    run = runs / name
+    rows = _metrics(run)
+    loss = _series(rows, "train/policy_nll")
+    assert len(loss) >= 20
+    assert sum(loss[-5:]) / 5 < sum(loss[:5]) / 5
+    assert _series(rows, "val_closed/pos_rmse") and _series(rows, "grad_norm/policy")
+    if name == "demo_lasil":
+        assert _series(rows, "train/vae_learner_recon") and _series(rows, "rollout/seconds")
+    assert (run / "checkpoints" / "last.ckpt").is_file()
+    assert list(run.glob("csv/version_*/config.yaml"))
+    ckpt = str(run / "checkpoints" / "last.ckpt")
+    assert main(["validate", "--config", cfg, "--data.cache_dir", str(cache_dir),
+                 "--run_root", str(runs), "--logger", "none", "--ckpt_path", ckpt, *SMALL]) == 0
+    assert main(["test", "--config", cfg, "--data.cache_dir", str(cache_dir),
+                 "--run_root", str(runs), "--logger", "none", "--ckpt_path", ckpt, *SMALL]) == 0
+    other = "demo_lasil" if name == "demo_bc" else "demo_bc"
+    rc = main(["fit", "--config", str(CONFIGS[0].parent / f"{other}.yaml"),
+               "--data.cache_dir", str(cache_dir), "--run_root", str(tmp_path / "r2"),
+               "--logger", "none", "--ckpt_path", ckpt, *SMALL])
+    assert rc == 2  # a checkpoint of another variant: clear error, no training
+
+
+@pytest.mark.slow
+def test_wandb_offline_run_has_losses_metrics_figures(cache_dir, tmp_path):
+    runs = tmp_path / "runs"
+    cfg = str(CONFIGS[0].parent / "demo_lasil.yaml")
+    env = {**os.environ, "WANDB_MODE": "offline"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "lasil_pyg", "fit", "--config", cfg, "--data.cache_dir",
+         str(cache_dir), "--run_root", str(runs), "--trainer.max_steps", "6",
+         "--trainer.val_check_interval", "3", "--trainer.log_every_n_steps", "1", *SMALL],
+        env=env, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    run = next((runs / "demo_lasil" / "wandb").glob("offline-run-*"))
+    data = next(run.glob("*.wandb")).read_bytes()
+    for key in (b"train/loss", b"train/vae_learner_kl", b"grad_norm/policy",
+                b"val_closed/pos_rmse", b"rollout/share", b"figures/trajectories"):
+        assert key in data, key
+    assert list(run.glob("files/media/images/**/*.png"))
+    assert (runs / "demo_lasil" / "config.yaml").is_file()
+
+
+@pytest.mark.slow
+def test_resume_after_kill(cache_dir, tmp_path):
+    runs = tmp_path / "runs"
+    cfg = str(CONFIGS[0].parent / "demo_lasil.yaml")
+    base = [sys.executable, "-m", "lasil_pyg", "fit", "--config", cfg, "--data.cache_dir",
+            str(cache_dir), "--run_root", str(runs), "--logger", "csv",
+            "--trainer.val_check_interval", "5", *SMALL]
+    last = runs / "demo_lasil" / "checkpoints" / "last.ckpt"
+    proc = subprocess.Popen(base + ["--trainer.max_steps", "100000"], cwd=tmp_path,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 240
+        while not last.is_file() and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.5)
+        time.sleep(1.0)  # let the write finish (saves are atomic renames in Lightning)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert last.is_file()
+    killed = torch.load(last, weights_only=True)
+    step = killed["global_step"]
+    assert step > 0 and step % 5 == 0
+    refills = killed["callbacks"]["LearnerRolloutCallback"]["n_refills"]
+    rc = subprocess.run(base + ["--trainer.max_steps", str(step + 5), "--ckpt_path", "last"],
+                        cwd=tmp_path, capture_output=True, text=True, timeout=240)
+    assert rc.returncode == 0, rc.stderr[-3000:]
+    resumed = torch.load(last, weights_only=True)
+    assert resumed["global_step"] == step + 5
+    opt = resumed["optimizer_states"][0]["state"]
+    assert int(next(iter(opt.values()))["step"]) == step + 5
+    assert resumed["callbacks"]["LearnerRolloutCallback"]["n_refills"] >= refills
