@@ -1,0 +1,87 @@
+"""``lasil-pyg baseline sumo --cache CACHE``: calibrate IDM, run SUMO, evaluate.
+
+Calibration uses the cache's training periods (:func:`lasil_pyg.baselines.idm.calibrate`);
+the fitted values, the fit errors and the parameters that ended on a bound are printed and
+written to ``OUT/idm_calibration.{md,json}``. The baseline is then scored by the same
+protocols as a checkpoint (:mod:`lasil_pyg.evaluate`).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from lasil_pyg.baselines.idm import IDMCalibration, calibrate
+
+
+def calibrate_cache(cache, out: Path | None = None, iters: int = 600,
+                    max_steps: int | None = None, log=print) -> IDMCalibration:
+    """Fit IDM per vehicle type on ``cache``'s training periods.
+
+    A cache without training periods falls back to its excluded periods, then (with a
+    warning: the baseline then sees the test data) to its test periods.
+    """
+    split = next((s for s in ("train", "excluded", "test") if cache.period_ids(s)), None)
+    if split is None:
+        raise ValueError(f"{cache.root}: no periods to calibrate on")
+    pids = cache.period_ids(split)
+    if split != "train" and log:
+        log(f"WARNING: {cache.root} has no training periods; calibrating IDM on its "
+            f"{split} periods")
+    cal = calibrate([cache.period(p) for p in pids], iters=iters, max_steps=max_steps)
+    table = cal.table()
+    if log:
+        log(f"IDM calibration on {len(pids)} period(s):\n{table}")
+        flagged = [(f.vtype, f.at_bound) for f in cal.fits if f.at_bound]
+        if flagged:
+            log("parameters that ended on a bound: "
+                + "; ".join(f"{t}: {', '.join(b)}" for t, b in flagged))
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        cal.save(out / "idm_calibration.json")
+        (out / "idm_calibration.md").write_text(table + "\n")
+    return cal
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("which", choices=("sumo",), help="baseline (only 'sumo')")
+    parser.add_argument("--cache", required=True, help="prepared cache directory")
+    parser.add_argument("--protocol", choices=("short", "long", "all"), default="all")
+    parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--scenes", type=int, default=32)
+    parser.add_argument("--rollouts", type=int, default=20)
+    parser.add_argument("--long-seconds", type=float, default=800.0)
+    parser.add_argument("--area", default=None, help="evaluation-area file (edge ids)")
+    parser.add_argument("--lights", choices=("schedule", "network"), default="schedule",
+                        help="light programs: the period's schedule (default) or the net's")
+    parser.add_argument("--calibration-steps", type=int, default=None,
+                        help="use only the first N steps of each training period")
+    parser.add_argument("--out", default="results/sumo")
+
+
+def run(args: argparse.Namespace) -> int:
+    from lasil_pyg.baselines.sumo import SumoConfig
+    from lasil_pyg.data.cache import Cache
+    from lasil_pyg.evaluate import (
+        EvalConfig,
+        evaluate_methods,
+        is_synthetic,
+        load_area,
+        sumo_method,
+        write_results,
+    )
+    from lasil_pyg.roads.network import RoadNetwork
+
+    cache = Cache(args.cache)
+    net = RoadNetwork.load(cache.network_path)
+    out = Path(args.out)
+    cal = calibrate_cache(cache, out, max_steps=args.calibration_steps)
+    cfg = EvalConfig(n_scenes=args.scenes, n_rollouts=args.rollouts,
+                     long_s=args.long_seconds, area=load_area(net, args.area))
+    methods = {"SUMO (IDM)": sumo_method(net, cache.network_path, cal,
+                                         SumoConfig(lights=args.lights))}
+    results, _ = evaluate_methods(cache, methods, net, args.protocol,
+                                  list(range(args.seeds)), cfg)
+    print(write_results(results, out, f"SUMO baseline on {cache.root.name}",
+                        is_synthetic(cache), cfg))
+    return 0

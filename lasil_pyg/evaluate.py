@@ -1,0 +1,435 @@
+"""``lasil-pyg evaluate``: the paper's short- and long-term protocols and the results tables.
+
+Protocols (on the cache's test periods):
+
+- **short term**: ``n_scenes`` (32) scenes, each at a random step of a random test period
+  (drawn with the evaluation seed, so every method of one seed sees the same scenes), 20 s
+  (50 steps) ahead, ``n_rollouts`` (20) independent rollouts per scene;
+  metrics of :func:`lasil_pyg.metrics.short_term_scores`, averaged over scenes;
+- **long term**: 800 s (2000 steps, less when the period is shorter) from each test period's
+  first step; :func:`lasil_pyg.metrics.long_term_scores` over the evaluation area, averaged
+  over periods; simulated and recorded positions are assigned to edges by the same
+  ``RoadNetwork.nearest_edge``.
+
+A *method* is any callable ``rollout(period, start_step, n_steps, seed)`` returning an object
+with ``steps``, ``agents``, ``pos`` (a ``sim.Rollout`` or a ``SumoRollout``):
+:func:`learned_method` (a checkpoint, with optional simulator ablations) and
+:func:`sumo_method` (the calibrated SUMO baseline). Results are ``{method: {metric: [value
+per seed]}}``, written as JSON and as a markdown table with mean ± std over seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from lasil_pyg import metrics as M
+
+SHORT_METRICS = [("pos_rmse", "Pos. RMSE (m)"), ("vel_rmse", "Vel. RMSE (m/s)"),
+                 ("min_ade", "minADE (m)"), ("offroad", "Off-road (%)")]
+LONG_METRICS = [("density_rmse", "Density RMSE (veh/km)"), ("speed_rmse", "Speed RMSE (m/s)"),
+                ("offroad", "Off-road (%)")]
+EXTRA_METRICS = ["w1_speed", "w1_acceleration", "w1_jerk", "w1_gap", "jsd_speed", "jsd_gap",
+                 "reached", "collision", "stuck", "nan_guard", "not_inserted", "teleports"]
+PERCENT = {"offroad", "collision", "reached"}
+
+RolloutFn = Callable[..., object]
+
+
+@dataclass
+class EvalConfig:
+    """Protocol sizes (paper defaults)."""
+
+    n_scenes: int = 32
+    n_rollouts: int = 20
+    short_s: float = 20.0
+    long_s: float = 800.0
+    area: list[str] | None = None  # evaluation edge ids; None = all edges
+    extended: bool = True
+
+
+@dataclass
+class MethodResult:
+    """Scores of one method and seed, plus the per-edge maps and runtime samples."""
+
+    short: dict = field(default_factory=dict)
+    long: dict = field(default_factory=dict)
+    maps: dict = field(default_factory=dict)      # density / speed [E] (mean over periods)
+    rec_maps: dict = field(default_factory=dict)  # the same for the record
+    runtime: list = field(default_factory=list)   # (mean active agents, s per step)
+    samples: dict = field(default_factory=dict)   # speed / gap samples (figures)
+    example: dict = field(default_factory=dict)   # one long-term rollout (trajectory figure)
+
+
+# ---------------------------------------------------------------- methods
+def learned_method(ckpt: str | Path, net, device: str = "cpu", project: bool | None = None,
+                   lqr: bool | None = None) -> RolloutFn:
+    """Rollouts of a checkpoint's policy in :class:`~lasil_pyg.sim.Simulator` on ``net``;
+    ``project`` / ``lqr`` override the checkpoint's simulator switches (ablations)."""
+    from lasil_pyg.models.lasil_module import LASILModule
+    from lasil_pyg.sim.policies import LearnedPolicy
+    from lasil_pyg.sim.simulator import Simulator
+
+    module = LASILModule.load_from_checkpoint(str(ckpt), map_location=device)
+    module.eval()
+    base = replace(module.sim_cfg, device=device)
+    if project is not None:
+        base = replace(base, project=project)
+    if lqr is not None:
+        base = replace(base, lqr=lqr)
+    policy = LearnedPolicy(module.policy, module.scene_cfg, device=device)
+
+    def rollout(period, start_step: int, n_steps: int, seed: int):
+        sim = Simulator(period, net, policy, replace(base, seed=int(seed)), module.scene_cfg)
+        return sim.run(start_step, n_steps)
+
+    return rollout
+
+
+def sumo_method(net, net_path: str | Path, calibration, cfg=None) -> RolloutFn:
+    """Rollouts of the SUMO baseline (:func:`lasil_pyg.baselines.sumo.run_sumo`)."""
+    from lasil_pyg.baselines.sumo import SumoConfig, run_sumo
+
+    base = cfg or SumoConfig()
+
+    def rollout(period, start_step: int, n_steps: int, seed: int):
+        return run_sumo(period, net, net_path, calibration, start_step, n_steps,
+                        replace(base, seed=int(seed)))
+
+    return rollout
+
+
+# ---------------------------------------------------------------- protocols
+def short_term_scenes(cache, n_scenes: int, horizon: int, seed: int) -> list[tuple[str, int]]:
+    """``n_scenes`` (test period id, start step) pairs with at least one recorded vehicle."""
+    rng = np.random.default_rng(seed)
+    pids = cache.period_ids("test")
+    if not pids:
+        raise ValueError(f"{cache.root}: the cache has no test periods")
+    out = []
+    for _ in range(n_scenes * 20):
+        if len(out) == n_scenes:
+            break
+        pid = pids[int(rng.integers(len(pids)))]
+        p = cache.period(pid)
+        hi = p.n_total_steps - horizon - 1
+        if hi <= 0:
+            continue
+        s = int(rng.integers(0, hi))
+        if len(p.active_at(s)):
+            out.append((pid, s))
+    if not out:
+        raise ValueError(f"{cache.root}: no test period is longer than {horizon} steps")
+    return out
+
+
+def _timed(rollout: RolloutFn, period, start: int, n: int, seed: int, runtime: list):
+    t0 = time.perf_counter()
+    ro = rollout(period, start, n, seed)
+    wall = time.perf_counter() - t0
+    agents = M.present(np.asarray(ro.pos)).sum(1).mean() if n else 0.0
+    runtime.append((float(agents), wall / max(n, 1)))
+    return ro
+
+
+def evaluate_short(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
+                   runtime: list | None = None, log=print) -> dict:
+    """Short-term protocol; returns the mean over scenes of each short-term metric."""
+    horizon = int(round(cfg.short_s / 0.4))
+    scenes = short_term_scenes(cache, cfg.n_scenes, horizon, seed)
+    rt = [] if runtime is None else runtime
+    log = log or (lambda *_: None)
+    per_scene = []
+    for n, (pid, s) in enumerate(scenes):
+        period = cache.period(pid)
+        ros = [_timed(rollout, period, s, horizon, seed * 1000 + k, rt)
+               for k in range(cfg.n_rollouts)]
+        agents, steps = ros[0].agents, ros[0].steps
+        sims = np.stack([_align(r, agents) for r in ros]).astype(np.float64)
+        rec = M.recorded_grid(period, steps, agents)
+        per_scene.append(M.short_term_scores(sims, rec, net))
+        if (n + 1) % max(1, len(scenes) // 4) == 0:
+            log(f"    short term: {n + 1}/{len(scenes)} scenes")
+    return {k: float(_nanmean0(np.array([d[k] for d in per_scene]))) for k in per_scene[0]}
+
+
+def _align(ro, agents: np.ndarray) -> np.ndarray:
+    """Rollout positions re-ordered to the column order of ``agents`` (NaN if missing)."""
+    a = np.asarray(ro.agents)
+    if len(a) == len(agents) and (a == agents).all():
+        return np.asarray(ro.pos)
+    out = np.full((len(ro.steps), len(agents), 2), np.nan, dtype=np.float32)
+    col = {int(v): i for i, v in enumerate(agents)}
+    for j, v in enumerate(a):  # rare: only when two methods choose different windows
+        if int(v) in col:
+            out[:, col[int(v)]] = ro.pos[:, j]
+    return out
+
+
+def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
+                  result: MethodResult, log=print) -> dict:
+    """Long-term protocol on every test period; fills ``result.maps`` / ``rec_maps`` too."""
+    horizon = int(round(cfg.long_s / 0.4))
+    area = net.area_mask(cfg.area)
+    lane_len = np.asarray(net.edge_lane_length, dtype=np.float64)
+
+    def edge_fn(p):
+        return net.nearest_edge(p)[0]
+
+    log = log or (lambda *_: None)
+    scores, dens, spd, rdens, rspd = [], [], [], [], []
+    for pid in cache.period_ids("test"):
+        period = cache.period(pid)
+        start = int(np.min(period.first_step)) if period.n_vehicles else 0
+        n = min(horizon, period.n_total_steps - start - 1)
+        if n < 10:
+            continue
+        ro = _timed(rollout, period, start, n, seed, result.runtime)
+        sim = np.asarray(ro.pos, dtype=np.float64)
+        agents = np.asarray(ro.agents)
+        rec = M.recorded_grid(period, ro.steps, agents)
+        last = np.asarray(period.first_step + period.n_steps - 1)[agents]
+        s = M.long_term_scores(sim, rec, net, edge_fn, lane_len, area,
+                               vtype=np.asarray(period.vtype)[agents],
+                               destination=np.asarray(period.destination)[agents],
+                               eligible=last <= start + n, extended=cfg.extended)
+        counters = getattr(ro, "counters", {}) or {}
+        s["nan_guard"] = float(counters.get("nan_guard", 0))
+        # vehicles of the record that never appear in the simulation (SUMO insertion failures)
+        s["not_inserted"] = float((M.present(rec).any(0) & ~M.present(sim).any(0)).sum())
+        s["teleports"] = float(counters.get("teleports", 0))
+        scores.append(s)
+        # per-edge maps (mean over steps) for the density/speed figure
+        for pos, d_out, v_out in ((sim, dens, spd), (rec, rdens, rspd)):
+            e = M.assign_edges(pos, edge_fn)
+            d_out.append(M.edge_density(e, lane_len).mean(0))
+            mean, _ = M.edge_mean_speed(e, M.speeds(pos), n_edges=len(lane_len))
+            v_out.append(_nanmean0(mean))
+        if not result.samples:
+            k = M.kinematics(sim)
+            result.samples = {"speed": k["speed"], "gap": M.leader_gaps(sim, np.asarray(
+                period.vtype)[agents]).ravel(), "rec_speed": M.kinematics(rec)["speed"],
+                "rec_gap": M.leader_gaps(rec, np.asarray(period.vtype)[agents]).ravel()}
+            result.example = {"period": pid, "sim": sim, "rec": rec, "agents": agents}
+        log(f"    long term: period {pid} ({n} steps) density RMSE "
+            f"{s['density_rmse']:.2f} veh/km")
+    if not scores:
+        raise ValueError(f"{cache.root}: no test period long enough for the long-term protocol")
+    result.maps = {"density": np.mean(dens, 0), "speed": _nanmean0(np.stack(spd))}
+    result.rec_maps = {"density": np.mean(rdens, 0), "speed": _nanmean0(np.stack(rspd))}
+    return {k: float(_nanmean0(np.array([d.get(k, np.nan) for d in scores])))
+            for k in scores[0]}
+
+
+def _nanmean0(a: np.ndarray) -> np.ndarray:
+    """NaN-ignoring mean over axis 0 without warnings (NaN where all are NaN)."""
+    a = np.asarray(a, dtype=np.float64)
+    ok = np.isfinite(a)
+    n = ok.sum(0)
+    s = np.where(ok, a, 0.0).sum(0)
+    return np.where(n > 0, s / np.maximum(n, 1), np.nan)
+
+
+def evaluate_methods(cache, methods: dict[str, RolloutFn], net, protocol: str = "all",
+                     seeds: list[int] | None = None, cfg: EvalConfig | None = None,
+                     log=print) -> tuple[dict, dict]:
+    """Run the protocols for every method and seed.
+
+    Returns ``(results, details)``: ``results[method]['short'|'long'][metric] = [per seed]``
+    and ``details[method] = [MethodResult per seed]``.
+    """
+    cfg = cfg or EvalConfig()
+    seeds = list(seeds or [0])
+    log = log or (lambda *_: None)
+    results: dict = {}
+    details: dict = {}
+    for name, fn in methods.items():
+        results[name] = {"short": {}, "long": {}}
+        details[name] = []
+        for seed in seeds:
+            r = MethodResult()
+            t0 = time.perf_counter()
+            if protocol in ("short", "all"):
+                log(f"[{name}] seed {seed}: short-term protocol")
+                r.short = evaluate_short(cache, fn, cfg, seed, net, r.runtime, log)
+            if protocol in ("long", "all"):
+                log(f"[{name}] seed {seed}: long-term protocol")
+                r.long = evaluate_long(cache, fn, cfg, seed, net, r, log)
+            log(f"[{name}] seed {seed} done in {time.perf_counter() - t0:.0f} s")
+            for proto in ("short", "long"):
+                for k, v in getattr(r, proto).items():
+                    results[name][proto].setdefault(k, []).append(v)
+            details[name].append(r)
+    return results, details
+
+
+# ---------------------------------------------------------------- tables
+def _fmt(values: list[float], key: str) -> str:
+    v = np.asarray(values, dtype=np.float64)
+    if v.size == 0 or not np.isfinite(v).any():
+        return "–"
+    scale = 100.0 if key in PERCENT else 1.0
+    m = float(np.nanmean(v)) * scale
+    if v.size == 1:
+        return f"{m:.3g}" if abs(m) < 1e4 else f"{m:.0f}"
+    s = float(np.nanstd(v)) * scale
+    return f"{m:.3g} ± {s:.2g}"
+
+
+def results_table(results: dict, title: str = "", synthetic: bool = False,
+                  cfg: EvalConfig | None = None) -> str:
+    """Markdown table in the paper's layout (methods x short/long metrics), mean ± std."""
+    cfg = cfg or EvalConfig()
+    cols = [("short", k, f"ST {h}") for k, h in SHORT_METRICS] + \
+           [("long", k, f"LT {h}") for k, h in LONG_METRICS]
+    n_seeds = max((len(v) for r in results.values() for p in r.values() for v in p.values()),
+                  default=0)
+    lines = []
+    if title:
+        lines.append(f"### {title}")
+    if synthetic:
+        lines.append("*Synthetic data (SUMO-generated traffic), not real pNEUMA recordings.*")
+    lines.append(f"mean ± std over {n_seeds} seed(s); ST = short term ({cfg.short_s:.0f} s, "
+                 f"{cfg.n_scenes} scenes x {cfg.n_rollouts} rollouts), LT = long term (up to "
+                 f"{cfg.long_s:.0f} s from each test period's first step, clipped to the "
+                 f"period)\n")
+    lines.append("| method | " + " | ".join(c[2] for c in cols) + " |")
+    lines.append("|---" * (len(cols) + 1) + "|")
+    for name, r in results.items():
+        lines.append(f"| {name} | " + " | ".join(_fmt(r[p].get(k, []), k) for p, k, _ in cols)
+                     + " |")
+    extra = [k for k in EXTRA_METRICS if any(k in r["long"] for r in results.values())]
+    if extra:
+        lines.append("\nBeyond the paper (long term): W1 = Wasserstein-1 (unit of the "
+                     "quantity), JSD in bits, reached/collision in %, stuck / not_inserted = "
+                     "vehicles, nan_guard / teleports = events\n")
+        lines.append("| method | " + " | ".join(extra) + " |")
+        lines.append("|---" * (len(extra) + 1) + "|")
+        for name, r in results.items():
+            lines.append(f"| {name} | " + " | ".join(_fmt(r["long"].get(k, []), k)
+                                                     for k in extra) + " |")
+    return "\n".join(lines)
+
+
+def summary(results: dict) -> dict:
+    """``{method: {proto: {metric: {"mean", "std", "values"}}}}`` (JSON-friendly)."""
+    out: dict = {}
+    for name, r in results.items():
+        out[name] = {}
+        for proto, d in r.items():
+            out[name][proto] = {}
+            for k, v in d.items():
+                a = np.asarray(v, dtype=np.float64)
+                ok = np.isfinite(a)
+                out[name][proto][k] = {
+                    "mean": float(a[ok].mean()) if ok.any() else None,
+                    "std": float(a[ok].std()) if ok.any() else None,
+                    "values": [None if not math.isfinite(x) else float(x) for x in a]}
+    return out
+
+
+def write_results(results: dict, out: Path, title: str, synthetic: bool,
+                  cfg: EvalConfig | None = None) -> str:
+    """Write ``results.md`` (the table) and ``results.json`` (mean, std, values) to ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    table = results_table(results, title, synthetic, cfg)
+    (out / "results.md").write_text(table + "\n")
+    (out / "results.json").write_text(json.dumps(
+        {"title": title, "synthetic": synthetic, "results": summary(results)}, indent=1))
+    return table
+
+
+def is_synthetic(cache) -> bool:
+    """True when the cache was prepared from synthetic (``lasil-pyg synth``) data."""
+    extra = getattr(cache.manifest, "extra", {}) or {}
+    # prepare scores map matching against ground truth only for synthetic data sets
+    return bool(extra.get("synthetic")) or "matching" in extra
+
+
+def load_area(net, path: str | None) -> list[str] | None:
+    if not path:
+        return None
+    from lasil_pyg.roads.network import load_evaluation_edges
+
+    ids = load_evaluation_edges(path)
+    return [e for e in ids if e in net.edge_index]
+
+
+# ---------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--ckpt", nargs="+", required=True,
+                        help="checkpoint(s); name=PATH sets the table row name")
+    parser.add_argument("--cache", required=True, help="prepared cache directory")
+    parser.add_argument("--protocol", choices=("short", "long", "all"), default="all")
+    parser.add_argument("--seeds", type=int, default=1, help="number of evaluation seeds")
+    parser.add_argument("--scenes", type=int, default=32, help="short-term scenes")
+    parser.add_argument("--rollouts", type=int, default=20, help="rollouts per scene (minADE)")
+    parser.add_argument("--long-seconds", type=float, default=800.0)
+    parser.add_argument("--area", default=None,
+                        help="evaluation-area file (edge ids); default all edges")
+    parser.add_argument("--ablations", action="store_true",
+                        help="also evaluate each checkpoint without projection / without LQR")
+    parser.add_argument("--sumo", action="store_true",
+                        help="also calibrate and evaluate the SUMO baseline")
+    parser.add_argument("--out", default="results", help="output directory")
+    parser.add_argument("--figures", action="store_true", help="write the figures (PNG)")
+    parser.add_argument("--wandb-run", default=None, help="log figures to this wandb run name")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads (0: torch's default; 1 is fastest for the small "
+                             "scene graphs on a CPU)")
+
+
+def _named(specs: list[str]) -> dict[str, str]:
+    out = {}
+    for s in specs:
+        name, _, path = s.rpartition("=") if "=" in s else ("", "", s)
+        if not Path(path).is_file():
+            raise SystemExit(f"lasil-pyg evaluate: checkpoint not found: {path}")
+        out[name or Path(path).stem] = path
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from lasil_pyg.data.cache import Cache
+    from lasil_pyg.roads.network import RoadNetwork
+
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    cache = Cache(args.cache)
+    net = RoadNetwork.load(cache.network_path)
+    cfg = EvalConfig(n_scenes=args.scenes, n_rollouts=args.rollouts,
+                     long_s=args.long_seconds, area=load_area(net, args.area))
+    methods: dict[str, RolloutFn] = {}
+    for name, path in _named(args.ckpt).items():
+        methods[name] = learned_method(path, net, args.device)
+        if args.ablations:
+            methods[f"{name} (no projection)"] = learned_method(path, net, args.device,
+                                                                project=False)
+            methods[f"{name} (no LQR)"] = learned_method(path, net, args.device, lqr=False)
+    if args.sumo:
+        from lasil_pyg.baselines.cli import calibrate_cache
+
+        cal = calibrate_cache(cache, Path(args.out))
+        methods["SUMO (IDM)"] = sumo_method(net, cache.network_path, cal)
+    results, details = evaluate_methods(cache, methods, net, args.protocol,
+                                        list(range(args.seeds)), cfg)
+    synthetic = is_synthetic(cache)
+    table = write_results(results, Path(args.out), f"Results on {cache.root.name}", synthetic,
+                          cfg)
+    print(table)
+    if args.figures:
+        from lasil_pyg.figures import write_all
+
+        write_all(details, net, Path(args.out), wandb_run=args.wandb_run)
+    print(f"wrote {args.out}/results.md and results.json")
+    return 0

@@ -1,0 +1,155 @@
+"""``lasil-pyg whatif``: the paper's road-shape change experiment.
+
+The learned simulator is run for the long-term horizon on every test period twice: on the
+cache's network and on a modified network (``--net``, e.g. a lane removed or a road
+reshaped in netedit). On the modified network every vehicle keeps its recorded entry
+(time, position, speed) and its route *edges*; the route polyline (waypoints, widths) is
+rebuilt on the modified geometry (``RoadNetwork.route_polyline``), and the projection /
+off-road surface is the modified one. Vehicles whose route uses an edge the modified net
+lacks keep their original polyline. The output are maps of the change (modified -
+original) of mean density (veh/km) and mean speed (m/s) per edge, on the edges both nets
+share (by id), and a JSON with the numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from lasil_pyg import metrics as M
+
+
+def reroute_period(period, net_old, net_new):
+    """A copy of ``period`` whose route polylines are rebuilt on ``net_new`` (see module doc).
+
+    Returns ``(PeriodData, n_rerouted)``.
+    """
+    from scipy.spatial import cKDTree
+
+    from lasil_pyg.baselines.sumo import route_edges
+
+    xy_l, w_l, e_l, off = [], [], [], [0]
+    prog = np.asarray(period.prog).copy()
+    edge = np.full(len(period.edge), -1, dtype=np.int32)
+    n_new = 0
+    for v in range(period.n_vehicles):  # setup only: one polyline per vehicle
+        ids = [net_old.edge_ids[e] for e in route_edges(period, v)]
+        a, b = int(period.route_offset[v]), int(period.route_offset[v + 1])
+        new = None
+        if ids and all(i in net_new.edge_index for i in ids):
+            try:
+                new = net_new.route_polyline([net_new.edge_index[i] for i in ids],
+                                             ds=period.route_ds)
+            except ValueError:
+                new = None
+        if new is not None:
+            xy, w, e = new[0], new[1], new[2]
+            n_new += 1
+        else:
+            xy, w = np.asarray(period.route_xy[a:b]), np.asarray(period.route_width[a:b])
+            old = np.asarray(period.route_edge[a:b])
+            e = np.array([net_new.edge_index.get(net_old.edge_ids[k], -1) if k >= 0 else -1
+                          for k in old], dtype=np.int32)
+        o, n = int(period.offset[v]), int(period.n_steps[v])
+        pts = np.asarray(period.pos[o:o + n], dtype=np.float64)
+        prog[o:o + n] = cKDTree(np.asarray(xy, dtype=np.float64)).query(pts)[1]
+        edge[o:o + n] = np.asarray(e)[prog[o:o + n]]
+        xy_l.append(np.asarray(xy, dtype=np.float32))
+        w_l.append(np.asarray(w, dtype=np.float32))
+        e_l.append(np.asarray(e, dtype=np.int32))
+        off.append(off[-1] + len(xy))
+    # the light schedule is per edge index: carry it over by edge id
+    idx = np.array([net_old.edge_index.get(i, -1) for i in net_new.edge_ids])
+    lights = period.lights
+    from lasil_pyg.roads.schedule import LightSchedule
+
+    def pick(a):
+        return np.where(idx >= 0, np.asarray(a)[np.maximum(idx, 0)], 0.0)
+
+    new_lights = LightSchedule(pick(lights.cycle), pick(lights.green_start),
+                               pick(lights.green_duration))
+    out = replace(period, prog=prog.astype(np.int32), edge=edge,
+                  route_offset=np.asarray(off, dtype=np.int64),
+                  route_xy=np.concatenate(xy_l), route_width=np.concatenate(w_l),
+                  route_edge=np.concatenate(e_l), lights=new_lights)
+    out.validate()
+    return out, n_new
+
+
+def mean_maps(rollout, net) -> dict[str, np.ndarray]:
+    """Per-edge mean (over steps) density (veh/km) and speed (m/s) of a rollout on ``net``."""
+    pos = np.asarray(rollout.pos, dtype=np.float64)
+    e = M.assign_edges(pos, lambda p: net.nearest_edge(p)[0])
+    lane = np.asarray(net.edge_lane_length, dtype=np.float64)
+    dens = M.edge_density(e, lane).mean(0)
+    spd, _ = M.edge_mean_speed(e, M.speeds(pos), n_edges=net.n_edges)
+    with np.errstate(invalid="ignore"):
+        sp = np.nanmean(spd, axis=0) if np.isfinite(spd).any() else np.full(net.n_edges, np.nan)
+    return {"density": dens, "speed": sp}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--ckpt", required=True)
+    parser.add_argument("--cache", required=True)
+    parser.add_argument("--net", required=True, help="the modified SUMO network (.net.xml)")
+    parser.add_argument("--seconds", type=float, default=800.0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="results/whatif")
+    parser.add_argument("--device", default="cpu")
+
+
+def run(args: argparse.Namespace) -> int:
+    from lasil_pyg.data.cache import Cache
+    from lasil_pyg.evaluate import learned_method
+    from lasil_pyg.figures import change_maps
+    from lasil_pyg.roads.network import RoadNetwork
+
+    cache = Cache(args.cache)
+    net_old = RoadNetwork.load(cache.network_path)
+    net_new = RoadNetwork.load(args.net)
+    old_fn = learned_method(args.ckpt, net_old, args.device)
+    new_fn = learned_method(args.ckpt, net_new, args.device)
+    horizon = int(round(args.seconds / 0.4))
+    maps_old, maps_new = [], []
+    for pid in cache.period_ids("test"):
+        period = cache.period(pid)
+        start = int(np.min(period.first_step))
+        n = min(horizon, period.n_total_steps - start - 1)
+        if n < 10:
+            continue
+        moved, n_rerouted = reroute_period(period, net_old, net_new)
+        print(f"period {pid}: {n} steps; {n_rerouted}/{period.n_vehicles} routes rebuilt on "
+              f"the modified net")
+        maps_old.append(mean_maps(old_fn(period, start, n, args.seed), net_old))
+        maps_new.append(mean_maps(new_fn(moved, start, n, args.seed), net_new))
+    if not maps_old:
+        raise SystemExit(f"{cache.root}: no test period long enough")
+    idx = np.array([net_old.edge_index.get(i, -1) for i in net_new.edge_ids])
+    shared = idx >= 0
+    delta = {}
+    with np.errstate(invalid="ignore"):
+        for key in ("density", "speed"):
+            old = np.nanmean([m[key] for m in maps_old], axis=0)
+            new = np.nanmean([m[key] for m in maps_new], axis=0)
+            d = np.full(net_new.n_edges, np.nan)
+            d[shared] = new[shared] - old[idx[shared]]
+            delta[key] = d
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    png = change_maps(delta["density"], delta["speed"], net_new, out / "whatif_change.png",
+                      f"{Path(args.net).name} vs {cache.network_path.name}")
+    ids = net_new.edge_ids
+    order = np.argsort(-np.nan_to_num(np.abs(delta["density"])))[:10]
+    report = {"modified_net": str(args.net), "edges_shared": int(shared.sum()),
+              "edges_only_in_modified": [ids[i] for i in np.flatnonzero(~shared)],
+              "largest_density_changes": {ids[i]: float(delta["density"][i]) for i in order},
+              "mean_abs_density_change": float(np.nanmean(np.abs(delta["density"]))),
+              "mean_abs_speed_change": float(np.nanmean(np.abs(delta["speed"])))}
+    (out / "whatif.json").write_text(json.dumps(report, indent=1))
+    print(json.dumps(report, indent=1))
+    print(f"wrote {png}")
+    return 0

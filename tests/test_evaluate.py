@@ -1,0 +1,126 @@
+"""Evaluation protocols on a tiny on-disk cache (grid net): log replay scores exactly 0,
+the SUMO baseline runs through the same code, tables show mean ± std over seeds."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from lasil_pyg import evaluate as ev
+
+
+@pytest.fixture
+def grid_cache(tmp_path):
+    from test_baselines import _grid_net, _period_on_net
+
+    from lasil_pyg.data.cache import Cache, CacheManifest, PeriodInfo
+    from lasil_pyg.roads.network import RoadNetwork
+
+    net_path = _grid_net(tmp_path)
+    net = RoadNetwork.load(net_path, use_cache=False)
+    root = tmp_path / "cache"
+    infos = []
+    for k, split in enumerate(("train", "test")):
+        p = _period_on_net(net, n_vehicles=10, n_total_steps=160, seed=k)
+        p.period_id = f"p{k}"
+        p.save(root / "periods" / p.period_id)
+        infos.append(PeriodInfo(p.period_id, "d0", split, f"p{k}.csv", p.n_vehicles,
+                                p.n_total_steps))
+    shutil.copy(net_path, root / "network.net.xml")
+    CacheManifest(periods=infos, network="network.net.xml",
+                  extra={"synthetic": True}).save(root / "manifest.json")
+    cache = Cache(root)
+    return cache, RoadNetwork.load(cache.network_path, use_cache=False)
+
+
+def _replay(net):
+    from lasil_pyg.sim.policies import LogReplayPolicy
+    from lasil_pyg.sim.simulator import SimConfig, Simulator
+
+    def rollout(period, start, n, seed):
+        return Simulator(period, net, LogReplayPolicy(period), SimConfig(seed=seed)).run(start, n)
+
+    return rollout
+
+
+def test_log_replay_scores_zero_and_table(grid_cache, tmp_path):
+    cache, net = grid_cache
+    cfg = ev.EvalConfig(n_scenes=3, n_rollouts=2, short_s=8.0, long_s=40.0)
+    results, details = ev.evaluate_methods(cache, {"log": _replay(net)}, net, "all", [0, 1],
+                                           cfg, log=None)
+    r = results["log"]
+    assert r["short"]["pos_rmse"] == [0.0, 0.0]
+    assert r["short"]["vel_rmse"] == [0.0, 0.0]
+    assert r["short"]["min_ade"] == [0.0, 0.0]
+    assert r["long"]["density_rmse"] == [0.0, 0.0]
+    assert r["long"]["speed_rmse"] == [0.0, 0.0]
+    assert r["long"]["offroad"] == [0.0, 0.0]
+    table = ev.write_results(results, tmp_path / "out", "grid", synthetic=ev.is_synthetic(cache))
+    assert "Synthetic" in table and "| log |" in table and "± 0" in table
+    js = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert js["synthetic"] and js["results"]["log"]["long"]["density_rmse"]["mean"] == 0.0
+    d = details["log"][0]
+    assert d.maps["density"].shape == (net.n_edges,)
+    np.testing.assert_allclose(d.maps["density"], d.rec_maps["density"])
+    assert len(d.runtime) == 3 * 2 + 1
+
+
+def test_sumo_through_the_same_protocol(grid_cache, tmp_path):
+    from lasil_pyg.baselines.cli import calibrate_cache
+    from lasil_pyg.figures import write_all
+
+    cache, net = grid_cache
+    cal = calibrate_cache(cache, tmp_path / "out", iters=100, log=None)
+    assert (tmp_path / "out" / "idm_calibration.md").is_file()
+    cfg = ev.EvalConfig(n_scenes=2, n_rollouts=2, short_s=8.0, long_s=40.0)
+    methods = {"log": _replay(net), "SUMO": ev.sumo_method(net, cache.network_path, cal)}
+    results, details = ev.evaluate_methods(cache, methods, net, "all", [0], cfg, log=None)
+    s = results["SUMO"]
+    for k in ("pos_rmse", "vel_rmse", "min_ade", "offroad"):
+        assert np.isfinite(s["short"][k][0]), k
+    assert s["short"]["pos_rmse"][0] > 0.0
+    assert s["short"]["min_ade"][0] <= s["short"]["pos_rmse"][0] * 2
+    for k in ("density_rmse", "speed_rmse", "offroad", "w1_speed", "collision"):
+        assert np.isfinite(s["long"][k][0]), k
+    paths = write_all(details, net, tmp_path / "out")
+    assert all(p.is_file() and p.stat().st_size > 1000 for p in paths)
+
+
+def test_whatif_reroute_on_same_net_is_identity(grid_cache):
+    from lasil_pyg.whatif import mean_maps, reroute_period
+
+    cache, net = grid_cache
+    p = cache.period("p1")
+    q, n = reroute_period(p, net, net)
+    assert n == p.n_vehicles
+    np.testing.assert_allclose(q.route_xy, p.route_xy, atol=1e-4)
+    np.testing.assert_array_equal(q.route_edge, p.route_edge)
+    np.testing.assert_array_equal(q.prog, p.prog)
+
+    class _R:  # a rollout-like object: the record itself
+        pos = None
+
+    from lasil_pyg import metrics as M
+
+    r = _R()
+    r.pos = M.recorded_grid(p, np.arange(p.n_total_steps), np.arange(p.n_vehicles))
+    maps = mean_maps(r, net)
+    assert maps["density"].shape == (net.n_edges,) and (maps["density"] >= 0).all()
+    assert np.nanmax(maps["speed"]) < 12.0
+
+
+def test_baseline_sumo_command(grid_cache, tmp_path, capsys):
+    from lasil_pyg.cli import main
+
+    cache, _ = grid_cache
+    out = tmp_path / "sumo"
+    assert main(["baseline", "sumo", "--cache", str(cache.root), "--scenes", "1",
+                 "--rollouts", "2", "--long-seconds", "20", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "IDM calibration" in text and "| SUMO (IDM) |" in text
+    res = json.loads((out / "results.json").read_text())["results"]["SUMO (IDM)"]
+    assert res["long"]["density_rmse"]["mean"] is not None
+    assert (out / "idm_calibration.json").is_file()
