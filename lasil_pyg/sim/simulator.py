@@ -69,7 +69,8 @@ class SimConfig:
         seed: seed of the simulator's random generator.
         device: torch device of the state and the observation.
         record_scenes: keep a CPU copy of every step's scene (LASIL learner states).
-        progress_window: route progress search window (+- route points around the last).
+        progress_window: at most this many route points ahead of the last progress are
+            searched per step (see :meth:`Simulator._update_progress`).
         waypoint_spacing: metres between waypoints; None takes the scene config's
             ``waypoint_spacing`` (or 1 m when it has none).
         memory_every: sample the process memory every this many steps (0: never).
@@ -324,14 +325,25 @@ class Simulator:
                 self.route_width.index_select(0, ri).view(n, self.n_wp),
                 self.route_edge.index_select(0, here))
 
-    def _update_progress(self, idx: torch.Tensor, pos: torch.Tensor) -> None:
-        """Nearest route point within +-progress_window of the last progress (vectorised)."""
-        w = self.cfg.progress_window
+    def _update_progress(self, idx: torch.Tensor, pos: torch.Tensor, moved: torch.Tensor
+                         ) -> None:
+        """Advance the route progress of slots ``idx`` [N] to their new positions ``pos``.
+
+        The same rule as ``prepare`` (nearest route point, made non-decreasing): the nearest
+        route point among the last progress and the points ahead of it, at most
+        ``moved / route_ds + 3`` points ahead (``moved`` [N] = distance driven this step, m)
+        and never more than ``progress_window``. Bounding the search by the distance driven
+        keeps the progress from jumping to a later part of the route that passes close by
+        (a U-turn, a loop round a block); never going back matches the cache's ``prog``.
+        """
+        w = int(self.cfg.progress_window)
         prog, rlen, roff = self.prog[idx], self.route_len[idx], self.route_off[idx]
-        cand = prog[:, None] + torch.arange(-w, w + 1, device=idx.device)[None, :]
-        cand = torch.minimum(cand.clamp_min(0), rlen[:, None] - 1)
+        k = torch.arange(0, w + 1, device=idx.device)
+        cand = torch.minimum(prog[:, None] + k[None, :], rlen[:, None] - 1)
         pts = self.route_xy.index_select(0, (roff[:, None] + cand).flatten())
         d = (pts.view(*cand.shape, 2) - pos[:, None, :]).square().sum(-1)
+        reach = torch.ceil(moved / float(self.period.route_ds)) + 3.0
+        d = torch.where(k[None, :].to(d.dtype) <= reach[:, None], d, torch.full_like(d, math.inf))
         self.prog[idx] = cand.gather(1, d.argmin(dim=1, keepdim=True)).squeeze(1)
 
     def _past_route_end(self, idx: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
@@ -524,8 +536,9 @@ class Simulator:
         self.hist[idx] = torch.cat([self.hist[idx, 1:], new[:, None]], dim=1)
         self.hist_mask[idx] = torch.cat(
             [self.hist_mask[idx, 1:], torch.ones_like(self.hist_mask[idx, :1])], dim=1)
-        self._update_progress(idx, new)
-        speed = (new - cur).norm(dim=1) / dt
+        moved = (new - cur).norm(dim=1)
+        self._update_progress(idx, new, moved)
+        speed = moved / dt
         still = torch.where(speed < cfg.stuck_speed, self.still_s[idx] + dt,
                             torch.zeros_like(speed))
         self.still_s[idx] = still
