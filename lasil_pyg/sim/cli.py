@@ -46,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--export", default="npz",
                         help=f"comma-separated subset of {','.join(EXPORTS)} (default npz)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch intra-op threads (0: torch's default); 1 is fastest for "
+                             "per-step graphs on small CPUs, as in `evaluate` and `demo`")
 
 
 def _exports(text: str) -> list[str]:
@@ -80,6 +83,10 @@ def run(args) -> int:
     from lasil_pyg.roads.network import RoadNetwork
     from lasil_pyg.sim.simulator import SimConfig, Simulator
 
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     exports = _exports(args.export)
     cache = Cache(args.cache)
     period = cache.period(args.period)
