@@ -7,7 +7,13 @@ it measures, after a warm-up:
 - samples/s (scenes per second) and s per 1,000 training steps, rollout callback off;
 - the same with :class:`LearnerRolloutCallback` on at the paper schedule (refill every 50
   steps with 50 simulation steps), and the rollout's share of the training wall time;
-- peak resident memory of the process.
+- peak resident memory of the process (every measurement runs in a fresh process).
+
+A *sample* is one scene (the authors' unit: their 3.3 samples/s are 4 scenes per 1.21 s
+step). Paper-config scenes are whole toy-road scenes of ``--agents`` +- 10% vehicles (mean
+about 515; steps with fewer vehicles are not drawn) and the learner rollouts start where the
+road is that full, so the learner VAE term sees scenes of the same size. Wall and process CPU
+time are both reported: the machine is shared, and the load average is printed.
 
 Reference (the authors' implementation, 4 scenes of ~515 agents, width 512, 2 cores):
 1.21 s per training step without its rollout (3.3 samples/s), 19.5 s with the rollout it runs
@@ -19,11 +25,15 @@ scene holds about ``--agents`` vehicles. Usage::
 
     python benchmarks/bench_training.py                 # both configs
     python benchmarks/bench_training.py --only demo --steps 150
+    python benchmarks/bench_training.py --only paper --precision bf16-mixed
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
+import multiprocessing as mp
+import os
 import resource
 import sys
 import tempfile
@@ -54,12 +64,14 @@ class StepTimer(Callback):
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
         if trainer.global_step == self.warmup and self.t0 is None:
             self.t0 = time.perf_counter()
+            self.c0 = time.process_time()
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
         if self.t0 is not None:
             self.steps += 1
             self.agents += int(batch.num_nodes)
             self.t1 = time.perf_counter()
+            self.c1 = time.process_time()
 
 
 def peak_mb() -> float:
@@ -67,27 +79,33 @@ def peak_mb() -> float:
 
 
 def run(cache: str, *, hidden: int, crop, max_agents, batch: int, steps: int, warmup: int,
-        rollout: bool, rollout_every: int, rollout_steps: int) -> dict:
+        rollout: bool, rollout_every: int, rollout_steps: int, min_agents: int = 2,
+        min_start_step: int | None = None, threads: int = 2, precision: str = "32-true",
+        num_workers: int = 0) -> dict:
+    torch.set_num_threads(threads)
     pl.seed_everything(0)
     m = LASILModule(variant="lasil", hidden=hidden, buffer_capacity=4 * rollout_steps)
     dm = PneumaDataModule(cache, batch_size=batch, crop_radius=crop, max_agents=max_agents,
-                          val_max_scenes=1)
+                          val_max_scenes=1, min_agents=min_agents, num_workers=num_workers)
     timer = StepTimer(warmup)
     cbs: list = [timer]
     roll = None
     if rollout:
-        roll = LearnerRolloutCallback(every_n_steps=rollout_every, rollout_steps=rollout_steps)
+        roll = LearnerRolloutCallback(every_n_steps=rollout_every, rollout_steps=rollout_steps,
+                                      min_start_step=min_start_step)
         cbs.append(roll)
     else:
         # the learner term still needs a buffer: one rollout before timing, then none
-        roll0 = LearnerRolloutCallback(every_n_steps=10**9, rollout_steps=rollout_steps)
+        roll0 = LearnerRolloutCallback(every_n_steps=10**9, rollout_steps=rollout_steps,
+                                       min_start_step=min_start_step)
         cbs.append(roll0)
     t = pl.Trainer(max_steps=warmup + steps, accelerator="cpu", logger=False,
                    enable_checkpointing=False, limit_val_batches=0, callbacks=cbs,
-                   enable_progress_bar=False, enable_model_summary=False)
+                   enable_progress_bar=False, enable_model_summary=False, precision=precision)
     t.fit(m, dm)
     wall = timer.t1 - timer.t0
     out = {"steps": timer.steps, "wall_s": wall, "s_per_step": wall / timer.steps,
+           "cpu_s_per_step": (timer.c1 - timer.c0) / timer.steps,
            "samples_per_s": batch * timer.steps / wall,
            "agents_per_step": timer.agents / timer.steps, "peak_mb": peak_mb()}
     if roll is not None:
@@ -97,51 +115,73 @@ def run(cache: str, *, hidden: int, crop, max_agents, batch: int, steps: int, wa
     return out
 
 
+def run_isolated(cache: str, **kwargs) -> dict:
+    """:func:`run` in a fresh process (its own peak memory, no state left by earlier runs)."""
+    with cf.ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as ex:
+        return ex.submit(run, cache, **kwargs).result()
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", choices=["demo", "paper"], default=None)
     ap.add_argument("--steps", type=int, default=100, help="timed steps per measurement")
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--agents", type=int, default=515, help="agents per whole scene (paper)")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument("--precision", default="32-true",
+                    help="Lightning precision (32-true, bf16-mixed)")
+    ap.add_argument("--num-workers", type=int, default=0, help="data loader workers")
+    ap.add_argument("--rollout", choices=["both", "off", "on"], default="both")
     args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
     tmp = tempfile.mkdtemp(prefix="bench_training_")
-    # 1 km toy road: a vehicle stays ~250 steps, so ~n_vehicles * 250 / 660 are active at once
-    cache = str(make_toy_cache(tmp, n_train=1, n_test=1, n_vehicles=int(args.agents * 2.7),
+    # 1 km toy road: vehicles enter uniformly over the first 660 steps and stay ~250 steps,
+    # so the count ramps up for ~250 steps, then holds at about n_vehicles * 250 / 660
+    cache = str(make_toy_cache(tmp, n_train=1, n_test=1, n_vehicles=int(args.agents * 2.5),
                                n_total_steps=700, length=1000.0, seed=0))
     from lasil_pyg.data.cache import Cache
 
     p = Cache(cache).period("toy0")
     counts = active_counts(p)
+    full = int(0.9 * args.agents)
+    ok = counts >= full
+    plateau = int(np.argmax(ok))
     print(f"cache: {tmp}, active vehicles per step: median {int(np.median(counts))}, "
-          f"max {counts.max()}  (torch threads {torch.get_num_threads()})")
+          f"max {counts.max()}; paper scenes: steps with >= {full} vehicles "
+          f"(mean {counts[ok].mean():.0f}), rollouts from step {plateau}")
+    print(f"torch {torch.__version__}, threads {args.threads}, precision {args.precision}, "
+          f"loader workers {args.num_workers}, {os.cpu_count()} CPUs, load average "
+          f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}", flush=True)
+    common = dict(threads=args.threads, precision=args.precision,
+                  num_workers=args.num_workers, min_start_step=plateau)
     configs = {
         "demo": dict(hidden=128, crop=60.0, max_agents=48, batch=4),
-        "paper": dict(hidden=512, crop=None, max_agents=args.agents, batch=4),
+        "paper": dict(hidden=512, crop=None, max_agents=None, batch=4, min_agents=full),
     }
     rows = []
     for name, c in configs.items():
         if args.only and name != args.only:
             continue
-        for rollout in (False, True):
-            r = run(cache, **c, steps=args.steps, warmup=args.warmup, rollout=rollout,
-                    rollout_every=50, rollout_steps=50)
+        modes = {"both": (False, True), "off": (False,), "on": (True,)}[args.rollout]
+        for rollout in modes:
+            r = run_isolated(cache, **c, **common, steps=args.steps, warmup=args.warmup,
+                             rollout=rollout, rollout_every=50, rollout_steps=50)
             r.update(config=name, rollout=rollout)
             rows.append(r)
             extra = (f", rollout {r['rollout_s']:.1f} s over {r['refills']} refills = "
                      f"{100 * r['rollout_share']:.1f}% of training" if rollout else "")
             print(f"{name:5s} rollout={'on ' if rollout else 'off'}: "
-                  f"{r['samples_per_s']:.2f} samples/s, {1000 * r['s_per_step']:.0f} s/1000 steps, "
-                  f"{r['agents_per_step']:.0f} agents/step, peak {r['peak_mb']:.0f} MB{extra}",
+                  f"{r['samples_per_s']:.2f} samples/s, {1000 * r['s_per_step']:.0f} s/1000 steps "
+                  f"(CPU {r['cpu_s_per_step']:.3f} s/step), {r['agents_per_step']:.0f} "
+                  f"agents/step, peak {r['peak_mb']:.0f} MB{extra}; load "
+                  f"{os.getloadavg()[0]:.2f}",
                   flush=True)
     for r in rows:
         if r["config"] == "paper" and not r["rollout"]:
             print(f"paper, no rollout: {r['samples_per_s'] / AUTHORS_SAMPLES_PER_S:.2f}x the "
                   f"authors' {AUTHORS_SAMPLES_PER_S} samples/s (target >= 3x); "
                   f"{r['s_per_step']:.3f} s/step vs {AUTHORS_S_PER_STEP}")
-        if r["rollout"]:
-            off = next(o for o in rows if o["config"] == r["config"] and not o["rollout"])
+        off = next((o for o in rows if o["config"] == r["config"] and not o["rollout"]), None)
+        if r["rollout"] and off is not None:
             per = r["rollout_s"] / max(1, r["refills"])
             steady = per / (50 * off["s_per_step"] + per)
             print(f"{r['config']}: {per:.2f} s per refill (50 sim steps); steady-state share at "

@@ -231,7 +231,14 @@ class EGATConv(MessagePassing):
         if not torch.jit.is_scripting():  # explainers hook into message(): use propagate
             fused = fused and not self._explain
         if fused and isinstance(edge_index, Tensor) and edge_index.layout == torch.strided:
-            out = self._fused_aggregate(edge_index, h_src, h_dst, edge_attr, alpha)
+            autocast = False
+            if not torch.jit.is_scripting():
+                autocast = _autocast_on(h_src)
+            if autocast:
+                out = self._fused_aggregate_full_precision(edge_index, h_src, h_dst,
+                                                           edge_attr, alpha)
+            else:
+                out = self._fused_aggregate(edge_index, h_src, h_dst, edge_attr, alpha)
         else:
             h_edge: OptTensor = None
             if self.lin_edge is not None and edge_attr is not None:
@@ -264,6 +271,18 @@ class EGATConv(MessagePassing):
         alpha = softmax(alpha, index, ptr, dim_size)
         alpha = F.dropout(alpha, p=self.dropout, training=self.training)
         return alpha
+
+    def _fused_aggregate_full_precision(self, edge_index: Tensor, h_src: Tensor,
+                                        h_dst: Tensor, edge_attr: OptTensor,
+                                        alpha: Tensor) -> Tensor:
+        """:meth:`_fused_aggregate` under autocast (e.g. ``bf16-mixed``): the matmuls before
+        it ran in low precision, the (cheap) aggregation runs in the attention weights'
+        precision with autocast off, so every sum and scatter sees one dtype."""
+        dt = torch.promote_types(h_src.dtype, alpha.dtype)
+        with torch.autocast(h_src.device.type, enabled=False):
+            return self._fused_aggregate(
+                edge_index, h_src.to(dt), h_dst.to(dt),
+                None if edge_attr is None else edge_attr.to(dt), alpha.to(dt))
 
     def _fused_aggregate(self, edge_index: Tensor, h_src: Tensor, h_dst: Tensor,
                          edge_attr: OptTensor, alpha: Tensor) -> Tensor:
@@ -314,6 +333,10 @@ class EGATConv(MessagePassing):
                 f"edge_dim={self.edge_dim}, heads={self.heads})")
 
 
+def _autocast_on(x: Tensor) -> bool:
+    return torch.is_autocast_enabled(x.device.type)
+
+
 def _merge_ok(conv: EGATConv) -> bool:
     """Whether ``lin_src``, ``lin_dst`` and the attention vectors can share one matmul (fused
     mode, materialised weights: not lazily initialised)."""
@@ -325,30 +348,72 @@ def _merge_ok(conv: EGATConv) -> bool:
 
 def _csr_ok(dst: Tensor, heads: int, h_src: Tensor, alpha: Tensor) -> bool:
     """Whether :meth:`EGATConv._fused_aggregate` may use a CSR sparse-dense product: one
-    head, no autograd, edges sorted by target (as scene graphs are), float32/64."""
+    head, edges sorted by target (as scene graphs are), float32/64 (with autograd through
+    :class:`_CSRAggregate`)."""
     if heads != 1 or dst.numel() == 0 or h_src.dtype not in (torch.float32, torch.float64):
         return False
-    if torch.is_grad_enabled() and (h_src.requires_grad or alpha.requires_grad):
+    if alpha.dtype != h_src.dtype:
         return False
     return bool((dst[1:] >= dst[:-1]).all())
+
+
+def _csr(ptr: Tensor, col: Tensor, values: Tensor, shape: tuple[int, int]) -> Tensor:
+    with warnings.catch_warnings():  # "sparse CSR support is in beta"
+        warnings.simplefilter("ignore")
+        return torch.sparse_csr_tensor(ptr, col, values, shape, dtype=values.dtype,
+                                       device=values.device, check_invariants=False)
+
+
+class _CSRAggregate(torch.autograd.Function):
+    r"""``out = base + A h`` with ``A[dst_e, src_e] = alpha_e`` (target-sorted edges) as a
+    CSR sparse-dense ``addmm``, and its backward without any ``[E, C]`` tensor:
+    ``d alpha_e = <g_{dst_e}, h_{src_e}>`` (sampled dense-dense product on A's pattern),
+    ``d h = A^T g`` (CSR of the transposed edges), ``d base = g``.
+
+    Shapes: src, dst [E]; alpha [E]; h [N_s, C]; base [N_t, C] -> [N_t, C].
+    """
+
+    @staticmethod
+    def forward(ctx, src: Tensor, dst: Tensor, alpha: Tensor, h: Tensor,
+                base: Tensor) -> Tensor:
+        n_dst, n_src = base.size(0), h.size(0)
+        ptr = torch._convert_indices_from_coo_to_csr(dst, n_dst)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            out = torch.addmm(base, _csr(ptr, src, alpha, (n_dst, n_src)), h)
+        ctx.save_for_backward(src, dst, alpha, h, ptr)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        src, dst, alpha, h, ptr = ctx.saved_tensors
+        n_dst, n_src = grad.size(0), h.size(0)
+        g_alpha = g_h = None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            if ctx.needs_input_grad[2]:
+                pattern = _csr(ptr, src, torch.zeros_like(alpha), (n_dst, n_src))
+                g_alpha = torch.sparse.sampled_addmm(pattern, grad, h.t(), beta=0.0).values()
+            if ctx.needs_input_grad[3]:
+                perm = torch.argsort(src, stable=True)
+                t_ptr = torch._convert_indices_from_coo_to_csr(src[perm], n_src)
+                g_h = _csr(t_ptr, dst[perm], alpha[perm], (n_src, n_dst)) @ grad
+        g_base = grad if ctx.needs_input_grad[4] else None
+        return None, None, g_alpha, g_h, g_base
 
 
 def _csr_aggregate(src: Tensor, dst: Tensor, alpha: Tensor, h_src: Tensor,
                    base: Tensor) -> Tensor:
     """``base_i + sum_j alpha_ij h_j`` as one CSR sparse-dense ``addmm``: the attention
-    matrix ``[N_t, N_s]`` built from target-sorted edges, no ``[E, C]`` message tensor.
+    matrix ``[N_t, N_s]`` built from target-sorted edges, no ``[E, C]`` message tensor
+    (forward and backward, see :class:`_CSRAggregate`).
 
     Shapes: src, dst [E] (dst sorted), alpha [E, 1], h_src [N_s, 1, C], base [N_t, 1, C]
     -> [N_t, 1, C].
     """
     n_dst, n_src = base.size(0), h_src.size(0)
-    ptr = torch._convert_indices_from_coo_to_csr(dst, n_dst)
-    with warnings.catch_warnings():  # "sparse CSR support is in beta"
-        warnings.simplefilter("ignore")
-        adj = torch.sparse_csr_tensor(ptr, src, alpha.view(-1), (n_dst, n_src),
-                                      dtype=alpha.dtype, device=alpha.device,
-                                      check_invariants=False)
-        out = torch.addmm(base.reshape(n_dst, -1), adj, h_src.reshape(n_src, -1))
+    out = _CSRAggregate.apply(src, dst, alpha.reshape(-1), h_src.reshape(n_src, -1),
+                              base.reshape(n_dst, -1))
     return out.view(n_dst, 1, -1)
 
 
@@ -479,7 +544,8 @@ class EGAT(torch.nn.Module):
         for conv, norm, takes_edge in zip(self.convs, self.norms, self._edge_aware):
             h = conv(h, edge_index, edge_attr) if takes_edge else conv(h, edge_index)
             h = norm(self.dropout(self.act(h)))
-        return self.head(h)
+        # under autocast the head returns low precision: losses get the input's dtype
+        return self.head(h).to(x.dtype)
 
     def __repr__(self) -> str:
         return (f"{self.__class__.__name__}({self.in_dim}, {self.hidden}, {self.out_dim}, "

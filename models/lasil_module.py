@@ -49,6 +49,28 @@ _SHAPE_KEYS = ("variant", "hidden", "latent_dim", "num_layers", "conv", "n_past"
                "n_waypoints", "edge_heading")
 
 
+def _merge_scenes(expert: Batch, learner: Batch | None):
+    """Expert and learner scenes as one disjoint graph (expert agents first) carrying the
+    attributes the VAE reads: ``past``, ``past_mask``, ``ctx``, ``edge_index``, ``edge_attr``."""
+    if learner is None:
+        return expert
+    from torch_geometric.data import Data
+
+    n_e = int(expert.past.shape[0])
+    return Data(past=torch.cat([expert.past, learner.past]),
+                past_mask=torch.cat([expert.past_mask, learner.past_mask]),
+                ctx=torch.cat([expert.ctx, learner.ctx]),
+                edge_index=torch.cat([expert.edge_index, learner.edge_index + n_e], dim=1),
+                edge_attr=torch.cat([expert.edge_attr, learner.edge_attr]),
+                num_nodes=n_e + int(learner.past.shape[0]))
+
+
+def _mean_terms(terms: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Per-agent VAE terms -> scalars averaged over the agents (0 without agents)."""
+    n = max(int(terms["kl"].shape[0]), 1)
+    return {k: v.sum() / n for k, v in terms.items() if k != "past_mean"}
+
+
 def _grad_norm(params) -> torch.Tensor | None:
     norms = [p.grad.detach().norm(2) for p in params if p.grad is not None]
     if not norms:
@@ -155,14 +177,18 @@ class LASILModule(pl.LightningModule):
         return self.vae is not None and self.hparams.vae_lambda > 0
 
     # ------------------------------------------------------------------ losses
-    def policy_input(self, batch: Batch, augment: bool = True, noise: bool = True) -> Batch:
+    def policy_input(self, batch: Batch, augment: bool = True, noise: bool = True,
+                     past: torch.Tensor | None = None) -> Batch:
         """The policy's view of an expert batch: VAE-augmented past (detached) and a freshly
-        perturbed origin (``origin_noise_std``); ``bc`` only re-perturbs."""
+        perturbed origin (``origin_noise_std``); ``bc`` only re-perturbs. ``past`` [N, P, 2]
+        (m) is an augmented past drawn already (:meth:`compute_losses` takes it from the
+        VAE's expert forward); it replaces the ``vae.augment`` call."""
         from lasil_pyg.scene import reframe
 
         std = float(self.hparams.origin_noise_std) if noise else 0.0
-        past = None
-        if augment and self.vae is not None:
+        if past is not None:
+            past = past.detach() if augment else None
+        elif augment and self.vae is not None:
             with torch.no_grad():
                 past = self.vae.augment(batch).detach()
         if past is None and std == 0.0:
@@ -181,18 +207,37 @@ class LASILModule(pl.LightningModule):
     def compute_losses(self, batch: Batch, learner: Batch | None = None,
                        augment: bool = True, noise: bool = True) -> dict[str, torch.Tensor]:
         """All loss terms (``loss`` = policy NLL + L_VAE) for an expert batch and an
-        optional learner batch."""
+        optional learner batch.
+
+        One VAE forward serves the whole step: the expert and learner scenes go through the
+        encoder and decoder as one disjoint graph (per-agent terms split afterwards, so each
+        loss is still averaged over its own agents), and the policy's augmented past is the
+        detached decoder mean of that forward's expert ``z ~ q(z | s_p, s_c)``, which is
+        exactly a :meth:`~lasil_pyg.models.vae.ContextConditionedVAE.augment` sample.
+        """
         out: dict[str, torch.Tensor] = {}
-        out["policy_nll"] = self.policy_nll(self.policy_input(batch, augment, noise))
-        loss = out["policy_nll"]
+        aug_past = None
+        vae_terms = None
         if self.vae is not None:
-            e = self.vae.loss(batch)
+            n_e = int(batch.past.shape[0])
+            terms = self.vae.loss_terms(_merge_scenes(batch, learner))
+            if augment:
+                mask = batch.past_mask.unsqueeze(-1).to(terms["past_mean"].dtype)
+                aug_past = (terms["past_mean"][:n_e] * mask).detach()
+            vae_terms = [_mean_terms({k: v[:n_e] for k, v in terms.items()})]
+            if learner is not None:
+                vae_terms.append(_mean_terms({k: v[n_e:] for k, v in terms.items()}))
+        out["policy_nll"] = self.policy_nll(self.policy_input(batch, augment, noise,
+                                                              past=aug_past))
+        loss = out["policy_nll"]
+        if vae_terms is not None:
+            e = vae_terms[0]
             out.update({f"vae_expert_{k}": v for k, v in e.items() if k not in ("recon_nll",
                                                                                "kl")})
             out["vae_expert_recon"], out["vae_expert_kl"] = e["recon_nll"], e["kl"]
             vae = e["recon_nll"] + e["kl"]
             if learner is not None:
-                lt = self.vae.loss(learner)
+                lt = vae_terms[1]
                 out.update({f"vae_learner_{k}": v for k, v in lt.items()
                             if k not in ("recon_nll", "kl")})
                 out["vae_learner_recon"], out["vae_learner_kl"] = lt["recon_nll"], lt["kl"]

@@ -126,17 +126,23 @@ class ContextConditionedVAE(_PastVAE):
         x = torch.cat([z, normalise_ctx(data.ctx, self.layout)], dim=1)
         return self.decoder(x, data.edge_index, scene_edge_inputs(data.edge_attr))
 
-    def loss(self, data, past: Tensor | None = None, past_mask: Tensor | None = None,
-             generator: torch.Generator | None = None) -> dict[str, Tensor]:
-        """``dict(recon_nll, kl)`` scalars (see the module docstring for the units)."""
+    def loss_terms(self, data, past: Tensor | None = None, past_mask: Tensor | None = None,
+                   generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        """Per-agent terms of :meth:`loss`: ``recon_nll`` [N], ``kl`` [N], and ``past_mean``
+        [N, P, 2] (m): the decoder mean for this forward's ``z ~ q(z | s_p, s_c)``, i.e. an
+        :meth:`augment` sample (unmasked, not detached), so one forward serves both."""
         past = data.past if past is None else past
         past_mask = data.past_mask if past_mask is None else past_mask
         mu, logvar = self.encode(data, past, past_mask)
         z = self.reparameterise(mu, logvar, generator)
         mean, log_std = self.decode(z, data)
-        n = max(past.shape[0], 1)
-        recon = self._past_nll(mean, log_std, past, past_mask).sum() / n
-        return {"recon_nll": recon, "kl": kl_std_normal(mu, logvar).sum() / n}
+        return {"recon_nll": self._past_nll(mean, log_std, past, past_mask),
+                "kl": kl_std_normal(mu, logvar), "past_mean": mean}
+
+    def loss(self, data, past: Tensor | None = None, past_mask: Tensor | None = None,
+             generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        """``dict(recon_nll, kl)`` scalars (see the module docstring for the units)."""
+        return _mean_terms(self.loss_terms(data, past, past_mask, generator))
 
 
 class NaiveVAE(_PastVAE):
@@ -168,8 +174,10 @@ class NaiveVAE(_PastVAE):
         mean, log_std = out.chunk(2, dim=-1)
         return mean, log_std.clamp(_LOG_STD_MIN, _LOG_STD_MAX)
 
-    def loss(self, data, past: Tensor | None = None, past_mask: Tensor | None = None,
-             generator: torch.Generator | None = None) -> dict[str, Tensor]:
+    def loss_terms(self, data, past: Tensor | None = None, past_mask: Tensor | None = None,
+                   generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        """Per-agent terms of :meth:`loss` ([N] each) and ``past_mean`` [N, P, 2] (see
+        :meth:`ContextConditionedVAE.loss_terms`)."""
         past = data.past if past is None else past
         past_mask = data.past_mask if past_mask is None else past_mask
         mu, logvar = self.encode(data, past, past_mask)
@@ -180,9 +188,19 @@ class NaiveVAE(_PastVAE):
         log_std = out[:, 2 * P: 4 * P].view(-1, P, 2).clamp(_LOG_STD_MIN, _LOG_STD_MAX)
         c_mean, c_log_std = out[:, 4 * P:].chunk(2, dim=-1)
         c_log_std = c_log_std.clamp(_LOG_STD_MIN, _LOG_STD_MAX)
-        n = max(past.shape[0], 1)
-        rp = self._past_nll(mean * POS_SCALE_M, log_std + math.log(POS_SCALE_M), past,
-                            past_mask).sum() / n
-        rc = gaussian_nll(normalise_ctx(data.ctx, self.layout), c_mean, c_log_std).sum() / n
+        mean_m = mean * POS_SCALE_M
+        rp = self._past_nll(mean_m, log_std + math.log(POS_SCALE_M), past, past_mask)
+        rc = gaussian_nll(normalise_ctx(data.ctx, self.layout), c_mean, c_log_std).sum(-1)
         return {"recon_nll": rp + rc, "recon_past": rp, "recon_ctx": rc,
-                "kl": kl_std_normal(mu, logvar).sum() / n}
+                "kl": kl_std_normal(mu, logvar), "past_mean": mean_m}
+
+    def loss(self, data, past: Tensor | None = None, past_mask: Tensor | None = None,
+             generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        return _mean_terms(self.loss_terms(data, past, past_mask, generator))
+
+
+def _mean_terms(terms: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Per-agent terms -> scalars averaged over agents (0 without agents); drops
+    ``past_mean``."""
+    n = max(terms["kl"].shape[0], 1)
+    return {k: v.sum() / n for k, v in terms.items() if k != "past_mean"}

@@ -192,3 +192,14 @@ def test_fused_aggregation_matches_propagate(heads):
     conv.fused = True
     with torch.inference_mode():
         assert torch.allclose(conv(x.detach(), ei, ea), ref.detach(), atol=1e-5)
+
+
+def test_egatconv_gradcheck_sorted_single_head():
+    """The CSR aggregation (single head, target-sorted edges) has its own backward."""
+    x, ei, ea = tiny_graph(dtype=torch.float64)
+    order = torch.argsort(ei[1], stable=True)
+    ei, ea = ei[:, order], ea[order]
+    conv = EGATConv(8, 3, edge_dim=3, heads=1).double()
+    x.requires_grad_()
+    ea.requires_grad_()
+    assert torch.autograd.gradcheck(lambda a, b: conv(a, ei, b), (x, ea))
