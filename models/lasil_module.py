@@ -92,6 +92,8 @@ class LASILModule(pl.LightningModule):
         weight_decay: Adam weight decay.
         vae_lambda: weight ``lambda`` of the learner VAE term (1 in the paper).
         origin_noise_std: std (m) of the frame-origin noise re-drawn for the policy input.
+        augment_prob: share of expert agents whose past the policy sees VAE-augmented (the
+            rest see their recorded past); 1.0, the paper's procedure, augments every agent.
         n_past, n_future, n_waypoints, waypoint_spacing, radius, max_neighbors, self_loop,
             edge_heading: the :class:`~lasil_pyg.scene.SceneConfig` (:attr:`scene_cfg`).
         project, lqr, sample: simulator post-processing switches (:attr:`sim_cfg`): road
@@ -117,6 +119,7 @@ class LASILModule(pl.LightningModule):
         weight_decay: float = 0.0,
         vae_lambda: float = 1.0,
         origin_noise_std: float = 2.0,
+        augment_prob: float = 1.0,
         n_past: int = 10,
         n_future: int = 10,
         n_waypoints: int = 30,
@@ -140,6 +143,8 @@ class LASILModule(pl.LightningModule):
         if not (origin_noise_std >= 0 and math.isfinite(origin_noise_std)):
             raise ValueError(f"model.origin_noise_std must be finite and >= 0, got "
                              f"{origin_noise_std}")
+        if not 0.0 <= augment_prob <= 1.0:
+            raise ValueError(f"model.augment_prob must be in [0, 1], got {augment_prob}")
         self.save_hyperparameters()
         from lasil_pyg.models.policy import GaussianPolicy
         from lasil_pyg.scene import SceneConfig
@@ -191,6 +196,12 @@ class LASILModule(pl.LightningModule):
         elif augment and self.vae is not None:
             with torch.no_grad():
                 past = self.vae.augment(batch).detach()
+        prob = float(self.hparams.get("augment_prob", 1.0))
+        if past is not None and prob < 1.0:
+            # Bernoulli per agent, reproducible per step (same generator rule as the learner batch)
+            u = torch.rand(past.shape[0], generator=self._learner_generator()).to(past.device)
+            keep_aug = (u < prob).view(-1, 1, 1)
+            past = torch.where(keep_aug, past, batch.past)
         if past is None and std == 0.0:
             return batch
         return reframe(batch, std, past=past)

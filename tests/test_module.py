@@ -133,3 +133,20 @@ def test_bad_hparams():
         LASILModule(variant="gail")
     with pytest.raises(ValueError, match="origin_noise_std"):
         LASILModule(variant="bc", origin_noise_std=-1.0)
+
+
+def test_augment_prob_zero_gives_recorded_past():
+    """augment_prob=0: the policy sees the recorded past (only the origin is re-drawn)."""
+    from lasil_pyg.data.toy import make_toy_period
+    from lasil_pyg.scene import SceneConfig, scene_from_period
+
+    period, _ = make_toy_period(n_vehicles=12, n_total_steps=80)
+    scene = scene_from_period(period, 40, SceneConfig())
+    torch.manual_seed(0)
+    none = LASILModule(variant="lasil", hidden=16, origin_noise_std=0.0, augment_prob=0.0)
+    out = none.policy_input(scene)
+    assert torch.equal(out.past, scene.past)
+    full = LASILModule(variant="lasil", hidden=16, origin_noise_std=0.0, augment_prob=1.0)
+    assert not torch.allclose(full.policy_input(scene).past, scene.past)
+    with pytest.raises(ValueError, match="augment_prob"):
+        LASILModule(variant="lasil", hidden=16, augment_prob=1.5)
