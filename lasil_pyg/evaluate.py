@@ -350,7 +350,9 @@ def is_synthetic(cache) -> bool:
     """True when the cache was prepared from synthetic (``lasil-pyg synth``) data."""
     extra = getattr(cache.manifest, "extra", {}) or {}
     # prepare scores map matching against ground truth only for synthetic data sets
-    return bool(extra.get("synthetic")) or "matching" in extra
+    if "synthetic" in extra:
+        return bool(extra["synthetic"])
+    return "matching" in extra  # caches prepared before the flag existed
 
 
 def load_area(net, path: str | None) -> list[str] | None:

@@ -41,6 +41,7 @@ def test_cache_contents(tiny, prepared):
     raw = sorted(p.stem for p in (tiny / "raw").glob("*.csv"))
     assert cache.period_ids() == raw
     assert cache.network_path.is_file()
+    assert manifest.extra["synthetic"] is True  # raw files came from `lasil-pyg synth`
     # first period of the first day excluded, last day is the test day
     assert manifest.split("excluded") == [raw[0]]
     assert set(manifest.split("test")) == {r for r in raw if r.startswith(raw[-1][:8])}

@@ -477,7 +477,9 @@ def _write_manifest(out: Path, files: list[Path], net_name: str, test_days: int,
         seconds[f.stem] = round(s.get("seconds", 0.0), 3)
         cpu[f.stem] = round(s.get("cpu_seconds", 0.0), 3)
     extra: dict = {"seconds_per_period": seconds, "cpu_seconds_per_period": cpu,
-                   "rules": asdict(PrepareRules())}
+                   "rules": asdict(PrepareRules()),
+                   # raw files written by `lasil-pyg synth` (labels every result "synthetic")
+                   "synthetic": str(meta.get("format", "")).startswith("lasil-pyg synthetic")}
     if tp + fp + fn:
         extra["matching"] = {"edge_precision": tp / max(tp + fp, 1),
                              "edge_recall": tp / max(tp + fn, 1)}
