@@ -436,7 +436,8 @@ def prepare(raw_dir: str | Path, net_path: str | Path, out_dir: str | Path, work
             for _ in pool.imap_unordered(_run_job, jobs):
                 bar.update(1)
     bar.close()
-    return _write_manifest(out, files, net_name, test_days, keep_first_period)
+    return _write_manifest(out, files, net_name, test_days, keep_first_period,
+                           synthetic=str(meta.get("format", "")).startswith("lasil-pyg synthetic"))
 
 
 def _progress(total: int, done: int, enabled: bool):
@@ -456,7 +457,7 @@ def _progress(total: int, done: int, enabled: bool):
 
 
 def _write_manifest(out: Path, files: list[Path], net_name: str, test_days: int,
-                    keep_first_period: bool) -> CacheManifest:
+                    keep_first_period: bool, synthetic: bool = False) -> CacheManifest:
     splits = assign_splits([f.stem for f in files], test_days, keep_first_period)
     periods, dropped = [], {}
     tp = fp = fn = 0
@@ -479,7 +480,7 @@ def _write_manifest(out: Path, files: list[Path], net_name: str, test_days: int,
     extra: dict = {"seconds_per_period": seconds, "cpu_seconds_per_period": cpu,
                    "rules": asdict(PrepareRules()),
                    # raw files written by `lasil-pyg synth` (labels every result "synthetic")
-                   "synthetic": str(meta.get("format", "")).startswith("lasil-pyg synthetic")}
+                   "synthetic": synthetic}
     if tp + fp + fn:
         extra["matching"] = {"edge_precision": tp / max(tp + fp, 1),
                              "edge_recall": tp / max(tp + fn, 1)}
