@@ -23,6 +23,8 @@ import torch
 from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_only
 
+from lasil_pyg.callbacks.validation import validation_due
+
 
 def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().float().cpu().numpy()
@@ -56,10 +58,7 @@ class TrajectoryFigureCallback(Callback):
         return Path(base) / "figures"
 
     def on_validation_epoch_end(self, trainer: pl.Trainer, pl_module) -> None:
-        if trainer.sanity_checking:
-            return
-        self.n_validations += 1
-        if (self.n_validations - 1) % self.every_n_validations:
+        if not validation_due(self, trainer):
             return
         self._draw(trainer, pl_module)
 

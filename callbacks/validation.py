@@ -38,6 +38,15 @@ def rollout_scores(rollout, period, surface) -> dict[str, float]:
     return out
 
 
+def validation_due(callback, trainer: pl.Trainer) -> bool:
+    """Count a (non-sanity) validation epoch on ``callback.n_validations``; True on the 1st,
+    (n+1)-th, (2n+1)-th ... of them (n = ``callback.every_n_validations``)."""
+    if trainer.sanity_checking:
+        return False
+    callback.n_validations += 1
+    return (callback.n_validations - 1) % callback.every_n_validations == 0
+
+
 class ClosedLoopValidationCallback(Callback):
     """Closed-loop rollouts on validation periods, logging realism metrics.
 
@@ -70,10 +79,7 @@ class ClosedLoopValidationCallback(Callback):
         return out
 
     def on_validation_epoch_end(self, trainer: pl.Trainer, pl_module) -> None:
-        if trainer.sanity_checking:
-            return
-        self.n_validations += 1
-        if (self.n_validations - 1) % self.every_n_validations:
+        if not validation_due(self, trainer):
             return
         dm = trainer.datamodule
         periods = list(getattr(dm, "val_periods", None) or [])

@@ -40,9 +40,32 @@ def kl_std_normal(mu: Tensor, logvar: Tensor) -> Tensor:
 class _PastVAE(torch.nn.Module):
     """Shared pieces: encoder, reparameterisation, KL, masked past reconstruction, augment."""
 
-    layout: FeatureLayout
-    latent_dim: int
-    encoder: EGAT
+    def __init__(self, hidden: int = 128, latent_dim: int = 8, num_layers: int = 1,
+                 conv: str = "egat", conv_kwargs: dict | None = None,
+                 layout: FeatureLayout = LAYOUT, mlp_layers: int = 2, dropout: float = 0.0,
+                 norm: bool = False):
+        super().__init__()
+        self.layout, self.latent_dim = layout, latent_dim
+        kw = dict(num_layers=num_layers, conv=conv, conv_kwargs=conv_kwargs,
+                  mlp_layers=mlp_layers, dropout=dropout, norm=norm)
+        self.encoder = EGAT(layout.past_dim + layout.ctx_dim, hidden, 2 * latent_dim,
+                            layout.edge_dim, **kw)
+        dec_in, dec_out = self._decoder_dims(layout, latent_dim)
+        self.decoder = EGAT(dec_in, hidden, dec_out, layout.edge_dim, **kw)
+
+    @staticmethod
+    def _decoder_dims(layout: FeatureLayout, latent_dim: int) -> tuple[int, int]:
+        """(input width, output width) of the decoder EGAT."""
+        raise NotImplementedError
+
+    def loss_terms(self, data, past: Tensor | None = None, past_mask: Tensor | None = None,
+                   generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        raise NotImplementedError
+
+    def loss(self, data, past: Tensor | None = None, past_mask: Tensor | None = None,
+             generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        """``dict(recon_nll, kl, ...)`` scalars averaged over agents (units: module docstring)."""
+        return _mean_terms(self.loss_terms(data, past, past_mask, generator))
 
     def encode(self, data, past: Tensor | None = None,
                past_mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -109,18 +132,10 @@ class ContextConditionedVAE(_PastVAE):
         mean, log_std [N, P, 2]; augment(data) -> [N, P, 2]
     """
 
-    def __init__(self, hidden: int = 128, latent_dim: int = 8, num_layers: int = 1,
-                 conv: str = "egat", conv_kwargs: dict | None = None,
-                 layout: FeatureLayout = LAYOUT, mlp_layers: int = 2, dropout: float = 0.0,
-                 norm: bool = False):
-        super().__init__()
-        self.layout, self.latent_dim = layout, latent_dim
-        kw = dict(num_layers=num_layers, conv=conv, conv_kwargs=conv_kwargs,
-                  mlp_layers=mlp_layers, dropout=dropout, norm=norm)
-        self.encoder = EGAT(layout.past_dim + layout.ctx_dim, hidden, 2 * latent_dim,
-                            layout.edge_dim, **kw)
-        self.decoder = EGAT(latent_dim + layout.ctx_dim, hidden, 4 * layout.n_past,
-                            layout.edge_dim, **kw)
+    @staticmethod
+    def _decoder_dims(layout: FeatureLayout, latent_dim: int) -> tuple[int, int]:
+        # decoder sees (z, s_c); outputs mean and log-std of the past
+        return latent_dim + layout.ctx_dim, 4 * layout.n_past
 
     def _decode_raw(self, z: Tensor, data) -> Tensor:
         x = torch.cat([z, normalise_ctx(data.ctx, self.layout)], dim=1)
@@ -139,10 +154,6 @@ class ContextConditionedVAE(_PastVAE):
         return {"recon_nll": self._past_nll(mean, log_std, past, past_mask),
                 "kl": kl_std_normal(mu, logvar), "past_mean": mean}
 
-    def loss(self, data, past: Tensor | None = None, past_mask: Tensor | None = None,
-             generator: torch.Generator | None = None) -> dict[str, Tensor]:
-        """``dict(recon_nll, kl)`` scalars (see the module docstring for the units)."""
-        return _mean_terms(self.loss_terms(data, past, past_mask, generator))
 
 
 class NaiveVAE(_PastVAE):
@@ -152,18 +163,10 @@ class NaiveVAE(_PastVAE):
     ``loss`` additionally returns ``recon_past`` and ``recon_ctx`` (``recon_nll`` = their sum).
     """
 
-    def __init__(self, hidden: int = 128, latent_dim: int = 8, num_layers: int = 1,
-                 conv: str = "egat", conv_kwargs: dict | None = None,
-                 layout: FeatureLayout = LAYOUT, mlp_layers: int = 2, dropout: float = 0.0,
-                 norm: bool = False):
-        super().__init__()
-        self.layout, self.latent_dim = layout, latent_dim
-        kw = dict(num_layers=num_layers, conv=conv, conv_kwargs=conv_kwargs,
-                  mlp_layers=mlp_layers, dropout=dropout, norm=norm)
-        self.encoder = EGAT(layout.past_dim + layout.ctx_dim, hidden, 2 * latent_dim,
-                            layout.edge_dim, **kw)
-        self.decoder = EGAT(latent_dim, hidden, 4 * layout.n_past + 2 * layout.ctx_dim,
-                            layout.edge_dim, **kw)
+    @staticmethod
+    def _decoder_dims(layout: FeatureLayout, latent_dim: int) -> tuple[int, int]:
+        # decoder sees z only; outputs mean and log-std of the past and of the context
+        return latent_dim, 4 * layout.n_past + 2 * layout.ctx_dim
 
     def _decode_raw(self, z: Tensor, data) -> Tensor:
         return self.decoder(z, data.edge_index, scene_edge_inputs(data.edge_attr))
@@ -194,9 +197,6 @@ class NaiveVAE(_PastVAE):
         return {"recon_nll": rp + rc, "recon_past": rp, "recon_ctx": rc,
                 "kl": kl_std_normal(mu, logvar), "past_mean": mean_m}
 
-    def loss(self, data, past: Tensor | None = None, past_mask: Tensor | None = None,
-             generator: torch.Generator | None = None) -> dict[str, Tensor]:
-        return _mean_terms(self.loss_terms(data, past, past_mask, generator))
 
 
 def _mean_terms(terms: dict[str, Tensor]) -> dict[str, Tensor]:
