@@ -66,6 +66,16 @@ PRESETS: dict[str, Preset] = {
         days=4, periods_per_day=2, period_minutes=5.0, warmup_s=120.0,
         step_length=0.4, frame_dt=0.4, veh_per_hour=4200.0,
     ),
+    # The results benchmark (issue 10): the town's network and demand with pNEUMA-length
+    # 15-minute periods, so the 800 s long-term protocol is not clipped; 6 days x 2 periods:
+    # 4 training days, one validation day (held out by the data module), one test day.
+    "bench": Preset(
+        name="bench",
+        grid=GridSpec(nx=7, ny=5, length=110.0, attach_length=80.0, tls_cycle=90,
+                      one_way_rows=(2,), one_way_cols=(3,)),
+        days=6, periods_per_day=2, period_minutes=15.0, warmup_s=120.0,
+        step_length=0.4, frame_dt=0.4, veh_per_hour=4200.0,
+    ),
     # 4 x 3 grid, 2 lights, tens of vehicles, 1-minute periods: seconds end to end (tests).
     "tiny": Preset(
         name="tiny",
