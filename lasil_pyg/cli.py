@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "baseline": ("lasil_pyg.baselines.cli", "calibrate, run and evaluate the SUMO/IDM baseline"),
     "whatif": ("lasil_pyg.whatif", "road-change experiment: density/speed change maps"),
     "demo": ("lasil_pyg.demo", "synthetic town end to end: synth, prepare, train, evaluate"),
+    "stats": ("lasil_pyg.stats", "realism table of raw pNEUMA folders: speeds, stops, jerk"),
 }
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 
