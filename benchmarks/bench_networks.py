@@ -8,6 +8,11 @@ its own; on CUDA the peak allocated memory is reported instead.
 
     python benchmarks/bench_networks.py                    # 4 x 1000 agents, hidden 512/128
     python benchmarks/bench_networks.py --agents 200 --repeats 2   # quick
+    python benchmarks/bench_networks.py --threads 1 --nets policy --hidden 512 \
+        --scenes 2 --agents 1030 --convs egat egat-propagate gatv2   # the conv layers
+
+``--convs``: ``egat`` (EGATConv's default node-level path), ``egat-propagate`` (EGATConv with
+``fused = False``: PyG's literal ``propagate``/``message``), ``gatv2`` (PyG's GATv2Conv).
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from lasil_pyg.models.policy import GaussianPolicy as _GP
 from lasil_pyg.scene import SceneConfig, build_scene
 
 NETS = {"policy": GaussianPolicy, "vae": ContextConditionedVAE, "naive_vae": NaiveVAE}
+CONVS = ("egat", "egat-propagate", "gatv2")
 
 
 def synthetic_scene(n: int, seed: int, cfg: SceneConfig):
@@ -50,7 +56,20 @@ def synthetic_scene(n: int, seed: int, cfg: SceneConfig):
                        future_world=traj[:, cfg.n_past:])
 
 
-def worker(net: str, hidden: int, agents: int, scenes: int, repeats: int, device: str) -> dict:
+def build_model(net: str, hidden: int, conv: str) -> torch.nn.Module:
+    """``NETS[net]`` with the graph convolution ``conv`` (one of ``CONVS``)."""
+    from lasil_pyg.models import EGATConv
+
+    model = NETS[net](hidden=hidden, conv="gatv2" if conv == "gatv2" else "egat")
+    if conv == "egat-propagate":
+        for m in model.modules():
+            if isinstance(m, EGATConv):
+                m.fused = False
+    return model
+
+
+def worker(net: str, hidden: int, agents: int, scenes: int, repeats: int, device: str,
+           conv: str = "egat") -> dict:
     cfg = SceneConfig()
     t0 = time.perf_counter()
     batch = Batch.from_data_list([synthetic_scene(agents, k, cfg) for k in range(scenes)])
@@ -58,7 +77,7 @@ def worker(net: str, hidden: int, agents: int, scenes: int, repeats: int, device
     batch = batch.to(device)
     base_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     torch.manual_seed(0)
-    model = NETS[net](hidden=hidden).to(device).train()
+    model = build_model(net, hidden, conv).to(device).train()
     n_params = sum(p.numel() for p in model.parameters())
 
     def step():
@@ -85,7 +104,7 @@ def worker(net: str, hidden: int, agents: int, scenes: int, repeats: int, device
         peak_mb = torch.cuda.max_memory_allocated() / 2 ** 20
     else:
         peak_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base_kb) / 1024
-    return {"net": net, "hidden": hidden, "nodes": batch.num_nodes,
+    return {"net": net, "conv": conv, "hidden": hidden, "nodes": batch.num_nodes,
             "edges": batch.edge_index.shape[1], "params": n_params,
             "fwd_bwd_ms": 1000 * float(np.median(times)), "peak_mb": peak_mb,
             "scene_build_ms": 1000 * build_s, "threads": torch.get_num_threads()}
@@ -97,40 +116,45 @@ def main() -> int:
     p.add_argument("--scenes", type=int, default=4)
     p.add_argument("--hidden", type=int, nargs="+", default=[512, 128])
     p.add_argument("--nets", nargs="+", default=["policy", "vae"], choices=sorted(NETS))
+    p.add_argument("--convs", nargs="+", default=["egat"], choices=CONVS,
+                   help="graph convolutions to time (default: EGATConv's default path)")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
-    p.add_argument("--worker", nargs=2, metavar=("NET", "HIDDEN"), help=argparse.SUPPRESS)
+    p.add_argument("--worker", nargs=3, metavar=("NET", "HIDDEN", "CONV"), help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     if a.worker:
         print(json.dumps(worker(a.worker[0], int(a.worker[1]), a.agents, a.scenes, a.repeats,
-                                a.device)))
+                                a.device, a.worker[2])))
         return 0
     print(f"device={a.device}  batch = {a.scenes} scenes x {a.agents} agents, "
           f"median of {a.repeats} forward+backward steps")
-    print(f"{'net':10s} {'hidden':>6s} {'params':>9s} {'edges':>7s} {'fwd+bwd ms':>11s} "
-          f"{'peak MB':>8s}")
+    print(f"{'net':10s} {'conv':14s} {'hidden':>6s} {'params':>9s} {'edges':>7s} "
+          f"{'fwd+bwd ms':>11s} {'peak MB':>8s}")
     rows = []
     for net in a.nets:
-        for h in a.hidden:
-            out = subprocess.run([sys.executable, __file__, "--worker", net, str(h),
-                                  "--agents", str(a.agents), "--scenes", str(a.scenes),
-                                  "--repeats", str(a.repeats), "--device", a.device,
-                                  "--threads", str(a.threads)],
-                                 capture_output=True, text=True, check=True)
-            r = json.loads(out.stdout.strip().splitlines()[-1])
-            rows.append(r)
-            print(f"{net:10s} {h:6d} {r['params']:9d} {r['edges']:7d} {r['fwd_bwd_ms']:11.1f} "
-                  f"{r['peak_mb']:8.1f}")
+        for conv in a.convs:
+            for h in a.hidden:
+                out = subprocess.run([sys.executable, __file__, "--worker", net, str(h), conv,
+                                      "--agents", str(a.agents), "--scenes", str(a.scenes),
+                                      "--repeats", str(a.repeats), "--device", a.device,
+                                      "--threads", str(a.threads)],
+                                     capture_output=True, text=True, check=True)
+                r = json.loads(out.stdout.strip().splitlines()[-1])
+                rows.append(r)
+                print(f"{net:10s} {conv:14s} {h:6d} {r['params']:9d} {r['edges']:7d} "
+                      f"{r['fwd_bwd_ms']:11.1f} {r['peak_mb']:8.1f}")
     for net in a.nets:
-        by = {r["hidden"]: r for r in rows if r["net"] == net}
-        if len(a.hidden) >= 2:
-            h0, h1 = a.hidden[0], a.hidden[1]
-            ratio_t = by[h0]["fwd_bwd_ms"] / by[h1]["fwd_bwd_ms"]
-            ratio_m = by[h0]["peak_mb"] / max(by[h1]["peak_mb"], 1e-9)
-            print(f"{net}: hidden {h0} / {h1}: time x{ratio_t:.1f}, memory x{ratio_m:.1f}")
+        for conv in a.convs:
+            by = {r["hidden"]: r for r in rows if r["net"] == net and r["conv"] == conv}
+            if len(a.hidden) >= 2:
+                h0, h1 = a.hidden[0], a.hidden[1]
+                ratio_t = by[h0]["fwd_bwd_ms"] / by[h1]["fwd_bwd_ms"]
+                ratio_m = by[h0]["peak_mb"] / max(by[h1]["peak_mb"], 1e-9)
+                print(f"{net} ({conv}): hidden {h0} / {h1}: time x{ratio_t:.1f}, "
+                      f"memory x{ratio_m:.1f}")
     print(f"scene build: {rows[0]['scene_build_ms']:.1f} ms per {a.agents}-agent scene; "
           f"torch threads {rows[0]['threads']}")
     return 0
