@@ -28,7 +28,7 @@ CLAIMS = [
     ("LASIL", "BC", "long", "density_rmse", "long-term density RMSE"),
     ("LASIL", "BC", "long", "speed_rmse", "long-term speed RMSE"),
     ("LASIL", "BC", "long", "offroad", "long-term off-road rate"),
-    ("LASIL", "SUMO (IDM)", "short", "pos_rmse", "short-term position RMSE"),
+    ("LASIL", "SUMO", "short", "pos_rmse", "short-term position RMSE"),
 ]
 
 
@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
             ck = train(config, cache_dir, out / "runs", f"{name.lower()}_seed{seed}",
                        args.max_steps, ["--seed_everything", str(seed)])
             methods[name] = learned_method(ck, net)
-        methods["SUMO (IDM)"] = sumo_method(net, cache.network_path, cal)
+        methods["SUMO"] = sumo_method(net, cache.network_path, cal)
         r, _ = evaluate_methods(cache, methods, net, "all", [seed], cfg)
         for name, d in r.items():
             dst = results.setdefault(name, {"short": {}, "long": {}})

@@ -6,8 +6,10 @@ validation scene, picks a few vehicles and draws, in network coordinates,
 - the recorded past (black) and recorded future (green, dashed),
 - ``n_augment`` VAE-augmented pasts (orange; not for ``bc``),
 - the policy's predicted future mean (blue) and a few samples (light blue),
-- the post-processed plan the simulator would follow (red): projection onto the road
-  (when ``sim_cfg.project`` and a surface are available) and LQR smoothing (``sim_cfg.lqr``).
+- the post-processed plan the simulator would follow (red): projection into the route
+  corridor (the scene's route waypoints; ``'road'`` mode: onto the surface) when
+  ``sim_cfg.project``, and LQR smoothing (``sim_cfg.lqr``), with the simulator's functions
+  (:mod:`lasil_pyg.sim.postprocess`).
 
 The PNG is written to ``<log_dir>/figures/trajectories_step<N>.png`` and logged to the active
 logger (``WandbLogger.log_image``, TensorBoard ``add_figure``; CSV keeps the file only).
@@ -24,6 +26,7 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_only
 
 from lasil_pyg.callbacks.validation import validation_due
+from lasil_pyg.features import STEP_DT
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
@@ -40,10 +43,13 @@ class TrajectoryFigureCallback(Callback):
         n_samples: sampled futures per vehicle.
         scene_index: index of the validation scene used.
         key: logger key / file prefix.
+        dt: step length (s) of the plans (the cache's step, 0.4 s).
     """
 
     def __init__(self, every_n_validations: int = 5, n_vehicles: int = 4, n_augment: int = 3,
-                 n_samples: int = 3, scene_index: int = 0, key: str = "figures/trajectories"):
+                 n_samples: int = 3, scene_index: int = 0, key: str = "figures/trajectories",
+                 dt: float = STEP_DT):
+        self.dt = float(dt)
         self.every_n_validations = max(1, int(every_n_validations))
         self.n_vehicles = int(n_vehicles)
         self.n_augment = int(n_augment)
@@ -95,6 +101,7 @@ class TrajectoryFigureCallback(Callback):
 
         from lasil_pyg.scene import frame_to_world
         from lasil_pyg.sim.lqr import LQRSmoother
+        from lasil_pyg.sim.postprocess import initial_velocity, project_to_corridor
 
         was_training = pl_module.training
         pl_module.eval()
@@ -116,15 +123,21 @@ class TrajectoryFigureCallback(Callback):
             fut_w = frame_to_world(data.future, o, h)
             plan = mean_w
             sim_cfg = pl_module.sim_cfg
-            if surface is not None:
+            if sim_cfg.project and sim_cfg.projection == "route":
+                # the scene's route waypoints (from the current position) are the corridor
+                lay = pl_module.layout
+                wpf = data.ctx[:, lay.ctx_slices["waypoints"]].view(-1, lay.n_waypoints, 3)
+                centre = torch.cat([past_w[:, -1:], frame_to_world(wpf[..., :2], o, h)], 1)
+                width = torch.cat([wpf[:, :1, 2], wpf[..., 2]], 1)
+                plan = project_to_corridor(plan, centre, width)
+            elif surface is not None:
                 flat = plan.reshape(-1, 2).cpu().numpy()
                 plan = torch.as_tensor(surface.project_to_road(flat), dtype=plan.dtype,
                                        device=plan.device).reshape(plan.shape)
             if sim_cfg.lqr:
-                dt = 0.4
-                v0 = (past_w[:, -1] - past_w[:, -2]) / dt
-                v0 = torch.where(data.past_mask[:, -2:].all(1, keepdim=True), v0,
-                                 torch.zeros_like(v0))
+                dt = self.dt
+                v0 = initial_velocity(past_w[:, -1], past_w[:, -2],
+                                      data.past_mask[:, -2:].all(1), plan[:, 0], None, dt)
                 lqr = LQRSmoother(mean.shape[1], dt, sim_cfg.lqr_eta,
                                   sim_cfg.lqr_discretisation)
                 plan = lqr(past_w[:, -1].double(), v0.double(), plan.double()).float()

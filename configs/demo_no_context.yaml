@@ -1,6 +1,6 @@
 # Demo ablation w/o context conditioning on the synthetic town.
-# CPU-sized (2 cores, a few minutes): width 128, batches of 4 scenes cropped to 60 m
-# around a random vehicle (at most 48 agents), 400 steps, rollouts every 50 steps.
+# CPU-sized (2 cores, a few minutes): width 128, batches of 4 whole scenes (the town has
+# ~100 vehicles at once; a 60 m crop held ~5), 400 steps, rollouts every 50 steps.
 # `lasil-pyg fit --config configs/demo_no_context.yaml --data.cache_dir data/town_cache`
 seed_everything: 0
 trainer:
@@ -49,8 +49,8 @@ model:
 data:
   cache_dir: data/town_cache
   batch_size: 4
-  crop_radius: 60.0
-  max_agents: 48
+  crop_radius: null
+  max_agents: null
   val_stride: 25
   val_max_scenes: 16
   num_workers: 0

@@ -134,8 +134,12 @@ class PneumaDataModule(pl.LightningDataModule):
         max_agents: at most this many vehicles per scene (nearest to the crop centre).
         train_stride: use every ``train_stride``-th step of the training periods.
         val_stride / val_max_scenes: validation scenes (deterministic subset).
-        val_split: manifest split used for validation and test scenes when
-            ``val_periods`` is not given (the paper has training days and a test day only).
+        val_split: where validation scenes come from when ``val_periods`` is not given:
+            ``'auto'`` (default): the manifest's ``'val'`` periods if it has any, else the
+            last training day is held out of training (its last period when there is one
+            training day only). Validation never sees the test day, which only
+            ``lasil-pyg evaluate`` touches (``ModelCheckpoint`` picks "best" on validation).
+            Any other value names a manifest split to validate on.
         val_periods: explicit period ids held out of training for validation.
         test_split: manifest split for ``trainer.test``.
         num_workers: loader worker processes (0 = in the main process).
@@ -153,7 +157,7 @@ class PneumaDataModule(pl.LightningDataModule):
 
     def __init__(self, cache_dir: str, batch_size: int = 4, crop_radius: float | None = None,
                  max_agents: int | None = None, train_stride: int = 1, val_stride: int = 25,
-                 val_max_scenes: int = 64, val_split: str = "test",
+                 val_max_scenes: int = 64, val_split: str = "auto",
                  val_periods: list[str] | None = None, test_split: str = "test",
                  num_workers: int = 0, pin_memory: bool | None = None,
                  min_agents: int = 2, surface_class: str | None = None,
@@ -231,7 +235,8 @@ class PneumaDataModule(pl.LightningDataModule):
     def _resolve_scene_cfg(self):
         if self.scene_cfg is None:
             module = getattr(self.trainer, "lightning_module", None) if self.trainer else None
-            cfg = getattr(module, "scene_cfg", None)
+            # expert scenes in clean frames: the module perturbs the origins itself
+            cfg = getattr(module, "expert_scene_cfg", None) or getattr(module, "scene_cfg", None)
             if cfg is None:
                 raise RuntimeError("PneumaDataModule: no scene_cfg given and no LightningModule "
                                    "with a `scene_cfg` attribute attached")
@@ -266,8 +271,11 @@ class PneumaDataModule(pl.LightningDataModule):
                                  f"(known: {known})")
             train_ids = [p for p in train_ids if p not in self.val_period_ids]
             val_ids = list(self.val_period_ids)
+        elif self.val_split == "auto":
+            train_ids, val_ids = held_out_validation(cache)
         else:
             val_ids = cache.period_ids(self.val_split)
+            train_ids = [p for p in train_ids if p not in val_ids]
         if stage in (None, "fit"):
             if not train_ids:
                 raise ValueError(f"{cache.root}/manifest.json: the training split is empty "
@@ -320,6 +328,25 @@ class PneumaDataModule(pl.LightningDataModule):
         if self.test_dataset is None:
             self.setup("test")
         return self._loader(self.test_dataset, shuffle=False, drop_last=False)
+
+
+def held_out_validation(cache: Cache) -> tuple[list[str], list[str]]:
+    """``(train ids, validation ids)`` of a cache: the manifest's ``'val'`` split when it has
+    one, else the last training day held out (the last training period when all training
+    periods share one day). Test periods are never part of either."""
+    train = cache.period_ids("train")
+    val = cache.period_ids("val")
+    if val:
+        return train, val
+    day = {p.period_id: p.day for p in cache.manifest.periods}
+    days = sorted({day[p] for p in train})
+    if len(days) >= 2:
+        val = [p for p in train if day[p] == days[-1]]
+    elif len(train) >= 2:
+        val = train[-1:]
+    else:
+        return train, []  # a single training period: nothing can be held out
+    return [p for p in train if p not in val], val
 
 
 def _instantiate(class_path: str, init_args: dict):

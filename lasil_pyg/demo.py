@@ -52,11 +52,16 @@ def _raw_dir(root: Path) -> Path:
 
 def train(config: str, cache_dir: Path, run_root: Path, name: str, max_steps: int | None,
           extra: list[str] | None = None) -> Path:
-    """Fit one config through :func:`lasil_pyg.train_cli.main`; returns the checkpoint."""
+    """Fit one config through :func:`lasil_pyg.train_cli.main`; returns the checkpoint.
+
+    The run folder ``run_root/name`` belongs to the demo (benchmark): a re-run starts that
+    run over (``--overwrite_run true``), so the returned checkpoint is never an older one.
+    """
     from lasil_pyg.train_cli import main as fit_main
 
     argv = ["fit", "--config", str(_config(config)), "--data.cache_dir", str(cache_dir),
-            "--run_root", str(run_root), "--run_name", name, "--logger", "csv"]
+            "--run_root", str(run_root), "--run_name", name, "--logger", "csv",
+            "--overwrite_run", "true"]
     if max_steps is not None:
         argv += ["--trainer.max_steps", str(max_steps)]
     argv += list(extra or [])
@@ -105,6 +110,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, budget_min: float = 
         EvalConfig,
         evaluate_methods,
         learned_method,
+        paper_methods,
         sumo_method,
         write_results,
     )
@@ -117,7 +123,10 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, budget_min: float = 
     print(SYNTHETIC_NOTE, flush=True)
     preset = "tiny" if quick else "town"
     clock.log(f"1/5 generating the synthetic '{preset}' dataset with SUMO")
-    data_root = Path(synth.generate(preset=preset, out=out / "data" / preset, seed=seed))
+    # out/data/<preset> is the demo's own folder: a re-run regenerates it (byte-identical
+    # for the same seed, so `prepare` below resumes from the cache instead of redoing it)
+    data_root = Path(synth.generate(preset=preset, out=out / "data" / preset, seed=seed,
+                                    overwrite=True))
     raw, net_path = _raw_dir(data_root), _find_net(data_root)
     clock.log(f"2/5 preparing the cache from {raw}")
     cache_dir = out / "cache" / preset
@@ -137,19 +146,20 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, budget_min: float = 
     cal = calibrate_cache(cache, out / "results", max_steps=300 if quick else None)
     cfg = (EvalConfig(n_scenes=1, n_rollouts=2, short_s=8.0, long_s=20.0) if quick
            else EvalConfig(n_scenes=8, n_rollouts=5, long_s=800.0))
-    methods = {"BC": learned_method(ckpts["BC"], net),
-               "LASIL": learned_method(ckpts["LASIL"], net),
-               "SUMO (IDM)": sumo_method(net, cache.network_path, cal)}
+    # the paper's rows (evaluate.PAPER_ROWS) that two trainings give: BC and w/o Augmentation
+    # are the BC policy without / with projection and LQR; the LASIL ablations are simulator
+    # switches on the LASIL checkpoint, run while the time budget lasts
+    methods = {"SUMO": sumo_method(net, cache.network_path, cal)}
+    methods.update(paper_methods(net, bc=ckpts["BC"], lasil=ckpts["LASIL"], ablations=False))
     clock.log(f"5/5 evaluating {', '.join(methods)} (short term: {cfg.n_scenes} scenes x "
               f"{cfg.n_rollouts} rollouts; long term: {cfg.long_s:.0f} s per test period)")
     results, details = evaluate_methods(cache, methods, net, "all", [seed], cfg,
                                         log=clock.log)
-    # ablations are simulator switches on the LASIL checkpoint: run them while time is left
     budget = budget_min * 60
     per_method = clock() / max(1, len(methods) + 3)  # rough: training counted as 3 methods
     if ablations:
-        for label, kw in (("LASIL (no projection)", {"project": False}),
-                          ("LASIL (no LQR)", {"lqr": False})):
+        for label, kw in (("w/o On-road Projection", {"project": False}),
+                          ("w/o LQR", {"lqr": False})):
             if clock() + per_method > budget and not quick:
                 clock.log(f"    skipping ablation {label}: time budget of {budget_min:.0f} min")
                 continue

@@ -9,7 +9,10 @@ Protocols (on the cache's test periods):
 - **long term**: 800 s (2000 steps, less when the period is shorter) from each test period's
   first step; :func:`lasil_pyg.metrics.long_term_scores` over the evaluation area, averaged
   over periods; simulated and recorded positions are assigned to edges by the same
-  ``RoadNetwork.nearest_edge``.
+  ``RoadNetwork.nearest_edge``, and only points within an edge's road width count for
+  density and speed.
+
+The learned rows carry the paper's names (:data:`PAPER_ROWS`, :func:`paper_methods`).
 
 A *method* is any callable ``rollout(period, start_step, n_steps, seed)`` returning an object
 with ``steps``, ``agents``, ``pos`` (a ``sim.Rollout`` or a ``SumoRollout``):
@@ -91,6 +94,39 @@ def learned_method(ckpt: str | Path, net, device: str = "cpu", project: bool | N
         return sim.run(start_step, n_steps)
 
     return rollout
+
+
+PAPER_ROWS = ("SUMO", "BC", "LASIL", "w/o Augmentation", "w/o Context-conditioned",
+              "w/o On-road Projection", "w/o LQR")
+"""The rows of the paper's results table (the RL baselines come in a later issue)."""
+
+
+def paper_methods(net, bc: str | Path | None = None, lasil: str | Path | None = None,
+                  naive_vae: str | Path | None = None, device: str = "cpu",
+                  ablations: bool = True) -> dict[str, RolloutFn]:
+    """The learned rows of the paper's table, named as in the paper, from the checkpoints
+    of the three trainings (each optional):
+
+    - ``bc`` (variant ``bc``): **BC** = that policy without on-road projection and LQR
+      ("we do not apply on-road projection and LQR for baselines"), and
+      **w/o Augmentation** = the same policy with projection and LQR;
+    - ``lasil``: **LASIL**, and with ``ablations`` **w/o On-road Projection** and
+      **w/o LQR** (the simulator switches off);
+    - ``naive_vae``: **w/o Context-conditioned**.
+    """
+    rows: dict[str, RolloutFn] = {}
+    if bc is not None:
+        rows["BC"] = learned_method(bc, net, device, project=False, lqr=False)
+    if lasil is not None:
+        rows["LASIL"] = learned_method(lasil, net, device)
+    if bc is not None:
+        rows["w/o Augmentation"] = learned_method(bc, net, device, project=True, lqr=True)
+    if naive_vae is not None:
+        rows["w/o Context-conditioned"] = learned_method(naive_vae, net, device)
+    if lasil is not None and ablations:
+        rows["w/o On-road Projection"] = learned_method(lasil, net, device, project=False)
+        rows["w/o LQR"] = learned_method(lasil, net, device, lqr=False)
+    return rows
 
 
 def sumo_method(net, net_path: str | Path, calibration, cfg=None) -> RolloutFn:
@@ -180,8 +216,8 @@ def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
     area = net.area_mask(cfg.area)
     lane_len = np.asarray(net.edge_lane_length, dtype=np.float64)
 
-    def edge_fn(p):
-        return net.nearest_edge(p)[0]
+    def edge_fn(p):  # (edge, distance to its lanes): metrics count on-road points only
+        return net.nearest_edge(p)
 
     log = log or (lambda *_: None)
     scores, dens, spd, rdens, rspd = [], [], [], [], []
@@ -208,7 +244,7 @@ def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
         scores.append(s)
         # per-edge maps (mean over steps) for the density/speed figure
         for pos, d_out, v_out in ((sim, dens, spd), (rec, rdens, rspd)):
-            e = M.assign_edges(pos, edge_fn)
+            e = M.assign_edges(pos, edge_fn, M.ON_EDGE_TOLERANCE_M)
             d_out.append(M.edge_density(e, lane_len).mean(0))
             mean, _ = M.edge_mean_speed(e, M.speeds(pos), n_edges=len(lane_len))
             v_out.append(_nanmean0(mean))
@@ -366,8 +402,16 @@ def load_area(net, path: str | None) -> list[str] | None:
 
 # ---------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--ckpt", nargs="+", required=True,
-                        help="checkpoint(s); name=PATH sets the table row name")
+    parser.add_argument("--ckpt", nargs="+", default=[],
+                        help="checkpoint(s) evaluated as they are; name=PATH sets the row name")
+    parser.add_argument("--bc", default=None,
+                        help="a `bc` checkpoint: the paper's rows BC (no projection, no LQR) "
+                             "and w/o Augmentation")
+    parser.add_argument("--lasil", default=None,
+                        help="a `lasil` checkpoint: the paper's row LASIL (with --ablations "
+                             "also w/o On-road Projection and w/o LQR)")
+    parser.add_argument("--naive-vae", default=None,
+                        help="a `naive_vae` checkpoint: the paper's row w/o Context-conditioned")
     parser.add_argument("--cache", required=True, help="prepared cache directory")
     parser.add_argument("--protocol", choices=("short", "long", "all"), default="all")
     parser.add_argument("--seeds", type=int, default=1, help="number of evaluation seeds")
@@ -411,18 +455,28 @@ def run(args: argparse.Namespace) -> int:
     net = RoadNetwork.load(cache.network_path)
     cfg = EvalConfig(n_scenes=args.scenes, n_rollouts=args.rollouts,
                      long_s=args.long_seconds, area=load_area(net, args.area))
+    for flag in ("bc", "lasil", "naive_vae"):
+        path = getattr(args, flag)
+        if path is not None and not Path(path).is_file():
+            raise SystemExit(f"lasil-pyg evaluate: --{flag.replace('_', '-')} checkpoint not "
+                             f"found: {path}")
+    if not (args.ckpt or args.bc or args.lasil or args.naive_vae):
+        raise SystemExit("lasil-pyg evaluate: give checkpoints with --ckpt and/or the "
+                         "paper's rows with --bc / --lasil / --naive-vae")
     methods: dict[str, RolloutFn] = {}
+    if args.sumo:
+        from lasil_pyg.baselines.cli import calibrate_cache
+
+        cal = calibrate_cache(cache, Path(args.out))
+        methods["SUMO"] = sumo_method(net, cache.network_path, cal)
+    methods.update(paper_methods(net, args.bc, args.lasil, args.naive_vae, args.device,
+                                 ablations=args.ablations))
     for name, path in _named(args.ckpt).items():
         methods[name] = learned_method(path, net, args.device)
         if args.ablations:
             methods[f"{name} (no projection)"] = learned_method(path, net, args.device,
                                                                 project=False)
             methods[f"{name} (no LQR)"] = learned_method(path, net, args.device, lqr=False)
-    if args.sumo:
-        from lasil_pyg.baselines.cli import calibrate_cache
-
-        cal = calibrate_cache(cache, Path(args.out))
-        methods["SUMO (IDM)"] = sumo_method(net, cache.network_path, cal)
     results, details = evaluate_methods(cache, methods, net, args.protocol,
                                         list(range(args.seeds)), cfg)
     synthetic = is_synthetic(cache)

@@ -59,10 +59,10 @@ def velocities(pos: np.ndarray, dt: float = STEP_DT) -> np.ndarray:
 
 # ---------------------------------------------------------------- short term
 def position_rmse(sim: np.ndarray, rec: np.ndarray, mask: np.ndarray | None = None) -> float:
-    """Position RMSE (m) as in the paper.
+    """Position RMSE (m) as the paper defines it: pooled over agents and steps.
 
-    Per step, the root of the mean over agents of the squared Euclidean distance between
-    simulated and recorded position; then the mean over steps.
+    ``sqrt(mean over every agent-step present in both of |sim - rec|^2)``; NaN when no
+    agent-step is scored.
 
     Args:
         sim, rec: [T, A, 2] positions (m), NaN where absent.
@@ -71,14 +71,16 @@ def position_rmse(sim: np.ndarray, rec: np.ndarray, mask: np.ndarray | None = No
     m = present(sim) & present(rec)
     if mask is not None:
         m &= mask
+    n = int(m.sum())
+    if n == 0:
+        return float("nan")
     err = np.where(m[..., None], sim - rec, 0.0)
-    per_step, valid = _rmse_per_step((err ** 2).sum(-1), m)
-    return _mean_over_steps(per_step, valid)
+    return float(np.sqrt((err ** 2).sum() / n))
 
 
 def velocity_rmse(sim: np.ndarray, rec: np.ndarray, mask: np.ndarray | None = None,
                   dt: float = STEP_DT) -> float:
-    """Velocity RMSE (m/s) as in the paper: :func:`position_rmse` of the velocity vectors.
+    """Velocity RMSE (m/s): :func:`position_rmse` (pooled) of the velocity vectors.
 
     Velocities are finite differences over one step (``(p[t+1] - p[t]) / dt``, so ``T-1``
     rows); the optional ``mask [T, A]`` must hold at both ends of a difference.
@@ -89,26 +91,24 @@ def velocity_rmse(sim: np.ndarray, rec: np.ndarray, mask: np.ndarray | None = No
 
 
 def min_ade(sims: np.ndarray, rec: np.ndarray, mask: np.ndarray | None = None) -> float:
-    """minADE_K (m): per agent the minimum over K rollouts of its average displacement error.
-
-    ADE of agent ``a`` in rollout ``k`` = mean over the steps where ``a`` is present in both the
-    rollout and the record of ``|sim - rec|``; a rollout where the agent is never present does
-    not count for it. The result is the mean over agents with at least one scored rollout.
+    """minADE_K (m) as the paper defines it: per agent the minimum over the K rollouts of its
+    average displacement error, averaged over the agents present at **every** step of
+    **every** rollout and of the record (so each agent's ADEs cover the same steps and the
+    minimum compares like with like). NaN when no agent qualifies.
 
     Args:
         sims: [K, T, A, 2] positions of K independent rollouts.
         rec: [T, A, 2] recorded positions.
-        mask: optional [T, A] restriction.
+        mask: optional [T, A] restriction (an agent must hold it at every step too).
     """
     m = present(sims) & present(rec)[None]
     if mask is not None:
         m &= mask[None]
-    d = np.where(m, np.linalg.norm(np.where(m[..., None], sims - rec[None], 0.0), axis=-1), 0.0)
-    n = m.sum(axis=1)  # [K, A]
-    ade = np.where(n > 0, d.sum(axis=1) / np.maximum(n, 1), np.inf)
-    best = ade.min(axis=0)
-    ok = np.isfinite(best)
-    return float(best[ok].mean()) if ok.any() else float("nan")
+    keep = m.all(axis=(0, 1))  # [A]
+    if not keep.any():
+        return float("nan")
+    d = np.linalg.norm(sims[:, :, keep] - rec[None][:, :, keep], axis=-1)  # [K, T, A']
+    return float(d.mean(axis=1).min(axis=0).mean())
 
 
 def offroad_rate(pos: np.ndarray, surface, mask: np.ndarray | None = None,
@@ -480,13 +480,31 @@ def recorded_grid(period, steps: np.ndarray, agents: np.ndarray) -> np.ndarray:
     return pos.transpose(1, 0, 2)
 
 
-def assign_edges(pos: np.ndarray, edge_fn) -> np.ndarray:
-    """[T, A, 2] positions -> [T, A] int edge per present agent-step (-1 elsewhere), using
-    ``edge_fn(points [N, 2]) -> [N] int`` (e.g. ``lambda p: net.nearest_edge(p)[0]``)."""
+ON_EDGE_TOLERANCE_M = 0.5
+"""A point counts as on an edge when it is within this distance of the edge's lanes (the
+lane polygons span the road width; the tolerance absorbs tracking noise at the kerb)."""
+
+
+def assign_edges(pos: np.ndarray, edge_fn, max_dist: float | None = None) -> np.ndarray:
+    """[T, A, 2] positions -> [T, A] int edge per present agent-step (-1 elsewhere).
+
+    ``edge_fn(points [N, 2])`` returns ``edge [N] int`` or ``(edge [N], dist [N])`` (e.g.
+    ``net.nearest_edge``: the distance to the edge's lane polygons, 0 on the road). With
+    ``max_dist`` (and distances), points farther than that from their nearest edge get -1:
+    they lie within no edge's road width.
+    """
     m = present(pos)
     out = np.full(m.shape, -1, dtype=np.int64)
     if m.any():
-        out[m] = np.asarray(edge_fn(pos[m]), dtype=np.int64)
+        res = edge_fn(pos[m])
+        if isinstance(res, tuple):
+            edge, dist = (np.asarray(r) for r in res[:2])
+            edge = edge.astype(np.int64)
+            if max_dist is not None:
+                edge = np.where(dist <= max_dist, edge, -1)
+        else:
+            edge = np.asarray(res, dtype=np.int64)
+        out[m] = edge
     return out
 
 
@@ -494,9 +512,10 @@ def short_term_scores(sims: np.ndarray, rec: np.ndarray, surface,
                       dt: float = STEP_DT) -> dict[str, float]:
     """The paper's short-term metrics of K rollouts ``sims [K, T, A, 2]`` vs ``rec [T, A, 2]``.
 
-    ``pos_rmse`` (m) and ``vel_rmse`` (m/s) are averaged over the K rollouts, ``min_ade``
-    (m) is the minimum over rollouts per agent, ``offroad`` the share of simulated
-    agent-steps over all rollouts farther than 1.5 m from the road.
+    ``pos_rmse`` (m) and ``vel_rmse`` (m/s) are pooled over agents and steps in each
+    rollout and averaged over the K rollouts, ``min_ade`` (m) is :func:`min_ade`,
+    ``offroad`` the share of simulated agent-steps over all rollouts farther than 1.5 m from
+    the road.
     """
     return {
         "pos_rmse": float(np.nanmean([position_rmse(s, rec) for s in sims])),
@@ -514,24 +533,29 @@ def long_term_scores(sim: np.ndarray, rec: np.ndarray, surface, edge_fn,
     """Long-term metrics of one rollout ``sim [T, A, 2]`` against the record ``rec [T, A, 2]``.
 
     Paper metrics: ``density_rmse`` (veh/km), ``speed_rmse`` (m/s; speeds from
-    :func:`speeds`), ``offroad`` (share), restricted to ``area [E]`` (density/speed: edges of
-    the area; off-road: agent-steps whose assigned edge is in the area). With ``extended``:
+    :func:`speeds`), ``offroad`` (share), restricted to ``area [E]``. Density and speed count
+    only the agent-steps within an edge's road width (``edge_fn`` returning distances,
+    :data:`ON_EDGE_TOLERANCE_M`), so a vehicle far off the road adds to no edge instead of
+    to the nearest one; off-road counts the agent-steps whose *nearest* edge is in the area.
+    With ``extended``:
     ``w1_*``/``jsd_*`` of speed, acceleration, jerk and leader gap, ``reached`` (see
     :func:`destination_reached_share`), ``collision`` (:func:`collision_rate` ``rate``) and
     ``stuck`` (:func:`stuck_vehicles`) of the simulation.
     """
     E = len(lane_length_m)
     area = np.ones(E, dtype=bool) if area is None else np.asarray(area, dtype=bool)
-    es, er = assign_edges(sim, edge_fn), assign_edges(rec, edge_fn)
+    near_s = assign_edges(sim, edge_fn)  # nearest edge, however far
+    es, er = (assign_edges(x, edge_fn, ON_EDGE_TOLERANCE_M) for x in (sim, rec))
     in_s = (es >= 0) & area[np.maximum(es, 0)]
     in_r = (er >= 0) & area[np.maximum(er, 0)]
     ds, dr = edge_density(es, lane_length_m, in_s), edge_density(er, lane_length_m, in_r)
     vs_mean = edge_mean_speed(es, speeds(sim, dt), in_s, E)[0]
     vr_mean = edge_mean_speed(er, speeds(rec, dt), in_r, E)[0]
+    near_in = (near_s >= 0) & area[np.maximum(near_s, 0)]
     out = {
         "density_rmse": density_rmse(ds, dr, area),
         "speed_rmse": speed_rmse(vs_mean, vr_mean, area),
-        "offroad": offroad_rate(sim, surface, in_s),
+        "offroad": offroad_rate(sim, surface, near_in),
     }
     if not extended:
         return out

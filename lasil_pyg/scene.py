@@ -405,13 +405,19 @@ def scene_from_period(period, step: int, cfg: SceneConfig, generator: torch.Gene
 
 
 def reframe(batch: Data | Batch, origin_noise_std: float, generator: torch.Generator | None = None,
-            past: Tensor | None = None) -> Data | Batch:
-    """A copy of ``batch`` with fresh frame origins (true current position + new noise).
+            past: Tensor | None = None, recentre: bool = True) -> Data | Batch:
+    """A copy of ``batch`` with fresh frame origins (current position + new noise).
 
-    The true current position is recovered as ``origin + R * batch.past[:, -1]``. Every
-    position feature (past, or the replacement ``past`` [N, P, 2] given in the OLD frames,
-    e.g. a VAE-augmented one; waypoints; destination; future; ``edge_attr``) is recomputed in
-    the new frames; the heading again points to the destination. ``edge_index`` is kept.
+    The recorded current position is recovered as ``origin + R * batch.past[:, -1]``. With a
+    replacement ``past`` [N, P, 2] (given in the OLD frames, e.g. a VAE-augmented one) and
+    ``recentre`` (default), the new origin is the *augmented* current position (its last
+    point) plus noise: the vehicle itself is displaced, and the recorded future, waypoints
+    and destination are the targets and context seen from there (LASIL's "perturbed state,
+    expert future" examples). With ``recentre=False`` the origin stays at the recorded
+    current position and only the history is replaced. Every position feature (past,
+    waypoints, destination, future, ``edge_attr`` from the new origins of both ends) is
+    recomputed in the new frames; the heading again points to the destination.
+    ``edge_index`` is kept.
     """
     out = batch.clone()
     n = batch.past.shape[0]
@@ -433,11 +439,12 @@ def reframe(batch: Data | Batch, origin_noise_std: float, generator: torch.Gener
     dest_w = frame_to_world(batch.ctx[:, sl["destination"]].to(f64), o_old, h_old)
     fut_w = frame_to_world(batch.future.to(f64), o_old, h_old)
 
-    origin = cur_w.clone()
+    moved = past is not None and recentre
+    origin = (past_w[:, -1] if moved else cur_w).clone()
     if origin_noise_std > 0:
         noise = torch.randn(n, 2, generator=generator, device=origin.device, dtype=torch.float32)
         origin = origin + float(origin_noise_std) * noise.to(f64)
-    heading = _headings(origin, dest_w, true_past_w, pmask)
+    heading = _headings(origin, dest_w, past_w if moved else true_past_w, pmask)
     feats = _frame_features(past_w=past_w, past_mask=pmask, vtype=batch.vtype, dest_w=dest_w,
                             wp_w=wp_w, wp_width=wpf[..., 2], light6=batch.ctx[:, sl["light"]]
                             .to(f64), fut_w=fut_w, fut_mask=fmask, origin=origin,

@@ -1,38 +1,49 @@
 """``LASILModule``: co-training of the scene VAE and the Gaussian policy (LASIL).
 
-Per training step (``B`` expert scenes, ``N`` agents):
+Per training step (``B`` expert scenes, ``N`` agents; ``sigma`` = ``origin_noise_std``):
 
-1. **Policy.** The VAE augments the expert past (``vae.augment``, detached), the frame
-   origin is re-perturbed around the augmented current position (:func:`lasil_pyg.scene.reframe`),
-   and the policy predicts the future from ``(augmented s_p, s_c)``; its loss is the
-   Gaussian NLL of the expert's recorded future.
+1. **Frames.** Every expert agent's frame origin is perturbed (``sigma``, 2 m in the paper)
+   (:func:`lasil_pyg.scene.reframe`); learner scenes come from the simulator, which applies
+   the same noise (:attr:`LASILModule.scene_cfg`). The VAE and the policy see these frames.
 2. **VAE.** ``L_VAE = L(expert s_p | s_c) + lambda * L(learner s_p | s_c)``, each term the
-   reconstruction NLL + KL, the learner scenes drawn from :attr:`LASILModule.learner_buffer`
-   (filled by :class:`lasil_pyg.callbacks.LearnerRolloutCallback`).
+   reconstruction NLL + KL (:mod:`lasil_pyg.models.vae`), the learner scenes drawn from
+   :attr:`LASILModule.learner_buffer` (filled by
+   :class:`lasil_pyg.callbacks.LearnerRolloutCallback`). Expert and learner go through one
+   forward as one disjoint graph.
+3. **Augmentation.** For the expert agents of that same forward, ``z ~ q(z | s_p, s_c)`` and
+   ``s_p' ~ p(s_p | z, s_c)`` (a decoder sample, detached, ``augment_sample``).
+4. **Policy.** The frame is re-centred on the *augmented* current position ``s_p'[-1]`` with
+   fresh noise (the vehicle is displaced, not only its history), and the policy's loss is
+   the Gaussian NLL of the expert's recorded future from there.
 
 Variants (config, not code forks):
 
 ============ ================================ =====================================
 variant      VAE                              policy input
 ============ ================================ =====================================
-``lasil``    ``ContextConditionedVAE``        VAE-augmented past, re-perturbed origin
+``lasil``    ``ContextConditionedVAE``        augmented state, re-perturbed origin
 ``naive_vae`` ``NaiveVAE`` (no conditioning)  same
-``bc``       none                             expert past, re-perturbed origin
+``bc``       none                             expert state, re-perturbed origin
 ============ ================================ =====================================
 
-The two remaining ablations of the paper (no projection, no LQR) are the simulator
-post-processing switches ``project`` / ``lqr`` (:attr:`sim_cfg`), used by the learner
-rollouts during training and by evaluation.
+The paper's rows map onto these: *LASIL* = ``lasil``; *w/o Context-conditioned* =
+``naive_vae``; *w/o Augmentation* = ``bc`` evaluated with projection and LQR; *BC* = the same
+``bc`` training evaluated without projection and LQR (``project=False, lqr=False``);
+*w/o On-road Projection* / *w/o LQR* = ``lasil`` evaluated with that switch off
+(:attr:`sim_cfg`, also used by the learner rollouts during training).
 
-One Adam optimiser over both parameter sets: the policy only sees the *detached* augmented
-past, so the policy and VAE losses share no parameters and one Adam over the union is
-exactly two Adams with the same learning rate (Adam's update is per parameter), while
-Lightning's automatic optimisation, gradient clipping and checkpointing stay simple.
+Optimisation: one Adam over both parameter sets. The policy only sees the *detached*
+augmented state, so the policy and VAE losses share no parameters, and with gradient
+clipping applied **per network** (:meth:`configure_gradient_clipping`: the trainer's
+``gradient_clip_val`` bounds the policy's and the VAE's gradient norm separately, the clip
+factor of each is logged) one Adam over the union is exactly two Adams with the same
+learning rate (Adam's update is per parameter).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from typing import Any, Literal
 
 import lightning.pytorch as pl
@@ -40,11 +51,13 @@ import torch
 from torch_geometric.data import Batch
 
 from lasil_pyg.datamodules.replay import LearnerReplayBuffer
-from lasil_pyg.features import FeatureLayout
+from lasil_pyg.features import STEP_DT, FeatureLayout
 
 VARIANTS = ("lasil", "bc", "naive_vae")
 
 # Hyper-parameters that fix the network shapes: a checkpoint must agree on them.
+MODEL_FORMAT = 2
+"""Version of the networks' input/output definitions (2: the VAE decoder reads the past mask)."""
 _SHAPE_KEYS = ("variant", "hidden", "latent_dim", "num_layers", "conv", "n_past", "n_future",
                "n_waypoints", "edge_heading")
 
@@ -68,7 +81,7 @@ def _merge_scenes(expert: Batch, learner: Batch | None):
 def _mean_terms(terms: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Per-agent VAE terms -> scalars averaged over the agents (0 without agents)."""
     n = max(int(terms["kl"].shape[0]), 1)
-    return {k: v.sum() / n for k, v in terms.items() if k != "past_mean"}
+    return {k: v.sum() / n for k, v in terms.items() if k not in ("past_mean", "past_log_std")}
 
 
 def _grad_norm(params) -> torch.Tensor | None:
@@ -76,6 +89,26 @@ def _grad_norm(params) -> torch.Tensor | None:
     if not norms:
         return None
     return torch.linalg.vector_norm(torch.stack(norms), 2)
+
+
+def clip_per_network(networks: dict[str, torch.nn.Module], max_norm: float | None
+                     ) -> dict[str, float]:
+    """Clip each network's gradient norm to ``max_norm`` separately (None: no clipping).
+
+    Returns ``{name: clip factor}``: the factor the gradients were multiplied by
+    (``min(1, max_norm / norm)``; 1 = not clipped) for every network with gradients.
+    """
+    out = {}
+    for name, net in networks.items():
+        params = [p for p in net.parameters() if p.grad is not None]
+        if not params:
+            continue
+        if max_norm is None or max_norm <= 0:
+            out[name] = 1.0
+            continue
+        norm = float(torch.nn.utils.clip_grad_norm_(params, float(max_norm)))
+        out[name] = min(1.0, float(max_norm) / (norm + 1e-6)) if math.isfinite(norm) else 0.0
+    return out
 
 
 class LASILModule(pl.LightningModule):
@@ -91,13 +124,19 @@ class LASILModule(pl.LightningModule):
         lr: Adam learning rate (3e-4 in the paper).
         weight_decay: Adam weight decay.
         vae_lambda: weight ``lambda`` of the learner VAE term (1 in the paper).
-        origin_noise_std: std (m) of the frame-origin noise re-drawn for the policy input.
-        augment_prob: share of expert agents whose past the policy sees VAE-augmented (the
-            rest see their recorded past); 1.0, the paper's procedure, augments every agent.
+        origin_noise_std: std (m) of the frame-origin noise of every agent, in the VAE's and
+            the policy's training input and in the simulator (:attr:`scene_cfg`).
+        augment_prob: share of expert agents whose state the policy sees VAE-augmented (the
+            rest see their recorded state); 1.0, the paper's procedure, augments every agent.
+        augment_sample: augment with a decoder sample (the paper) instead of its mean.
+        cv_residual: the policy predicts its mean as a correction of the constant-velocity
+            extrapolation of its (augmented) past (see :class:`GaussianPolicy`).
         n_past, n_future, n_waypoints, waypoint_spacing, radius, max_neighbors, self_loop,
             edge_heading: the :class:`~lasil_pyg.scene.SceneConfig` (:attr:`scene_cfg`).
         project, lqr, sample: simulator post-processing switches (:attr:`sim_cfg`): road
             projection, LQR smoothing, sampling (else the mean) of the policy's future.
+        projection: ``'route'`` (the vehicle's own route corridor, default) or ``'road'``
+            (nearest point of any road), see :mod:`lasil_pyg.sim.postprocess`.
         sim_kwargs: further :class:`~lasil_pyg.sim.SimConfig` fields.
         buffer_capacity: learner scenes kept in :attr:`learner_buffer`.
         learner_batch_size: learner scenes per VAE learner term.
@@ -120,6 +159,8 @@ class LASILModule(pl.LightningModule):
         vae_lambda: float = 1.0,
         origin_noise_std: float = 2.0,
         augment_prob: float = 1.0,
+        augment_sample: bool = True,
+        cv_residual: bool = True,
         n_past: int = 10,
         n_future: int = 10,
         n_waypoints: int = 30,
@@ -131,6 +172,7 @@ class LASILModule(pl.LightningModule):
         project: bool = True,
         lqr: bool = True,
         sample: bool = True,
+        projection: str = "route",
         sim_kwargs: dict[str, Any] | None = None,
         buffer_capacity: int = 2000,
         learner_batch_size: int = 4,
@@ -151,17 +193,23 @@ class LASILModule(pl.LightningModule):
         from lasil_pyg.sim.simulator import SimConfig
 
         self.variant = variant
-        # Expert scenes and simulator scenes are built without origin noise; the module
-        # re-draws it (reframe) for the policy input during training only.
+        # The simulator builds its scenes with `scene_cfg`, origin noise included: the policy
+        # acts, and the learner states the VAE learns from are recorded, in the frames it was
+        # trained on. Expert scenes are built without noise (`expert_scene_cfg`, what the data
+        # module uses); the module draws the noise itself (reframe) for the VAE and policy.
         self.scene_cfg = SceneConfig(n_past=n_past, n_future=n_future, n_waypoints=n_waypoints,
                                      waypoint_spacing=waypoint_spacing, radius=radius,
                                      max_neighbors=max_neighbors, self_loop=self_loop,
-                                     origin_noise_std=0.0, edge_heading=edge_heading)
+                                     origin_noise_std=float(origin_noise_std),
+                                     edge_heading=edge_heading)
+        self.expert_scene_cfg = replace(self.scene_cfg, origin_noise_std=0.0)
         self.layout = FeatureLayout(n_past=n_past, n_future=n_future, n_waypoints=n_waypoints,
                                     edge_heading=edge_heading)
-        self.sim_cfg = SimConfig(project=project, lqr=lqr, sample=sample, **(sim_kwargs or {}))
+        self.sim_cfg = SimConfig(project=project, lqr=lqr, sample=sample, projection=projection,
+                                 **(sim_kwargs or {}))
         self.policy = GaussianPolicy(hidden, num_layers=num_layers, conv=conv,
-                                     conv_kwargs=conv_kwargs, layout=self.layout)
+                                     conv_kwargs=conv_kwargs, layout=self.layout,
+                                     cv_residual=cv_residual)
         self.vae = None
         if variant != "bc":
             from lasil_pyg.models.vae import ContextConditionedVAE, NaiveVAE
@@ -182,20 +230,36 @@ class LASILModule(pl.LightningModule):
         return self.vae is not None and self.hparams.vae_lambda > 0
 
     # ------------------------------------------------------------------ losses
+    def noisy_frames(self, batch: Batch, generator: torch.Generator | None = None) -> Batch:
+        """``batch`` with every agent's frame origin re-drawn around its recorded current
+        position (``origin_noise_std``); ``batch`` itself when the noise is 0."""
+        from lasil_pyg.scene import reframe
+
+        std = float(self.hparams.origin_noise_std)
+        return reframe(batch, std, generator) if std > 0 else batch
+
     def policy_input(self, batch: Batch, augment: bool = True, noise: bool = True,
-                     past: torch.Tensor | None = None) -> Batch:
-        """The policy's view of an expert batch: VAE-augmented past (detached) and a freshly
-        perturbed origin (``origin_noise_std``); ``bc`` only re-perturbs. ``past`` [N, P, 2]
-        (m) is an augmented past drawn already (:meth:`compute_losses` takes it from the
-        VAE's expert forward); it replaces the ``vae.augment`` call."""
+                     past: torch.Tensor | None = None,
+                     generator: torch.Generator | None = None) -> Batch:
+        """The policy's view of an expert batch.
+
+        With ``augment`` (and a VAE) the agents' states are VAE-augmented: ``past`` [N, P, 2]
+        (m, in ``batch``'s frames; drawn with ``vae.augment`` when None) replaces the recorded
+        past and the frame is re-centred on its last point, the augmented current position,
+        plus fresh origin noise (``noise``). ``bc`` only re-draws the noise. The recorded
+        future stays the target. ``augment=False, noise=False`` returns ``batch`` itself.
+        """
         from lasil_pyg.scene import reframe
 
         std = float(self.hparams.origin_noise_std) if noise else 0.0
+        if not augment or self.vae is None:
+            past = None
+        elif past is None:
+            past = self.vae.augment(batch, generator=generator,
+                                    sample_decoder=bool(self.hparams.get("augment_sample",
+                                                                         True)))
         if past is not None:
-            past = past.detach() if augment else None
-        elif augment and self.vae is not None:
-            with torch.no_grad():
-                past = self.vae.augment(batch).detach()
+            past = past.detach()
         prob = float(self.hparams.get("augment_prob", 1.0))
         if past is not None and prob < 1.0:
             # Bernoulli per agent, reproducible per step (same generator rule as the learner batch)
@@ -204,7 +268,7 @@ class LASILModule(pl.LightningModule):
             past = torch.where(keep_aug, past, batch.past)
         if past is None and std == 0.0:
             return batch
-        return reframe(batch, std, past=past)
+        return reframe(batch, std, generator, past=past, recentre=True)
 
     def policy_nll(self, batch: Batch) -> torch.Tensor:
         mean, scale_tril = self.policy(batch)
@@ -216,30 +280,56 @@ class LASILModule(pl.LightningModule):
         return torch.Generator().manual_seed((seed + int(self.global_step)) % (2**63 - 1))
 
     def compute_losses(self, batch: Batch, learner: Batch | None = None,
-                       augment: bool = True, noise: bool = True) -> dict[str, torch.Tensor]:
-        """All loss terms (``loss`` = policy NLL + L_VAE) for an expert batch and an
-        optional learner batch.
+                       augment: bool = True, noise: bool = True,
+                       generator: torch.Generator | None = None,
+                       diagnostics: bool = False) -> dict[str, torch.Tensor]:
+        """All loss terms (``loss`` = policy NLL + L_VAE) for an expert batch (frames without
+        noise, as the data module builds them) and an optional learner batch (simulator
+        scenes, which carry the noise already).
 
-        One VAE forward serves the whole step: the expert and learner scenes go through the
-        encoder and decoder as one disjoint graph (per-agent terms split afterwards, so each
-        loss is still averaged over its own agents), and the policy's augmented past is the
-        detached decoder mean of that forward's expert ``z ~ q(z | s_p, s_c)``, which is
-        exactly a :meth:`~lasil_pyg.models.vae.ContextConditionedVAE.augment` sample.
+        One VAE forward serves the whole step: the expert (in freshly perturbed frames,
+        ``noise``) and learner scenes go through the encoder and decoder as one disjoint graph
+        (per-agent terms split afterwards, so each loss is averaged over its own agents), and
+        the policy's augmented past is drawn from that forward's expert reconstruction
+        (``z ~ q(z | s_p, s_c)``, then a decoder sample, as :meth:`vae.augment` does).
+        ``generator`` drives the origin noise and the VAE's sampling (None: torch's global
+        RNG, seeded by ``seed_everything``). With ``diagnostics``, ``diag/*`` entries report
+        the VAE's reconstruction error (m) per past step, the displacement of the augmented
+        current position and the policy's predicted std per future step.
         """
         out: dict[str, torch.Tensor] = {}
         aug_past = None
         vae_terms = None
+        framed = self.noisy_frames(batch, generator) if noise else batch
         if self.vae is not None:
-            n_e = int(batch.past.shape[0])
-            terms = self.vae.loss_terms(_merge_scenes(batch, learner))
+            n_e = int(framed.past.shape[0])
+            terms = self.vae.loss_terms(_merge_scenes(framed, learner), generator=generator)
+            mask = framed.past_mask.unsqueeze(-1).to(terms["past_mean"].dtype)
+            mean = terms["past_mean"][:n_e].detach()
             if augment:
-                mask = batch.past_mask.unsqueeze(-1).to(terms["past_mean"].dtype)
-                aug_past = (terms["past_mean"][:n_e] * mask).detach()
+                aug_past = mean
+                if bool(self.hparams.get("augment_sample", True)):
+                    std = terms["past_log_std"][:n_e].detach().exp()
+                    eps = torch.randn(mean.shape, generator=generator, device=mean.device,
+                                      dtype=mean.dtype)
+                    aug_past = mean + std * eps
+                aug_past = aug_past * mask
+            if diagnostics:
+                out.update(self._vae_diagnostics(framed, mean, aug_past))
             vae_terms = [_mean_terms({k: v[:n_e] for k, v in terms.items()})]
             if learner is not None:
                 vae_terms.append(_mean_terms({k: v[n_e:] for k, v in terms.items()}))
-        out["policy_nll"] = self.policy_nll(self.policy_input(batch, augment, noise,
-                                                              past=aug_past))
+        # the expert frames already carry fresh noise: only an augmented state is re-framed
+        pol_in = (self.policy_input(framed, True, noise, past=aug_past, generator=generator)
+                  if aug_past is not None else framed)
+        mean_f, tril = self.policy(pol_in)
+        out["policy_nll"] = type(self.policy).nll(mean_f, tril, pol_in.future,
+                                                  pol_in.future_mask)
+        if diagnostics and mean_f.shape[0]:
+            # per-axis std of each future step: sqrt(trace(L L^T) / 2)
+            sd = tril.detach().square().sum((-1, -2)).div(2).sqrt().mean(0)
+            for k, v in enumerate(sd):
+                out[f"diag/policy_std_m_step{k + 1:02d}"] = v
         loss = out["policy_nll"]
         if vae_terms is not None:
             e = vae_terms[0]
@@ -258,16 +348,38 @@ class LASILModule(pl.LightningModule):
         out["loss"] = loss
         return out
 
+    def _vae_diagnostics(self, framed: Batch, mean: torch.Tensor,
+                         aug: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """Reconstruction error (m) per past step (``t-3.6s`` .. ``t-0.0s``), and the
+        displacement (m) and velocity error (m/s) of the augmented current position."""
+        out: dict[str, torch.Tensor] = {}
+        m = framed.past_mask
+        if m.shape[0] == 0:
+            return out
+        err = (mean - framed.past).norm(dim=-1)  # [N, P]
+        cnt = m.sum(0).clamp_min(1)
+        per_step = (err * m).sum(0) / cnt
+        P = m.shape[1]
+        for k in range(P):
+            out[f"diag/vae_err_m_t-{(P - 1 - k) * STEP_DT:.1f}s"] = per_step[k]
+        if aug is not None:
+            out["diag/aug_displacement_m"] = (aug[:, -1] - framed.past[:, -1]).norm(dim=-1).mean()
+            both = m[:, -2:].all(1)
+            if bool(both.any()):
+                dv = ((aug[:, -1] - aug[:, -2]) - (framed.past[:, -1] - framed.past[:, -2]))
+                out["diag/aug_velocity_err_mps"] = dv.norm(dim=-1)[both].mean() / STEP_DT
+        return out
+
     # ------------------------------------------------------------------ steps
     def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
         learner = None
         if self.uses_learner and len(self.learner_buffer) > 0:
             learner = self.learner_buffer.sample(int(self.hparams.learner_batch_size),
                                                  self._learner_generator()).to(self.device)
-        losses = self.compute_losses(batch, learner)
+        losses = self.compute_losses(batch, learner, diagnostics=True)
         n = int(batch.num_nodes)
-        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items() if k != "loss"},
-                      batch_size=n)
+        self.log_dict({(k if k.startswith("diag/") else f"train/{k}"): v.detach()
+                       for k, v in losses.items() if k != "loss"}, batch_size=n)
         self.log("train/loss", losses["loss"].detach(), batch_size=n, prog_bar=True)
         self.log("train/agents", float(n), batch_size=1)
         if self.uses_learner:
@@ -275,19 +387,22 @@ class LASILModule(pl.LightningModule):
             self.log("train/learner_term", float(learner is not None), batch_size=1)
         return losses["loss"]
 
-    def _eval_step(self, batch: Batch, prefix: str) -> torch.Tensor:
-        # Clean expert input (no augmentation, no origin noise): the policy's real NLL.
-        losses = self.compute_losses(batch, None, augment=False, noise=False)
+    def _eval_step(self, batch: Batch, batch_idx: int, prefix: str) -> torch.Tensor:
+        # Expert input in perturbed frames as in simulation (fixed noise per batch, so the
+        # numbers are comparable across validations), no augmentation: the policy's NLL in
+        # the frames it acts in, and the VAE's loss on the frames it was trained on.
+        g = torch.Generator(device=batch.past.device).manual_seed(10_007 + int(batch_idx))
+        losses = self.compute_losses(batch, None, augment=False, noise=True, generator=g)
         n = int(batch.num_nodes)
         self.log_dict({f"{prefix}/{k}": v for k, v in losses.items()}, batch_size=n,
                       sync_dist=True)
         return losses["loss"]
 
     def validation_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
-        return self._eval_step(batch, "val")
+        return self._eval_step(batch, batch_idx, "val")
 
     def test_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
-        return self._eval_step(batch, "test")
+        return self._eval_step(batch, batch_idx, "test")
 
     def on_before_optimizer_step(self, optimizer) -> None:
         # Unclipped norms (Lightning clips after this hook).
@@ -295,6 +410,20 @@ class LASILModule(pl.LightningModule):
         if self.vae is not None:
             norms["grad_norm/vae"] = _grad_norm(self.vae.parameters())
         self.log_dict({k: v for k, v in norms.items() if v is not None}, batch_size=1)
+
+    def configure_gradient_clipping(self, optimizer, gradient_clip_val=None,
+                                    gradient_clip_algorithm=None) -> None:
+        """Clip the policy's and the VAE's gradients separately (see the module docstring);
+        logs ``clip_factor/policy`` and ``clip_factor/vae``."""
+        if gradient_clip_algorithm not in (None, "norm"):
+            raise ValueError("LASILModule clips each network by its gradient norm; "
+                             f"trainer.gradient_clip_algorithm {gradient_clip_algorithm!r} is "
+                             "not supported (use 'norm')")
+        nets = {"policy": self.policy}
+        if self.vae is not None:
+            nets["vae"] = self.vae
+        factors = clip_per_network(nets, gradient_clip_val)
+        self.log_dict({f"clip_factor/{k}": v for k, v in factors.items()}, batch_size=1)
 
     def configure_optimizers(self):
         return torch.optim.Adam(self.parameters(), lr=float(self.hparams.lr),
@@ -304,6 +433,7 @@ class LASILModule(pl.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["lasil_pyg"] = {
             "variant": self.variant,
+            "model_format": MODEL_FORMAT,
             "feature_layout": self.layout.to_dict(),
             "learner_buffer": (self.learner_buffer.state_dict()
                                if self.hparams.save_buffer else None),
@@ -314,6 +444,10 @@ class LASILModule(pl.LightningModule):
         if meta is None:
             raise ValueError("checkpoint: not a lasil-pyg LASILModule checkpoint "
                              "(no 'lasil_pyg' entry)")
+        if meta.get("model_format", 1) != MODEL_FORMAT:
+            raise ValueError(f"checkpoint: written by an older lasil-pyg (model format "
+                             f"{meta.get('model_format', 1)}, this version reads "
+                             f"{MODEL_FORMAT}: the VAE decoder's inputs changed); retrain it")
         if meta.get("variant") != self.variant:
             raise ValueError(f"checkpoint: trained as variant {meta.get('variant')!r}, but the "
                              f"config builds variant {self.variant!r}; use the config of that "

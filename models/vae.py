@@ -9,6 +9,17 @@ Gaussian negative log-likelihood summed over an agent's valid past entries (x an
 observed step) and averaged over agents, ``kl`` is :math:`KL(q(z|\cdot) \Vert N(0, I))`
 summed over the latent dimensions and averaged over agents, so ``recon_nll + kl`` is the
 negative ELBO per agent.
+
+Choices (the paper's ``L_VAE = -E_q[log p(s_p | z, s_c)] + KL(q(z | s_p, s_c) || N(0, I))``):
+
+- the reconstruction term is *summed* over the 2P past coordinates, as the ELBO of a
+  factorised Gaussian is; a mean over them would weigh the KL ~2P = 20 times more;
+- the decoder receives the past mask (which steps exist) with z and s_c: it is known for
+  expert and learner states alike and is not a target;
+- :meth:`augment` *samples* the decoder (``z ~ q``, then ``s_p' ~ p(s_p | z, s_c)``);
+- inputs are the same origin-perturbed frames the policy sees (``LASILModule`` reframes
+  expert scenes; simulator scenes carry the noise already), so the current position is not
+  the constant (0, 0) whose log-std would collapse to its clamp.
 """
 
 from __future__ import annotations
@@ -25,6 +36,7 @@ from .egat import EGAT, scene_edge_inputs, scene_node_inputs
 _LOG_STD_MIN, _LOG_STD_MAX = -6.0, 3.0  # normalised units: 5 cm .. 400 m at POS_SCALE 20 m
 _LOGVAR_MIN, _LOGVAR_MAX = -12.0, 8.0
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+_PER_AGENT = ("past_mean", "past_log_std")  # loss_terms entries that are not losses
 
 
 def gaussian_nll(x: Tensor, mean: Tensor, log_std: Tensor) -> Tensor:
@@ -81,12 +93,15 @@ class _PastVAE(torch.nn.Module):
         eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
         return mu + torch.exp(0.5 * logvar) * eps
 
-    def _decode_raw(self, z: Tensor, data) -> Tensor:
+    def _decode_raw(self, z: Tensor, data, past_mask: Tensor) -> Tensor:
         raise NotImplementedError
 
-    def decode(self, z: Tensor, data) -> tuple[Tensor, Tensor]:
-        """p(s_p | ...): ``(mean [N, P, 2] m in the agent frame, log_std [N, P, 2] of metres)``."""
-        out = self._decode_raw(z, data)
+    def decode(self, z: Tensor, data, past_mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """p(s_p | ...): ``(mean [N, P, 2] m in the agent frame, log_std [N, P, 2] of metres)``.
+
+        ``past_mask`` [N, P] (default ``data.past_mask``) tells the decoder which past steps
+        exist (a vehicle that entered 1.2 s ago has 3): it is an input, not a target."""
+        out = self._decode_raw(z, data, data.past_mask if past_mask is None else past_mask)
         P = self.layout.n_past
         mean = out[:, : 2 * P].view(-1, P, 2)
         log_std = out[:, 2 * P: 4 * P].view(-1, P, 2).clamp(_LOG_STD_MIN, _LOG_STD_MAX)
@@ -101,11 +116,12 @@ class _PastVAE(torch.nn.Module):
 
     @torch.no_grad()
     def augment(self, data, generator: torch.Generator | None = None,
-                sample_decoder: bool = False) -> Tensor:
+                sample_decoder: bool = True) -> Tensor:
         """A learner-aware reconstruction of ``data.past``: [N, P, 2] m, detached.
 
-        Samples ``z ~ q(z | s_p, s_c)`` and returns the decoder mean (or a decoder sample
-        with ``sample_decoder``); zero where ``data.past_mask`` is False.
+        Samples ``z ~ q(z | s_p, s_c)`` and then ``s_p' ~ p(s_p | z, s_c)`` (the paper
+        samples the reconstruction; ``sample_decoder=False`` returns the decoder mean);
+        zero where ``data.past_mask`` is False.
         """
         mu, logvar = self.encode(data)
         z = self.reparameterise(mu, logvar, generator)
@@ -134,11 +150,11 @@ class ContextConditionedVAE(_PastVAE):
 
     @staticmethod
     def _decoder_dims(layout: FeatureLayout, latent_dim: int) -> tuple[int, int]:
-        # decoder sees (z, s_c); outputs mean and log-std of the past
-        return latent_dim + layout.ctx_dim, 4 * layout.n_past
+        # decoder sees (z, s_c, past mask); outputs mean and log-std of the past
+        return latent_dim + layout.ctx_dim + layout.n_past, 4 * layout.n_past
 
-    def _decode_raw(self, z: Tensor, data) -> Tensor:
-        x = torch.cat([z, normalise_ctx(data.ctx, self.layout)], dim=1)
+    def _decode_raw(self, z: Tensor, data, past_mask: Tensor) -> Tensor:
+        x = torch.cat([z, normalise_ctx(data.ctx, self.layout), past_mask.to(z.dtype)], dim=1)
         return self.decoder(x, data.edge_index, scene_edge_inputs(data.edge_attr))
 
     def loss_terms(self, data, past: Tensor | None = None, past_mask: Tensor | None = None,
@@ -150,9 +166,9 @@ class ContextConditionedVAE(_PastVAE):
         past_mask = data.past_mask if past_mask is None else past_mask
         mu, logvar = self.encode(data, past, past_mask)
         z = self.reparameterise(mu, logvar, generator)
-        mean, log_std = self.decode(z, data)
+        mean, log_std = self.decode(z, data, past_mask)
         return {"recon_nll": self._past_nll(mean, log_std, past, past_mask),
-                "kl": kl_std_normal(mu, logvar), "past_mean": mean}
+                "kl": kl_std_normal(mu, logvar), "past_mean": mean, "past_log_std": log_std}
 
 
 
@@ -165,15 +181,17 @@ class NaiveVAE(_PastVAE):
 
     @staticmethod
     def _decoder_dims(layout: FeatureLayout, latent_dim: int) -> tuple[int, int]:
-        # decoder sees z only; outputs mean and log-std of the past and of the context
-        return latent_dim, 4 * layout.n_past + 2 * layout.ctx_dim
+        # decoder sees z and the past mask; outputs mean and log-std of the past and of the
+        # context
+        return latent_dim + layout.n_past, 4 * layout.n_past + 2 * layout.ctx_dim
 
-    def _decode_raw(self, z: Tensor, data) -> Tensor:
-        return self.decoder(z, data.edge_index, scene_edge_inputs(data.edge_attr))
+    def _decode_raw(self, z: Tensor, data, past_mask: Tensor) -> Tensor:
+        x = torch.cat([z, past_mask.to(z.dtype)], dim=1)
+        return self.decoder(x, data.edge_index, scene_edge_inputs(data.edge_attr))
 
     def decode_ctx(self, z: Tensor, data) -> tuple[Tensor, Tensor]:
         """Normalised-context reconstruction ``(mean, log_std)`` [N, C]."""
-        out = self._decode_raw(z, data)[:, 4 * self.layout.n_past:]
+        out = self._decode_raw(z, data, data.past_mask)[:, 4 * self.layout.n_past:]
         mean, log_std = out.chunk(2, dim=-1)
         return mean, log_std.clamp(_LOG_STD_MIN, _LOG_STD_MAX)
 
@@ -185,7 +203,7 @@ class NaiveVAE(_PastVAE):
         past_mask = data.past_mask if past_mask is None else past_mask
         mu, logvar = self.encode(data, past, past_mask)
         z = self.reparameterise(mu, logvar, generator)
-        out = self._decode_raw(z, data)
+        out = self._decode_raw(z, data, past_mask)
         P = self.layout.n_past
         mean = out[:, : 2 * P].view(-1, P, 2)
         log_std = out[:, 2 * P: 4 * P].view(-1, P, 2).clamp(_LOG_STD_MIN, _LOG_STD_MAX)
@@ -195,12 +213,13 @@ class NaiveVAE(_PastVAE):
         rp = self._past_nll(mean_m, log_std + math.log(POS_SCALE_M), past, past_mask)
         rc = gaussian_nll(normalise_ctx(data.ctx, self.layout), c_mean, c_log_std).sum(-1)
         return {"recon_nll": rp + rc, "recon_past": rp, "recon_ctx": rc,
-                "kl": kl_std_normal(mu, logvar), "past_mean": mean_m}
+                "kl": kl_std_normal(mu, logvar), "past_mean": mean_m,
+                "past_log_std": log_std + math.log(POS_SCALE_M)}
 
 
 
 def _mean_terms(terms: dict[str, Tensor]) -> dict[str, Tensor]:
-    """Per-agent terms -> scalars averaged over agents (0 without agents); drops
-    ``past_mean``."""
+    """Per-agent terms -> scalars averaged over agents (0 without agents); drops the
+    per-agent reconstructions ``past_mean`` / ``past_log_std``."""
     n = max(terms["kl"].shape[0], 1)
-    return {k: v.sum() / n for k, v in terms.items() if k != "past_mean"}
+    return {k: v.sum() / n for k, v in terms.items() if k not in _PER_AGENT}

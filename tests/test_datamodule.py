@@ -107,8 +107,10 @@ def test_setup_split_loaders_and_surface(cache_dir):
     dm = _dm(cache_dir, batch_size=3, crop_radius=40.0, val_max_scenes=5)
     dm.prepare_data()
     dm.setup("fit")
-    assert [p.period_id for p in dm.train_periods] == ["toy0", "toy1"]
-    assert [p.period_id for p in dm.val_periods] == ["toy2"]  # the test day
+    # validation holds a training period out (one training day: its last period); the test
+    # day (toy2) is never seen by fit
+    assert [p.period_id for p in dm.train_periods] == ["toy0"]
+    assert [p.period_id for p in dm.val_periods] == ["toy1"]
     assert len(dm.val_dataset) <= 5
     batch = next(iter(dm.train_dataloader()))
     assert isinstance(batch, Batch) and batch.num_graphs == 3
@@ -179,3 +181,22 @@ def test_bad_caches(cache_dir, tmp_path):
         _dm(cache_dir, val_periods=["nope"]).setup("fit")
     with pytest.raises(RuntimeError, match="scene_cfg"):
         PneumaDataModule(str(cache_dir)).setup("fit")
+
+
+def test_validation_holds_out_a_day_distinct_from_the_test_day(tmp_path):
+    """The default validation split is the last training day, never the test day."""
+    from lasil_pyg.data.cache import Cache, CacheManifest
+    from lasil_pyg.datamodules.pneuma import held_out_validation
+
+    root = make_toy_cache(tmp_path / "c", n_train=3, n_test=1, n_vehicles=8, n_total_steps=60)
+    man = CacheManifest.load(root / "manifest.json")
+    for info, day in zip(man.periods, ("d1", "d1", "d2", "d3")):
+        info.day = day
+    man.save(root / "manifest.json")
+    train, val = held_out_validation(Cache(root))
+    assert train == ["toy0", "toy1"] and val == ["toy2"]
+    dm = _dm(root)
+    dm.setup("fit")
+    ids = {p.period_id for p in dm.val_periods}
+    assert ids == {"toy2"} and not ids & {"toy3"}
+    assert {p.period_id for p in dm.train_periods} == {"toy0", "toy1"}

@@ -17,8 +17,9 @@ def test_quick_demo_end_to_end(tmp_path, capsys):
     res = json.loads((tmp_path / "results" / "results.json").read_text())
     assert res["synthetic"] is True
     names = set(res["results"])
-    assert {"BC", "LASIL", "SUMO (IDM)"} <= names
-    for name in ("BC", "LASIL", "SUMO (IDM)"):
+    # the paper's row names
+    assert {"BC", "LASIL", "SUMO", "w/o Augmentation"} <= names
+    for name in ("BC", "LASIL", "SUMO"):
         for proto, key in (("short", "pos_rmse"), ("long", "density_rmse")):
             assert res["results"][name][proto][key]["mean"] is not None, (name, proto, key)
     figs = tmp_path / "results" / "figures"

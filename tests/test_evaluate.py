@@ -120,7 +120,7 @@ def test_baseline_sumo_command(grid_cache, tmp_path, capsys):
     assert main(["baseline", "sumo", "--cache", str(cache.root), "--scenes", "1",
                  "--rollouts", "2", "--long-seconds", "20", "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "IDM calibration" in text and "| SUMO (IDM) |" in text
-    res = json.loads((out / "results.json").read_text())["results"]["SUMO (IDM)"]
+    assert "IDM calibration" in text and "| SUMO |" in text
+    res = json.loads((out / "results.json").read_text())["results"]["SUMO"]
     assert res["long"]["density_rmse"]["mean"] is not None
     assert (out / "idm_calibration.json").is_file()

@@ -41,7 +41,10 @@ def test_record_against_itself_is_exactly_zero(toy):
     short = M.short_term_scores(np.stack([rec, rec]), rec, road)
     assert short["pos_rmse"] == 0.0
     assert short["vel_rmse"] == 0.0
-    assert short["min_ade"] == 0.0
+    # minADE scores agents present at every step: on the whole period none is, so score the
+    # window of the longest-lived vehicle
+    w = slice(s0, s0 + int(period.n_steps[v]))
+    assert M.min_ade(np.stack([rec[w], rec[w]]), rec[w]) == 0.0
     assert short["offroad"] == pytest.approx(expected_off, abs=0)
     assert M.offroad_rate(rec, road) == pytest.approx(expected_off, abs=0)
 
@@ -84,8 +87,54 @@ def test_min_ade_is_a_minimum_per_agent():
     sims[1, :, 0, 0] = 3.0  # rollout 1: agent 0 off by 3, agent 1 off by 2
     sims[1, :, 1, 0] = 2.0
     assert M.min_ade(sims, rec) == pytest.approx((1.0 + 2.0) / 2)
-    sims[1, :, 1] = np.nan  # agent 1 absent in rollout 1: only rollout 0 counts
-    assert M.min_ade(sims, rec) == pytest.approx((1.0 + 5.0) / 2)
+    # the paper's rule: only agents present at every step of every rollout count
+    sims[1, :, 1] = np.nan  # agent 1 absent in rollout 1: it is not scored at all
+    assert M.min_ade(sims, rec) == pytest.approx(1.0)
+    sims[1, :, 1] = 2.0
+    sims[0, 3, 1] = np.nan  # missing at one step of one rollout is enough to drop it
+    assert M.min_ade(sims, rec) == pytest.approx(1.0)
+    sims[:, :, 0] = np.nan
+    assert np.isnan(M.min_ade(sims, rec))
+
+
+def test_position_rmse_is_pooled_over_agents_and_steps():
+    """The paper's RMSE pools agent-steps; the old per-step mean of RMSEs differs here."""
+    T, A = 2, 4
+    rec = np.zeros((T, A, 2))
+    sim = np.full((T, A, 2), np.nan)
+    sim[0, 0] = (6.0, 0.0)  # step 0: one agent 6 m off
+    sim[1] = 0.0  # step 1: four agents exact
+    assert M.position_rmse(sim, rec) == pytest.approx(np.sqrt(36 / 5))  # not (6 + 0) / 2
+    rec_v = np.zeros((3, 2, 2))
+    rec_v[:, :, 0] = np.arange(3)[:, None] * 4.0  # 10 m/s
+    sim_v = rec_v.copy()
+    sim_v[2, 0, 0] += 4.0  # agent 0: 10 m/s too fast on the second difference only
+    assert M.velocity_rmse(sim_v, rec_v) == pytest.approx(np.sqrt(100 / 4))
+
+
+def test_long_term_counts_only_points_within_a_road_width():
+    """A vehicle far off the road adds to no edge's density (it used to count on the
+    nearest edge, which hid excursions), but it does count as off-road."""
+    class _Road:
+        def distance_to_road(self, p):
+            return np.maximum(np.abs(p[:, 1]) - 2.0, 0.0)
+
+    def edge_fn(p):  # two edges along x; distance = off the 4 m wide road
+        return (p[:, 0] >= 100).astype(np.int64), np.maximum(np.abs(p[:, 1]) - 2.0, 0.0)
+
+    T = 3
+    rec = np.zeros((T, 2, 2))
+    rec[:, 0, 0], rec[:, 1, 0] = 50.0, 150.0
+    sim = rec.copy()
+    sim[:, 1, 1] = 30.0  # agent 1 is 28 m off the road next to edge 1
+    lane = np.array([100.0, 100.0])
+    s = M.long_term_scores(sim, rec, _Road(), edge_fn, lane, extended=False)
+    # edge 1: record 10 veh/km, simulation 0 (the off-road vehicle is on no edge)
+    assert s["density_rmse"] == pytest.approx(np.sqrt((0 + 10.0 ** 2) / 2))
+    assert s["offroad"] == pytest.approx(0.5)
+    ids = M.assign_edges(sim, edge_fn, M.ON_EDGE_TOLERANCE_M)
+    assert (ids[:, 1] == -1).all() and (ids[:, 0] == 0).all()
+    assert (M.assign_edges(sim, edge_fn)[:, 1] == 1).all()  # nearest edge, however far
 
 
 def test_density_and_speed():

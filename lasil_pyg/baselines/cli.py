@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     cal = calibrate_cache(cache, out, max_steps=args.calibration_steps)
     cfg = EvalConfig(n_scenes=args.scenes, n_rollouts=args.rollouts,
                      long_s=args.long_seconds, area=load_area(net, args.area))
-    methods = {"SUMO (IDM)": sumo_method(net, cache.network_path, cal,
+    methods = {"SUMO": sumo_method(net, cache.network_path, cal,
                                          SumoConfig(lights=args.lights))}
     results, _ = evaluate_methods(cache, methods, net, args.protocol,
                                   list(range(args.seeds)), cfg)

@@ -20,8 +20,10 @@ One :meth:`Simulator.run` step at period step ``s``, for all active vehicles at 
    mean) future per vehicle;
 5. NaN/inf guard: a plan with a non-finite value is replaced by holding the current
    position, counted in ``counters['nan_guard']``;
-6. post-processing (policies with ``postprocess``): projection of every planned position
-   onto the nearest on-road point, LQR smoothing from the current position and velocity;
+6. post-processing (policies with ``postprocess``, :mod:`lasil_pyg.sim.postprocess`):
+   projection of every planned position into the vehicle's own route corridor (default,
+   ``SimConfig.projection = 'route'``) or onto the nearest point of any road (``'road'``),
+   then LQR smoothing from the current position and velocity;
 7. every vehicle moves to its first planned position; progress, stuck and off-road
    bookkeeping.
 
@@ -45,6 +47,7 @@ from lasil_pyg.features import LAYOUT, LIGHT_GREEN, LIGHT_NONE, LIGHT_RED
 from lasil_pyg.roads.surface import RoadSurface
 from lasil_pyg.sim.lqr import LQRSmoother
 from lasil_pyg.sim.policies import Observation, Policy
+from lasil_pyg.sim.postprocess import initial_velocity
 
 REASONS = ("not_removed", "goal", "end_of_route", "end_of_log")
 """Removal reason codes: ``Rollout.removal_code`` indexes this tuple."""
@@ -56,7 +59,14 @@ class SimConfig:
     """Simulator options (the post-processing switches are the paper's ablations).
 
     Attributes:
-        project: project planned positions onto the road surface.
+        project: project planned positions onto the road (the "w/o On-road Projection"
+            ablation switches it off).
+        projection: ``'route'`` (the vehicle's own route corridor, default) or ``'road'``
+            (nearest point of any lane or junction; needs a surface), see
+            :mod:`lasil_pyg.sim.postprocess`.
+        corridor_ahead_m / corridor_back_m: extent of the route corridor ahead of / behind
+            the vehicle's route progress (m); planned points beyond it are clamped to its ends.
+        corridor_spacing_m: spacing of the corridor's centre-line points (m).
         lqr: smooth plans with the LQR (see :mod:`lasil_pyg.sim.lqr`).
         sample: sample one future per vehicle (False: take the policy's mean).
         goal_threshold: exit distance to the final recorded position (m).
@@ -77,6 +87,10 @@ class SimConfig:
     """
 
     project: bool = True
+    projection: str = "route"
+    corridor_ahead_m: float = 100.0
+    corridor_back_m: float = 10.0
+    corridor_spacing_m: float = 2.0
     lqr: bool = True
     sample: bool = True
     goal_threshold: float = 10.0
@@ -92,6 +106,19 @@ class SimConfig:
     progress_window: int = 20
     waypoint_spacing: float | None = None
     memory_every: int = 50
+
+    def __post_init__(self) -> None:
+        from lasil_pyg.sim.postprocess import PROJECTIONS
+
+        if self.projection not in PROJECTIONS:
+            raise ValueError(f"SimConfig.projection must be one of {PROJECTIONS}, got "
+                             f"{self.projection!r}")
+        for name in ("corridor_ahead_m", "corridor_spacing_m"):
+            if not float(getattr(self, name)) > 0:
+                raise ValueError(f"SimConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not float(self.corridor_back_m) >= 0:
+            raise ValueError(f"SimConfig.corridor_back_m must be >= 0, got "
+                             f"{self.corridor_back_m}")
 
 
 @dataclass
@@ -240,7 +267,7 @@ class Simulator:
         if spacing is None:
             spacing = float(getattr(self.scene_cfg, "waypoint_spacing", 1.0))
         self.wp_step = max(1, int(round(spacing / period.route_ds)))
-        self.n_past = LAYOUT.n_past
+        self.n_past = int(getattr(self.scene_cfg, "n_past", LAYOUT.n_past))
         self.n_wp = int(getattr(self.scene_cfg, "n_waypoints", LAYOUT.n_waypoints))
         dev = self.device
         lights = period.lights
@@ -356,7 +383,35 @@ class Simulator:
         # A one-point route has no direction: any position counts as past its end.
         return at_end & (beyond | (rlen < 2))
 
-    def _project(self, plan: torch.Tensor) -> torch.Tensor:
+    def corridor(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Route corridor of window slots ``idx`` [N] around their route progress.
+
+        Returns centre-line points ``[N, C, 2]`` and road widths ``[N, C]``, from
+        ``corridor_back_m`` behind to ``corridor_ahead_m`` ahead of the progress every
+        ``corridor_spacing_m`` (clamped to the route's ends, so short routes repeat their
+        end points).
+        """
+        cfg, ds = self.cfg, float(self.period.route_ds)
+        step = max(1, int(round(cfg.corridor_spacing_m / ds)))
+        back = int(math.ceil(cfg.corridor_back_m / ds / step))
+        ahead = int(math.ceil(cfg.corridor_ahead_m / ds / step))
+        k = torch.arange(-back, ahead + 1, device=idx.device) * step
+        prog, rlen, roff = self.prog[idx], self.route_len[idx], self.route_off[idx]
+        ri = torch.minimum((prog[:, None] + k[None, :]).clamp_min(0), rlen[:, None] - 1)
+        flat = (roff[:, None] + ri).flatten()
+        n = idx.shape[0]
+        return (self.route_xy.index_select(0, flat).view(n, -1, 2),
+                self.route_width.index_select(0, flat).view(n, -1))
+
+    def _project(self, plan: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """Projection of ``plan`` [N, F, 2] of slots ``idx`` (mode ``SimConfig.projection``)."""
+        if self.cfg.projection == "route":
+            from lasil_pyg.sim.postprocess import project_to_corridor
+
+            centre, width = self.corridor(idx)
+            return project_to_corridor(plan, centre.to(plan.dtype), width.to(plan.dtype))
+        if self.surface is None:
+            return plan
         flat = plan.reshape(-1, 2).detach().cpu().numpy()
         proj = np.asarray(self.surface.project_to_road(flat), dtype=np.float32)
         return torch.from_numpy(proj).to(plan.device).view_as(plan)
@@ -506,8 +561,8 @@ class Simulator:
             n_bad = int(bad.sum())
         if n_bad:
             plan = torch.where(bad[:, None, None], cur[:, None, :], plan)
-        if post and cfg.project and self.surface is not None:
-            plan = self._project(plan)
+        if post and cfg.project:
+            plan = self._project(plan, idx)
         timer.lap("projection")
         if post and cfg.lqr:
             if plan.shape[1] != self.lqr.n_steps:
@@ -515,11 +570,8 @@ class Simulator:
                                  f"{self.lqr.n_steps}")
             # v0: backward difference; a just-entered vehicle (no history) has its recorded
             # entry speed, pointing at its first planned position.
-            has_prev = obs.past_mask[:, -2:].all(dim=1, keepdim=True)
-            first = plan[:, 0] - cur
-            unit = first / first.norm(dim=1, keepdim=True).clamp_min(1e-6)
-            v0 = torch.where(has_prev, (cur - obs.past_world[:, -2]) / dt,
-                             unit * obs.speed[:, None])
+            v0 = initial_velocity(cur, obs.past_world[:, -2], obs.past_mask[:, -2:].all(dim=1),
+                                  plan[:, 0], obs.speed, dt)
             plan = self.lqr(cur, v0, plan)
         timer.lap("lqr")
         new = plan[:, 0]

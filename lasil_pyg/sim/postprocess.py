@@ -1,0 +1,89 @@
+"""Post-processing of planned trajectories: on-road projection and LQR smoothing.
+
+One implementation, used by the closed-loop simulator (training rollouts, evaluation,
+``simulate``) and by the trajectory-figure callback, so what a figure shows is what the
+simulator executes.
+
+Projection modes (:data:`PROJECTIONS`):
+
+``'route'`` (default)
+    every planned position is moved into the vehicle's own **route corridor**: the
+    centre line of its remaining route (the lanes of the route edges and the junction
+    connections between them) buffered by half the road width at each point. A point
+    inside the corridor is unchanged; a point outside moves to the nearest corridor point
+    (its nearest centre-line point plus the lateral offset clamped to half the width). A
+    sample that falls on a crossing or opposite road at a junction therefore stays on the
+    vehicle's road instead of being captured by the other one.
+``'road'``
+    the nearest point of *any* lane or junction of the network
+    (:meth:`~lasil_pyg.roads.surface.RoadSurface.project_to_road`).
+
+Pure, vectorised tensor functions (no per-vehicle loop).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+PROJECTIONS = ("route", "road")
+
+_INSET_M = 1e-3  # stay this far inside the corridor boundary (float32 rounding)
+
+
+def project_to_corridor(points: Tensor, centre: Tensor, width: Tensor) -> Tensor:
+    """Move points into per-agent polyline corridors.
+
+    Args:
+        points: [N, K, 2] points of each agent (m).
+        centre: [N, C, 2] corridor centre line of each agent, ordered along the route
+            (``C >= 1``; repeated end points are allowed and form zero-length segments).
+        width: [N, C] road width (m) at each centre-line point (the corridor is
+            ``width / 2`` to either side, linearly interpolated along each segment).
+
+    Returns:
+        [N, K, 2] projected points: unchanged where within the corridor, else the nearest
+        point of the corridor boundary moved ``1 mm`` inside.
+    """
+    if points.shape[0] == 0:
+        return points
+    n, c = centre.shape[0], centre.shape[1]
+    if c == 1:  # a single point: a disc of half the width
+        a = centre
+        t = torch.zeros(n, points.shape[1], 1, dtype=points.dtype, device=points.device)
+        q = a.expand(n, points.shape[1], 2)
+        half = (width[:, :1] / 2).expand(n, points.shape[1])
+    else:
+        a, b = centre[:, :-1], centre[:, 1:]  # [N, S, 2] segments
+        ab = b - a
+        len2 = (ab * ab).sum(-1).clamp_min(1e-12)  # [N, S]
+        ap = points[:, :, None, :] - a[:, None, :, :]  # [N, K, S, 2]
+        t = ((ap * ab[:, None]).sum(-1) / len2[:, None]).clamp(0.0, 1.0)  # [N, K, S]
+        foot = a[:, None] + t[..., None] * ab[:, None]  # [N, K, S, 2]
+        d2 = (points[:, :, None, :] - foot).square().sum(-1)
+        best = d2.argmin(dim=-1, keepdim=True)  # [N, K, 1]
+        q = foot.gather(2, best[..., None].expand(-1, -1, -1, 2)).squeeze(2)
+        tb = t.gather(2, best).squeeze(2)
+        w0 = width[:, :-1].unsqueeze(1).expand(-1, points.shape[1], -1).gather(2, best)
+        w1 = width[:, 1:].unsqueeze(1).expand(-1, points.shape[1], -1).gather(2, best)
+        half = (w0.squeeze(2) + tb * (w1.squeeze(2) - w0.squeeze(2))) / 2
+    off = points - q
+    dist = off.norm(dim=-1)
+    limit = (half - _INSET_M).clamp_min(0.0)
+    scale = torch.where(dist > half, limit / dist.clamp_min(1e-12), torch.ones_like(dist))
+    return q + off * scale.unsqueeze(-1)
+
+
+def initial_velocity(current: Tensor, previous: Tensor, has_previous: Tensor,
+                     first_plan: Tensor, speed: Tensor | None, dt: float) -> Tensor:
+    """[N, 2] velocity the LQR starts from.
+
+    The backward difference ``(current - previous) / dt`` where a previous position exists;
+    otherwise (a vehicle that just entered) its speed (``speed`` [N] m/s, 0 when None)
+    pointing at its first planned position ``first_plan`` [N, 2].
+    """
+    first = first_plan - current
+    unit = first / first.norm(dim=1, keepdim=True).clamp_min(1e-6)
+    spd = torch.zeros_like(current[:, 0]) if speed is None else speed
+    fallback = unit * spd[:, None]
+    return torch.where(has_previous.reshape(-1, 1), (current - previous) / dt, fallback)
