@@ -138,3 +138,66 @@ def test_bad_arguments(tmp_path):
         generate(preset="net", out=tmp_path / "x", net=tmp_path / "nope.net.xml", quiet=True)
     with pytest.raises(ValueError, match="unknown preset"):
         generate(preset="village", out=tmp_path / "x", quiet=True)
+
+
+def test_population_mixes_car_following_models():
+    from lasil_pyg.synth import drivers as D
+
+    pool = D.sample_population(np.random.default_rng(0), 12, 0.4)
+    again = D.sample_population(np.random.default_rng(0), 12, 0.4)
+    assert pool == again and len(pool) == 12 * len(VEHICLE_TYPES)
+    counts = D.model_counts(pool)
+    # quotas: car mix 0.3/0.25/0.2/0.15/0.1 of 12 -> 4/3/2/2/1 (largest remainder)
+    assert counts["car"] == {"Krauss": 4, "W99": 3, "PWagner2009": 2, "BKerner": 2,
+                             "Wiedemann": 1}
+    for name in VEHICLE_TYPES:
+        assert sum(counts[name].values()) == 12 and len(counts[name]) >= 3
+    used = {a["carFollowModel"] for a in pool}
+    assert used == set(D.CAR_FOLLOW_MODELS) and not used & D.IDM_FAMILY
+    for a in pool:
+        m = a["carFollowModel"]
+        asl, tau = float(a["actionStepLength"]), float(a["tau"])
+        assert tau >= asl + 0.4 - 1e-9
+        if m in D.STEP_REACTION_MODELS:
+            assert asl == 0.4
+        assert ("sigma" in a) == (m in ("Krauss", "PWagner2009"))
+        if m == "W99":
+            assert a["cc1"] == a["tau"] and a["cc8"] == a["accel"] and "cc2" in a
+        if m == "BKerner":
+            assert "k" in a and "phi" in a
+        assert a["laneChangeModel"] == "SL2015" and "lcSpeedGain" in a
+        moto = a["class"] == "motorcycle"
+        assert (a["latAlignment"] == "arbitrary") == moto
+        assert (float(a["minGapLat"]) < 0.5) == moto
+    # reaction times vary among the drivers that may react slower than every step
+    assert len({a["actionStepLength"] for a in pool
+                if a["carFollowModel"] not in D.STEP_REACTION_MODELS}) >= 2
+    # aggressive drivers accelerate harder on average (correlated traits)
+    z = np.array([float(a["style"]) for a in pool if a["class"] == "car"])
+    acc = np.array([float(a["accel"]) for a in pool if a["class"] == "car"])
+    assert np.corrcoef(z, acc)[0, 1] > 0
+    with pytest.raises(ValueError, match="IDM"):
+        D.assign_models(np.random.default_rng(0), {"IDM": 1.0}, 4)
+    assert sorted(D.assign_models(np.random.default_rng(1), {"Krauss": 0.9, "W99": 0.1}, 3)) \
+        == ["Krauss", "Krauss", "W99"]  # every model gets a member when the pool allows
+
+
+def test_population_in_manifest_and_ground_truth(tiny_synth):
+    from lasil_pyg.synth import drivers as D
+
+    man = json.loads((tiny_synth / "manifest.json").read_text())
+    pop = man["population"]
+    model_of = {a["id"]: a["carFollowModel"] for a in pop["pool"]}
+    assert pop["model_counts"] == D.model_counts(pop["pool"])
+    assert pop["spec"]["car_following_models"] == list(D.CAR_FOLLOW_MODELS)
+    assert len(set(model_of.values())) >= 3
+    xml = (tiny_synth / "sumo" / "vtypes.add.xml").read_text()
+    assert 'carFollowModel="W99"' in xml and "style=" not in xml and "class=" not in xml
+    seen = set()
+    for p in man["periods"]:
+        gt = json.loads((tiny_synth / "ground_truth" / (p["file"][:-4] + ".routes.json"))
+                        .read_text())
+        for g in gt["tracks"].values():
+            assert g["car_follow_model"] == model_of[g["sumo_type"]]
+            seen.add(g["car_follow_model"])
+    assert len(seen) >= 3

@@ -4,7 +4,8 @@ Output layout (``OUT``)::
 
     raw/<date>_d1_<start>_<end>.csv      one raw pNEUMA file per (day, period)
     network.net.xml                      the net used (with its <location> geo-reference)
-    ground_truth/<stem>.routes.json      per track: SUMO id, type, pool vType, edges driven
+    ground_truth/<stem>.routes.json      per track: SUMO id, type, pool vType, its
+                                         car-following model, edges driven
     sumo/vtypes.add.xml, sumo/trips_day<d>.rou.xml   the SUMO inputs (reproducibility;
                                          with --routes: sumo/routes.rou.xml, the given
                                          demand with departLane="best", departSpeed="max")
@@ -71,6 +72,7 @@ class SynthConfig:
     lateral_resolution: float | None = None
     noise_sigma_m: float | None = None
     quiet: bool = False
+    overwrite: bool = False
     extra: dict = field(default_factory=dict)
 
     def resolved(self) -> dict:
@@ -105,13 +107,60 @@ def _validate(r: dict, cfg: SynthConfig) -> None:
         raise ValueError("period and warm-up must be whole multiples of the step length")
 
 
+OUTPUT_ENTRIES = ("raw", "ground_truth", "sumo", "network.net.xml", "manifest.json")
+"""What a run writes into ``out``: the only entries ``overwrite=True`` ever removes."""
+
+
+def prepare_output_dir(out: Path, overwrite: bool, inputs: dict[str, Path | None]) -> None:
+    """Make ``out`` ready for a run without losing anything the user did not ask to lose.
+
+    A missing or empty folder is used as is. A non-empty one is refused unless ``overwrite``;
+    then only the generator's own entries (:data:`OUTPUT_ENTRIES`) are removed, other files
+    stay, and an input (``inputs``: flag -> path) lying inside one of them is an error
+    instead of being deleted before it is read.
+
+    Raises:
+        FileExistsError: ``out`` is a file, or a non-empty folder and not ``overwrite``.
+        ValueError: with ``overwrite``, an input lies inside an entry that would be replaced.
+    """
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out}: exists and is not a folder")
+    entries = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    if not entries:
+        out.mkdir(parents=True, exist_ok=True)
+        return
+    if not overwrite:
+        shown = ", ".join(entries[:4]) + (", ..." if len(entries) > 4 else "")
+        raise FileExistsError(
+            f"--out {out}: folder is not empty ({shown}); choose an empty or new folder, or "
+            "pass --overwrite to replace an earlier run's raw/, ground_truth/, sumo/, "
+            "network.net.xml and manifest.json there")
+    owned = [(out / name).resolve() for name in OUTPUT_ENTRIES]
+    for flag, path in inputs.items():
+        if path is None:
+            continue
+        src = path.resolve()
+        for o in owned:
+            if src == o or o in src.parents:
+                raise ValueError(f"{flag} {path}: lies inside {o}, which --overwrite replaces; "
+                                 "move it out of the output folder first")
+    for name in OUTPUT_ENTRIES:
+        p = out / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+
+
 def generate(preset: str = "tiny", out: str | Path = "synth_out", seed: int = 0,
              **overrides) -> Path:
     """Generate a synthetic pNEUMA dataset; returns ``out`` (see the module docstring).
 
     Keyword overrides are the :class:`SynthConfig` fields (``net``, ``routes``, ``days``,
     ``periods_per_day``, ``period_minutes``, ``frame_dt``, ``test_days``, ``warmup_s``,
-    ``step_length``, ``veh_per_hour``, ``lateral_resolution``, ``noise_sigma_m``, ``quiet``).
+    ``step_length``, ``veh_per_hour``, ``lateral_resolution``, ``noise_sigma_m``, ``quiet``,
+    ``overwrite``). A non-empty ``out`` is refused unless ``overwrite=True`` (see
+    :func:`prepare_output_dir`): a dataset is never deleted by accident.
     """
     for k in ("net", "routes"):
         if overrides.get(k) is not None:
@@ -132,18 +181,20 @@ def run_synth(cfg: SynthConfig) -> Path:
 
     r = cfg.resolved()
     _validate(r, cfg)
+    # inputs are checked before the output folder is touched
+    if cfg.net is not None and not cfg.net.is_file():
+        raise FileNotFoundError(f"--net: no such file: {cfg.net}")
+    if cfg.routes is not None and not cfg.routes.is_file():
+        raise FileNotFoundError(f"--routes: no such file: {cfg.routes}")
     out = cfg.out
+    prepare_output_dir(out, cfg.overwrite,
+                       {"--net": cfg.net, "--routes": cfg.routes})
     for sub in ("raw", "ground_truth", "sumo"):
-        d = out / sub
-        if d.exists():
-            shutil.rmtree(d)
-        d.mkdir(parents=True)
+        (out / sub).mkdir(parents=True)
     net_file = out / "network.net.xml"
     t0 = _time.perf_counter()
     with tempfile.TemporaryDirectory() as td:
         if cfg.net is not None:
-            if not cfg.net.is_file():
-                raise FileNotFoundError(f"--net: no such file: {cfg.net}")
             geo = install_net(cfg.net, net_file)
         elif r["grid"] is not None:
             from lasil_pyg.synth.presets import GridSpec
@@ -154,6 +205,7 @@ def run_synth(cfg: SynthConfig) -> Path:
     rng = np.random.default_rng([cfg.seed, 1])
     pool = drivers.sample_population(rng, int(r["types_per_class"]), float(r["step_length"]))
     vtypes = drivers.write_vtypes(out / "sumo" / "vtypes.add.xml", pool)
+    model_of = {a["id"]: a["carFollowModel"] for a in pool}
 
     step = float(r["step_length"])
     period_s = float(r["period_minutes"]) * 60.0
@@ -163,8 +215,6 @@ def run_synth(cfg: SynthConfig) -> Path:
     periods = []
     for day in range(1, int(r["days"]) + 1):
         if cfg.routes is not None:
-            if not cfg.routes.is_file():
-                raise FileNotFoundError(f"--routes: no such file: {cfg.routes}")
             routes = out / "sumo" / "routes.rou.xml"
             if day == 1:  # the same demand every day (each day has its own SUMO seed)
                 demand = prepare_routes(cfg.routes, routes)
@@ -189,6 +239,8 @@ def run_synth(cfg: SynthConfig) -> Path:
             tracks, gt, dropped = _period_tracks(rec, p, ws, we, step, float(r["frame_dt"]),
                                                  geo, prng, float(r["noise_sigma_m"]),
                                                  float(r["noise_tau_s"]))
+            for g in gt.values():  # the driver model of every track (population ground truth)
+                g["car_follow_model"] = model_of.get(g["sumo_type"], "")
             path = write_pneuma_csv(out / "raw" / name, tracks)
             stem = name[:-4]
             gt_doc = {"file": name, "sumo_time_at_file_start": ws, "duration_s": period_s,
@@ -222,7 +274,8 @@ def run_synth(cfg: SynthConfig) -> Path:
         "periods": periods,
         "total_bytes": int(sum(p["bytes"] for p in periods)),
         "versions": {"sumo": md.version("eclipse-sumo"), "lasil_pyg": lasil_pyg.__version__},
-        "population": {"spec": drivers.population_spec(step), "pool": pool},
+        "population": {"spec": drivers.population_spec(step),
+                       "model_counts": drivers.model_counts(pool), "pool": pool},
         "noise": {"model": "AR(1) per axis on positions", "sigma_m": r["noise_sigma_m"],
                   "tau_s": r["noise_tau_s"]},
     }
