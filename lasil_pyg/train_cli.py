@@ -21,11 +21,20 @@ Every value of the YAML is overridable on the command line (``--model.hidden 256
   files, ``config.yaml`` (the full resolved config), ``checkpoints/`` (``last.ckpt`` and the
   best one), ``figures/``. Because the checkpoint folder does not depend on a logger
   version, ``--ckpt_path last`` finds the killed run's ``last.ckpt``.
+- ``fit`` refuses a run folder that already holds a run (checkpoints or ``config.yaml``):
+  resume it with ``--ckpt_path last`` or start over with ``--overwrite_run true`` (which
+  removes the old ``checkpoints/``, ``config.yaml`` and ``figures/``; logger folders are
+  versioned and kept). Otherwise the new ``config.yaml`` would describe a ``last.ckpt`` of
+  the older run.
+- Checkpoints are loaded with ``weights_only=True`` only (:mod:`lasil_pyg.checkpoints`): a
+  file that needs code execution to load is refused, whatever
+  ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD`` says.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 import warnings
 from pathlib import Path
@@ -72,11 +81,10 @@ def make_logger(kind: str, run_dir: Path, run_name: str, project: str = "lasil-p
 def check_checkpoint_matches(ckpt_path: str | Path, model_cfg) -> None:
     """Raise ``ValueError`` when the checkpoint's variant or network shape differs from the
     model config (``model_cfg``: the parsed ``model`` namespace or a dict)."""
-    import torch
-
+    from lasil_pyg.checkpoints import safe_torch_load
     from lasil_pyg.models.lasil_module import _SHAPE_KEYS
 
-    ckpt = torch.load(ckpt_path, weights_only=True, map_location="cpu")
+    ckpt = safe_torch_load(ckpt_path, map_location="cpu")
     if "lasil_pyg" not in ckpt:
         raise ValueError(f"{ckpt_path}: not a lasil-pyg LASILModule checkpoint")
     stored = ckpt.get("hyper_parameters", {})
@@ -90,6 +98,39 @@ def check_checkpoint_matches(ckpt_path: str | Path, model_cfg) -> None:
                          "use the config of that run")
 
 
+RUN_OUTPUTS = ("checkpoints", "config.yaml", "figures")
+"""Entries of a run folder that belong to one run (``--overwrite_run`` removes them)."""
+
+
+def check_run_dir(run_dir: Path, resuming: bool, overwrite: bool) -> None:
+    """Refuse to start a fresh ``fit`` in a folder holding an earlier run.
+
+    A folder with checkpoints or a ``config.yaml`` is accepted only when resuming
+    (``--ckpt_path``) or with ``overwrite`` (then :data:`RUN_OUTPUTS` are removed first, so
+    no checkpoint of the old run is left to be mistaken for the new one).
+
+    Raises:
+        FileExistsError: the folder holds an earlier run and neither flag is given.
+    """
+    ckdir = run_dir / "checkpoints"
+    old = sorted(ckdir.glob("*.ckpt")) if ckdir.is_dir() else []
+    has_run = bool(old) or (run_dir / "config.yaml").is_file()
+    if not has_run or resuming:
+        return
+    if not overwrite:
+        what = f"{len(old)} checkpoint(s) in {ckdir}" if old else f"{run_dir / 'config.yaml'}"
+        raise FileExistsError(
+            f"run folder {run_dir} already holds a run ({what}); resume it with "
+            "--ckpt_path last, start over with --overwrite_run true, or pick another "
+            "--run_name")
+    for name in RUN_OUTPUTS:
+        p = run_dir / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+
+
 class LASILCLI(LightningCLI):
     """LightningCLI with a ``--logger`` shortcut and a fixed per-run directory."""
 
@@ -101,19 +142,45 @@ class LASILCLI(LightningCLI):
         parser.add_argument("--run_root", type=str, default="runs",
                             help="parent folder of all runs")
         parser.add_argument("--wandb_project", type=str, default="lasil-pyg")
+        parser.add_argument("--overwrite_run", type=bool, default=False,
+                            help="fit: start over in a run folder that holds an earlier run "
+                                 "(removes its checkpoints/, config.yaml, figures/)")
 
     def _parse_ckpt_path(self) -> None:
         # LightningCLI replaces the model config by the checkpoint's hyper-parameters; a
         # checkpoint of another variant / shape must be an error, not a silent switch.
+        # Every checkpoint is read with weights_only=True (check_checkpoint_matches).
         sub = self.config.get("subcommand")
         if sub:
             ckpt_path = self.config[sub].get("ckpt_path")
+            if ckpt_path == "last":  # Lightning resolves it later: check the same file now
+                cand = self._run_dir(sub)[0] / "checkpoints" / "last.ckpt"
+                ckpt_path = str(cand) if cand.is_file() else None
             if ckpt_path and Path(ckpt_path).is_file():
                 check_checkpoint_matches(ckpt_path, self.config[sub].model)
         super()._parse_ckpt_path()
 
-    def _run_dir(self) -> tuple[Path, str]:
-        cfg = self.config[self.subcommand] if self.subcommand else self.config
+    def before_instantiate_classes(self) -> None:
+        if self.subcommand == "fit":
+            cfg = self.config[self.subcommand]
+            check_run_dir(self._run_dir()[0], resuming=bool(cfg.get("ckpt_path")),
+                          overwrite=bool(cfg.get("overwrite_run")))
+        super().before_instantiate_classes()
+
+    def _prepare_subcommand_kwargs(self, subcommand: str) -> dict:
+        # Trainer.fit/validate/test(ckpt_path=...) load with torch's default otherwise, which
+        # TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1 turns into full unpickling
+        kwargs = super()._prepare_subcommand_kwargs(subcommand)
+        if kwargs.get("weights_only") is False:
+            raise ValueError("--weights_only false is not supported: lasil-pyg loads "
+                             "checkpoints with weights_only=True only")
+        if "ckpt_path" in kwargs or "weights_only" in kwargs:
+            kwargs["weights_only"] = True
+        return kwargs
+
+    def _run_dir(self, subcommand: str | None = None) -> tuple[Path, str]:
+        sub = subcommand or getattr(self, "subcommand", None)
+        cfg = self.config[sub] if sub else self.config
         name = cfg.get("run_name")
         if not name:
             configs = cfg.get("config") or []
@@ -156,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as err:  # jsonargparse exits on --help, --print_config, bad arguments
         code = err.code
         return code if isinstance(code, int) else (0 if code is None else 1)
-    except (ValueError, FileNotFoundError, KeyError) as err:
+    except (ValueError, FileNotFoundError, FileExistsError, KeyError) as err:
         # bad input (cache / config / checkpoint mismatch): one clear line, no traceback;
         # LASIL_PYG_TRACEBACK=1 shows it
         if os.environ.get("LASIL_PYG_TRACEBACK"):

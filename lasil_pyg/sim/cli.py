@@ -19,6 +19,8 @@ import time
 from pathlib import Path
 
 EXPORTS = ("npz", "pneuma", "fcd")
+OUTPUT_FILES = ("rollout.npz", "summary.json", "simulated.csv", "simulated.fcd.xml")
+"""Everything a run writes to ``--out``: the only files ``--overwrite`` removes."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,7 +30,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="start time in s of period time (default 0)")
     parser.add_argument("--duration", type=float, default=800.0,
                         help="simulated time in s (default 800)")
-    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--out", required=True,
+                        help="output directory (must be empty or new, unless --overwrite)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an earlier run's outputs in --out (all of them, so no "
+                             "stale export is left beside the new results)")
     src = parser.add_mutually_exclusive_group()
     src.add_argument("--ckpt", help="LASILModule checkpoint (the learned policy)")
     src.add_argument("--policy", choices=("replay", "cv"),
@@ -60,17 +66,41 @@ def _exports(text: str) -> list[str]:
     return out
 
 
+def check_output_dir(out: Path, overwrite: bool) -> None:
+    """Refuse a non-empty ``out`` unless ``overwrite`` (then remove the earlier outputs).
+
+    Checked before simulating, so a refusal costs nothing; without it, files of an earlier
+    run (e.g. its ``simulated.csv`` when this run exports only npz) would sit beside the new
+    results as if they belonged to them.
+    """
+    if out.exists() and not out.is_dir():
+        raise SystemExit(f"lasil-pyg simulate: --out {out}: exists and is not a folder")
+    entries = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    if not entries:
+        return
+    if not overwrite:
+        shown = ", ".join(entries[:4]) + (", ..." if len(entries) > 4 else "")
+        raise SystemExit(f"lasil-pyg simulate: --out {out}: folder is not empty ({shown}); "
+                         "choose a new folder or pass --overwrite to replace the earlier "
+                         "results")
+    for name in OUTPUT_FILES:
+        (out / name).unlink(missing_ok=True)
+
+
 def build_policy(args, period):
     """(policy, scene_cfg) from ``--ckpt`` or ``--policy`` (replay when neither is given)."""
     from lasil_pyg.sim.policies import ConstantVelocityPolicy, LearnedPolicy, LogReplayPolicy
 
     if args.ckpt:
-        from lasil_pyg.models.lasil_module import LASILModule
+        from lasil_pyg.checkpoints import CheckpointError, load_lasil_module
 
         ckpt = Path(args.ckpt)
         if not ckpt.is_file():
             raise SystemExit(f"lasil-pyg simulate: --ckpt {ckpt}: no such file")
-        module = LASILModule.load_from_checkpoint(str(ckpt), map_location=args.device)
+        try:  # weights_only=True: a crafted file is refused, never executed
+            module = load_lasil_module(ckpt, map_location=args.device)
+        except CheckpointError as err:
+            raise SystemExit(f"lasil-pyg simulate: --ckpt: {err}") from None
         return (LearnedPolicy(module.policy, module.scene_cfg, sample=not args.mean,
                               device=args.device), module.scene_cfg)
     if args.policy == "cv":
@@ -88,6 +118,8 @@ def run(args) -> int:
 
         torch.set_num_threads(args.threads)
     exports = _exports(args.export)
+    out = Path(args.out)
+    check_output_dir(out, args.overwrite)
     cache = Cache(args.cache)
     period = cache.period(args.period)
     network = RoadNetwork.load(cache.network_path)
@@ -105,7 +137,6 @@ def run(args) -> int:
     t0 = time.perf_counter()
     rollout = sim.run(start, n_steps, progress=not args.no_progress)
     wall = time.perf_counter() - t0
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summary = rollout.summary()
     summary.update({

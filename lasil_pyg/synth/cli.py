@@ -11,6 +11,7 @@ random origin/destination trips with pNEUMA's type mix.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from lasil_pyg.synth.presets import PRESETS
@@ -49,6 +50,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="SUMO sublane width in m (default 0.8)")
     parser.add_argument("--noise", type=float, default=None, dest="noise_sigma_m",
                         help="std of the AR(1) position noise in m (default 0.15)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an earlier run's outputs in a non-empty --out (raw/, "
+                             "ground_truth/, sumo/, network.net.xml, manifest.json; other "
+                             "files are kept); without it a non-empty --out is refused")
     parser.add_argument("--quiet", action="store_true")
 
 
@@ -58,11 +63,17 @@ def run(args: argparse.Namespace) -> int:
     preset = args.preset or ("net" if args.net is not None else "town")
     if preset == "net" and args.net is None:
         raise SystemExit("lasil-pyg synth: --preset net needs --net FILE")
-    generate(preset, args.out, args.seed, net=args.net, routes=args.routes, days=args.days,
-             periods_per_day=args.periods_per_day, period_minutes=args.period_minutes,
-             frame_dt=args.frame_dt, test_days=args.test_days, warmup_s=args.warmup_s,
-             step_length=args.step_length, veh_per_hour=args.veh_per_hour,
-             lateral_resolution=args.lateral_resolution, noise_sigma_m=args.noise_sigma_m,
-             quiet=args.quiet)
+    try:
+        generate(preset, args.out, args.seed, net=args.net, routes=args.routes,
+                 days=args.days, periods_per_day=args.periods_per_day,
+                 period_minutes=args.period_minutes, frame_dt=args.frame_dt,
+                 test_days=args.test_days, warmup_s=args.warmup_s,
+                 step_length=args.step_length, veh_per_hour=args.veh_per_hour,
+                 lateral_resolution=args.lateral_resolution,
+                 noise_sigma_m=args.noise_sigma_m, quiet=args.quiet, overwrite=args.overwrite)
+    except (FileExistsError, FileNotFoundError, ValueError) as err:
+        # user errors (bad arguments, existing output, missing input): one line, no traceback
+        print(f"lasil-pyg synth: error: {err}", file=sys.stderr)
+        return 2
     return 0
 
