@@ -93,11 +93,11 @@ def test_gz_identical_and_caches(net_dir, net, monkeypatch, tmp_path):
     for name in ("edge_width", "lane_length", "conn_via", "succ_idx", "junction_xy"):
         np.testing.assert_array_equal(getattr(gz, name), getattr(net, name))
     assert RoadNetwork.load(str(net_dir / "grid.net.xml")) is net  # memoised
-    # disk cache: a fresh process (empty memo) gets the same content from the pickle ...
+    # disk cache: a fresh process (empty memo) gets the same content from the npz ...
     monkeypatch.setenv("LASIL_PYG_CACHE", str(tmp_path))
     monkeypatch.setattr(rn, "_MEMO", {})
     first = RoadNetwork.load(net_dir / "grid.net.xml")
-    pkl = list(tmp_path.glob("roadnet-*.pkl"))
+    pkl = list(tmp_path.glob("roadnet-*.npz"))
     assert len(pkl) == 1
     monkeypatch.setattr(rn, "_MEMO", {})
     again = RoadNetwork.load(net_dir / "grid.net.xml")
@@ -106,7 +106,8 @@ def test_gz_identical_and_caches(net_dir, net, monkeypatch, tmp_path):
     # ... and a corrupt cache file is ignored and rewritten
     pkl[0].write_bytes(b"not a pickle")
     monkeypatch.setattr(rn, "_MEMO", {})
-    rebuilt = RoadNetwork.load(net_dir / "grid.net.xml")
+    with pytest.warns(UserWarning, match="ignoring unusable network cache"):
+        rebuilt = RoadNetwork.load(net_dir / "grid.net.xml")
     assert rebuilt.edge_ids == first.edge_ids
     assert pkl[0].read_bytes() != b"not a pickle"
 

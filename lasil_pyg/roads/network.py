@@ -2,8 +2,13 @@
 
 :meth:`RoadNetwork.load` parses a ``.net.xml`` / ``.net.xml.gz`` file once per process
 (memoised by resolved path and modification time) and caches the parsed arrays on disk
-(pickle under ``$LASIL_PYG_CACHE`` or ``~/.cache/lasil_pyg``, keyed by a hash of the file
-content; a corrupt cache file is ignored and rebuilt; ``LASIL_PYG_CACHE=off`` disables it).
+under ``$LASIL_PYG_CACHE`` or ``~/.cache/lasil_pyg`` (``LASIL_PYG_CACHE=off`` disables it).
+The disk cache can never execute code: it is an ``.npz`` of plain arrays plus a JSON header
+(ids, traffic-light programs, geo-reference), read with ``np.load(allow_pickle=False)``;
+its name and header carry the SHA-256 and size of the net file's content and a format
+version, and every array's shape, dtype and index range is checked on load. A corrupt,
+stale or foreign file is ignored with a warning and rebuilt (pickles of older versions,
+``roadnet-*.pkl``, are never opened).
 
 Indexing conventions (see ``docs/architecture.md``):
 
@@ -34,8 +39,8 @@ from __future__ import annotations
 
 import gzip
 import hashlib
+import json
 import os
-import pickle
 import threading
 import warnings
 import xml.etree.ElementTree as ET
@@ -56,6 +61,7 @@ PROJECTION_INSET = 1e-3
 
 _PARSE_VERSION = 1  # bump when the parsed content or its layout changes
 _SURFACE_VERSION = 3
+_DISK_FORMAT = 2  # on-disk cache layout (2: npz + JSON header; 1 was a pickle)
 _SKIPPED_FUNCTIONS = ("crossing", "walkingarea")
 
 _MEMO: dict[tuple[str, int], RoadNetwork] = {}
@@ -324,30 +330,215 @@ def _parse_net(path: Path, raw: bytes | None = None) -> dict:
     }
 
 
-def _load_pickle(path: Path, version: int, key: str):
-    """Contents of a cache pickle, or None when absent, unreadable or stale."""
-    try:
-        with open(path, "rb") as f:
-            obj = pickle.load(f)
-        if obj.get("version") == version and obj.get("key") == key:
-            return obj["data"]
-    except FileNotFoundError:
-        return None
-    except Exception:  # noqa: BLE001 - any corrupt cache file is rebuilt
-        return None
-    return None
+# ----------------------------------------------------------------------------- disk cache
+# Arrays of a parsed network: name -> (dtype, kind of length check). Kinds: "E" edges,
+# "L" lanes, "J" junctions, "C" connections, "xy" [n, 2] points, "ptr:<n>:<xy>" offsets.
+_NET_ARRAYS: dict[str, tuple[type, str]] = {
+    "edge_from": (np.int32, "E"), "edge_to": (np.int32, "E"),
+    "edge_num_lanes": (np.int32, "E"), "edge_width": (np.float32, "E"),
+    "edge_speed": (np.float32, "E"), "edge_length": (np.float32, "E"),
+    "edge_lane_length": (np.float32, "E"), "edge_xy": (np.float64, "xy"),
+    "edge_ptr": (np.int64, "ptr:E:edge_xy"),
+    "lane_edge": (np.int32, "L"), "lane_index": (np.int32, "L"),
+    "lane_width": (np.float32, "L"), "lane_length": (np.float32, "L"),
+    "lane_speed": (np.float32, "L"), "lane_xy": (np.float64, "xy"),
+    "lane_ptr": (np.int64, "ptr:L:lane_xy"),
+    "junction_xy": (np.float64, "J2"), "junc_xy": (np.float64, "xy"),
+    "junc_ptr": (np.int64, "ptr:J:junc_xy"),
+    "conn_from_edge": (np.int32, "C"), "conn_to_edge": (np.int32, "C"),
+    "conn_from_lane": (np.int32, "C"), "conn_to_lane": (np.int32, "C"),
+    "conn_via": (np.int32, "C"), "conn_link_index": (np.int32, "C"),
+}
+_NET_LISTS = ("edge_ids", "lane_ids", "junction_ids", "conn_tl")
 
 
-def _save_pickle(path: Path, version: int, key: str, data) -> None:
+def _content_key(raw: bytes) -> str:
+    """Cache key of a net file: SHA-256 of its bytes and their length."""
+    return f"{hashlib.sha256(raw).hexdigest()}-{len(raw)}"
+
+
+def _cache_file(cdir: Path, kind: str, key: str) -> Path:
+    return cdir / f"{kind}-v{_DISK_FORMAT}-{key}.npz"
+
+
+def _write_npz(path: Path, header: dict, arrays: dict[str, np.ndarray]) -> None:
+    """Atomically write ``arrays`` plus a JSON ``header`` (as uint8 bytes) to ``path``."""
+    blob = np.frombuffer(json.dumps(header, separators=(",", ":")).encode(), np.uint8)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f"{path.name}.tmp{os.getpid()}.{threading.get_ident()}")
         with open(tmp, "wb") as f:
-            pickle.dump({"version": version, "key": key, "data": data}, f,
-                        protocol=pickle.HIGHEST_PROTOCOL)
+            np.savez(f, __header__=blob, **arrays)
         os.replace(tmp, path)
     except OSError as err:  # a read-only cache location must not break loading
         warnings.warn(f"lasil_pyg: could not write network cache {path}: {err}", stacklevel=3)
+
+
+def _read_npz(path: Path, kind: str, version: int, key: str
+              ) -> tuple[dict, dict[str, np.ndarray]] | None:
+    """``(header, arrays)`` of a cache file, or None when absent or unusable (warned).
+
+    Nothing in the file can run code: ``allow_pickle=False`` refuses object arrays and
+    pickles, and the header is JSON. The header must name this ``kind``, disk format,
+    content ``version`` and ``key``; the caller validates the arrays.
+    """
+    if not path.is_file():
+        return None
+    try:
+        obj = np.load(path, allow_pickle=False)
+        if not isinstance(obj, np.lib.npyio.NpzFile):
+            raise ValueError("not an npz archive")
+        with obj as z:
+            arrays = {k: z[k] for k in z.files}
+        blob = arrays.pop("__header__", None)
+        if blob is None or blob.dtype != np.uint8:
+            raise ValueError("no JSON header")
+        header = json.loads(blob.tobytes().decode())
+        want = {"kind": kind, "format": _DISK_FORMAT, "version": version, "key": key}
+        got = {k: header.get(k) for k in want} if isinstance(header, dict) else {}
+        if got != want:
+            raise ValueError(f"header {got} does not match {want}")
+        return header, arrays
+    except Exception as err:  # noqa: BLE001 - any unusable cache file is rebuilt
+        _warn_rebuild(path, err)
+        return None
+
+
+def _warn_rebuild(path: Path, err: object) -> None:
+    warnings.warn(f"lasil_pyg: ignoring unusable network cache file {path} ({err}); "
+                  "rebuilding it", stacklevel=4)
+
+
+def _check_array(name: str, a: np.ndarray, dtype: type, shape: tuple) -> None:
+    if a.dtype != np.dtype(dtype) or a.ndim != len(shape) or any(
+            want is not None and have != want for have, want in zip(a.shape, shape)):
+        raise ValueError(f"array {name}: {a.dtype}{list(a.shape)}, expected "
+                         f"{np.dtype(dtype)}{[w if w is not None else 'n' for w in shape]}")
+
+
+def _check_range(name: str, a: np.ndarray, lo: int, hi: int) -> None:
+    if len(a) and (int(a.min()) < lo or int(a.max()) >= hi):
+        raise ValueError(f"array {name}: values outside [{lo}, {hi})")
+
+
+def _net_to_disk(data: dict, key: str) -> tuple[dict, dict[str, np.ndarray]]:
+    geo = data["geo"]
+    header = {
+        "kind": "roadnet", "format": _DISK_FORMAT, "version": _PARSE_VERSION, "key": key,
+        **{k: list(data[k]) for k in _NET_LISTS},
+        "tl_programs": [[t.tl_id, t.program_id, t.type, t.offset,
+                         [[float(d), st] for d, st in t.phases]]
+                        for t in data["tl_programs"].values()],
+        "geo": None if geo is None else {
+            "proj_params": geo.proj_params, "net_offset": list(geo.net_offset),
+            "conv_boundary": list(geo.conv_boundary), "orig_boundary": list(geo.orig_boundary)},
+    }
+    return header, {k: np.asarray(data[k]) for k in _NET_ARRAYS}
+
+
+def _net_from_disk(header: dict, arrays: dict[str, np.ndarray]) -> dict:
+    """The parsed-network dict from a cache file's content; ``ValueError`` if inconsistent."""
+    data: dict = {}
+    for k in _NET_LISTS:
+        v = header.get(k)
+        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+            raise ValueError(f"header field {k}: not a list of strings")
+        data[k] = v
+    n = {"E": len(data["edge_ids"]), "L": len(data["lane_ids"]),
+         "J": len(data["junction_ids"]), "C": len(data["conn_tl"])}
+    missing = set(_NET_ARRAYS) - set(arrays)
+    if missing:
+        raise ValueError(f"arrays missing: {sorted(missing)}")
+    for name, (dtype, kind) in _NET_ARRAYS.items():
+        a = arrays[name]
+        if kind in n:
+            _check_array(name, a, dtype, (n[kind],))
+        elif kind == "J2":
+            _check_array(name, a, dtype, (n["J"], 2))
+        elif kind == "xy":
+            _check_array(name, a, dtype, (None, 2))
+        data[name] = a
+    for name, (dtype, kind) in _NET_ARRAYS.items():
+        if kind.startswith("ptr:"):
+            _, count, xy = kind.split(":")
+            a = arrays[name]
+            _check_array(name, a, dtype, (n[count] + 1,))
+            if a[0] != 0 or a[-1] != len(arrays[xy]) or np.any(np.diff(a) < 0):
+                raise ValueError(f"array {name}: not offsets into {xy}")
+    for name in ("edge_from", "edge_to"):
+        _check_range(name, data[name], 0, n["J"])
+    for name in ("conn_from_edge", "conn_to_edge"):
+        _check_range(name, data[name], 0, n["E"])
+    _check_range("lane_edge", data["lane_edge"], -1, n["E"])
+    _check_range("conn_via", data["conn_via"], -1, n["L"])
+    tls = {}
+    for entry in header.get("tl_programs") or []:
+        tl_id, program_id, typ, offset, phases = entry
+        tls[str(tl_id)] = TLProgram(str(tl_id), str(program_id), str(typ), float(offset),
+                                    [(float(d), str(st)) for d, st in phases])
+    data["tl_programs"] = tls
+    g = header.get("geo")
+    data["geo"] = None if g is None else GeoReference(
+        str(g["proj_params"]), tuple(g["net_offset"]), tuple(g["conv_boundary"]),
+        tuple(g["orig_boundary"]))
+    return data
+
+
+def _load_cached_net(cdir: Path, key: str) -> dict | None:
+    path = _cache_file(cdir, "roadnet", key)
+    got = _read_npz(path, "roadnet", _PARSE_VERSION, key)
+    if got is None:
+        return None
+    try:
+        return _net_from_disk(*got)
+    except Exception as err:  # noqa: BLE001 - inconsistent content: rebuild
+        _warn_rebuild(path, err)
+        return None
+
+
+def _surface_to_disk(surf: _Surface, key: str) -> tuple[dict, dict[str, np.ndarray]]:
+    wkb = shapely.to_wkb(surf.polys) if len(surf.polys) else np.zeros(0, dtype=object)
+    sizes = np.array([len(b) for b in wkb], np.int64)
+    header = {"kind": "roadsurf", "format": _DISK_FORMAT, "version": _SURFACE_VERSION,
+              "key": key, "raster_shape": list(surf.raster_shape),
+              "origin": list(surf.origin), "cell": surf.cell}
+    arrays = {
+        "wkb": np.frombuffer(b"".join(wkb), np.uint8),
+        "wkb_ptr": np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64),
+        "piece_lane": np.asarray(surf.piece_lane, np.int64),
+        "seg_a": np.asarray(surf.seg_a, np.float64).reshape(-1, 2),
+        "seg_b": np.asarray(surf.seg_b, np.float64).reshape(-1, 2),
+        "raster_bits": np.asarray(surf.raster_bits, np.uint8),
+    }
+    return header, arrays
+
+
+def _surface_from_disk(header: dict, arrays: dict[str, np.ndarray], n_lanes: int) -> _Surface:
+    """A :class:`_Surface` from a cache file's content; ``ValueError`` if inconsistent."""
+    ptr, blob = arrays["wkb_ptr"], arrays["wkb"]
+    _check_array("wkb", blob, np.uint8, (None,))
+    _check_array("wkb_ptr", ptr, np.int64, (None,))
+    if len(ptr) < 1 or ptr[0] != 0 or ptr[-1] != len(blob) or np.any(np.diff(ptr) <= 0):
+        raise ValueError("array wkb_ptr: not offsets into wkb")
+    k = len(ptr) - 1
+    _check_array("piece_lane", arrays["piece_lane"], np.int64, (k,))
+    _check_range("piece_lane", arrays["piece_lane"], -1, n_lanes)
+    _check_array("seg_a", arrays["seg_a"], np.float64, (None, 2))
+    _check_array("seg_b", arrays["seg_b"], np.float64, arrays["seg_a"].shape)
+    ny, nx = (int(v) for v in header["raster_shape"])
+    if ny < 0 or nx < 0:
+        raise ValueError("raster_shape: negative")
+    _check_array("raster_bits", arrays["raster_bits"], np.uint8, ((ny * nx + 7) // 8,))
+    raw = blob.tobytes()
+    polys = shapely.from_wkb([raw[ptr[i]:ptr[i + 1]] for i in range(k)]) if k else \
+        np.zeros(0, dtype=object)
+    polys = np.asarray(polys, dtype=object)
+    if k and not np.all(shapely.get_type_id(polys) == 3):
+        raise ValueError("wkb: a piece is not a polygon")
+    origin = tuple(float(v) for v in header["origin"])
+    return _Surface(polys, arrays["piece_lane"], arrays["seg_a"], arrays["seg_b"],
+                    arrays["raster_bits"], (ny, nx), (origin[0], origin[1]),
+                    float(header["cell"]))
 
 
 # ----------------------------------------------------------------------------- surface
@@ -628,15 +819,13 @@ class RoadNetwork:
         if net is not None:
             return net
         raw = p.read_bytes()
-        key = hashlib.sha1(raw).hexdigest() + f"-{len(raw)}"
+        key = _content_key(raw)
         cdir = cache_dir() if use_cache else None
-        data = None
-        if cdir is not None:
-            data = _load_pickle(cdir / f"roadnet-{key}.pkl", _PARSE_VERSION, key)
+        data = _load_cached_net(cdir, key) if cdir is not None else None
         if data is None:
             data = _parse_net(p, raw)
             if cdir is not None:
-                _save_pickle(cdir / f"roadnet-{key}.pkl", _PARSE_VERSION, key, data)
+                _write_npz(_cache_file(cdir, "roadnet", key), *_net_to_disk(data, key))
         net = cls(data, p)
         net._content_key = key if use_cache else ""
         with _MEMO_LOCK:
@@ -698,15 +887,19 @@ class RoadNetwork:
         return self._surface
 
     def _build_or_load_surface(self) -> _Surface:
-        cdir = cache_dir() if self._content_key else None
-        f = cdir / f"roadsurf-{self._content_key}.pkl" if cdir is not None else None
+        key = self._content_key
+        cdir = cache_dir() if key else None
+        f = _cache_file(cdir, "roadsurf", key) if cdir is not None else None
         if f is not None:
-            surf = _load_pickle(f, _SURFACE_VERSION, self._content_key)
-            if isinstance(surf, _Surface):
-                return surf
+            got = _read_npz(f, "roadsurf", _SURFACE_VERSION, key)
+            if got is not None:
+                try:
+                    return _surface_from_disk(*got, n_lanes=len(self.lane_ids))
+                except Exception as err:  # noqa: BLE001 - inconsistent content: rebuild
+                    _warn_rebuild(f, err)
         surf = _Surface.build(self)
         if f is not None:
-            _save_pickle(f, _SURFACE_VERSION, self._content_key, surf)
+            _write_npz(f, *_surface_to_disk(surf, key))
         return surf
 
     @property
