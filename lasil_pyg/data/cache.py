@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath, PureWindowsPath
 
 import numpy as np
 
@@ -254,6 +254,7 @@ class CacheManifest:
         return [p.period_id for p in self.periods if p.split == name]
 
     def save(self, path: str | Path) -> None:
+        check_network_name(self.network, path)
         tmp = Path(str(path) + ".tmp")
         tmp.write_text(json.dumps(asdict(self), indent=1))
         tmp.replace(path)
@@ -271,8 +272,30 @@ class CacheManifest:
         if raw.get("vehicle_types") != list(VEHICLE_TYPES):
             raise ValueError(f"{path}: field vehicle_types {raw.get('vehicle_types')} differs from "
                              f"this version's {list(VEHICLE_TYPES)}")
+        check_network_name(raw.get("network"), path)
         raw["periods"] = [PeriodInfo(**p) for p in raw["periods"]]
         return cls(**raw)
+
+
+def check_network_name(name: object, where: str | Path = "manifest.json") -> str:
+    """``name`` if it is a safe ``network`` field: a relative path inside the cache folder.
+
+    A manifest is data; letting it point at ``/etc/...`` or ``../../other`` would make a
+    copied or edited cache silently load a network that is not part of it.
+
+    Raises:
+        ValueError: empty, absolute (POSIX or Windows, drive included) or leaving the
+            folder with ``..``.
+    """
+    if not isinstance(name, str) or not name.strip():
+        raise ValueError(f"{where}: field network must be the cache's network file name, "
+                         f"got {name!r}")
+    posix, win = PurePosixPath(name), PureWindowsPath(name)
+    if posix.is_absolute() or win.is_absolute() or win.drive or ".." in posix.parts \
+            or ".." in win.parts:
+        raise ValueError(f"{where}: field network {name!r} must be a relative path inside "
+                         "the cache folder (no absolute path, no '..')")
+    return name
 
 
 class Cache:
@@ -286,7 +309,7 @@ class Cache:
 
     @property
     def network_path(self) -> Path:
-        path = self.root / self.manifest.network
+        path = self.root / check_network_name(self.manifest.network, self.root / "manifest.json")
         if not path.is_file():
             raise FileNotFoundError(f"{path}: the cache's network file is missing")
         return path

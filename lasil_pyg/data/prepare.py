@@ -31,6 +31,18 @@ Resumability: each period is written to ``periods/.<id>.tmp-<pid>`` and renamed 
 exists, so a killed run continues where it stopped and a half-written period is never used
 (stale temporary directories are removed on start).
 
+Resume is keyed on content, not names: every period's ``summary.json`` records its
+``inputs`` (:func:`period_inputs`): the full-content SHA-256 and size of the raw file and of
+the network file, the ground-truth routes file when there is one, and every option that
+changes the period's arrays (``lights_from_net``, the light ``time_shift``, the
+:class:`PrepareRules`, the matcher options, the cache format). A done period whose inputs
+differ from this run's (or that has no record) is refused with a one-line message naming
+the period and what differs; ``overwrite=True`` (``--overwrite``) redoes such periods
+instead. Hashing reads every input once per run (measured ~0.7 GB/s on a loaded 2-core
+machine). The network copy in the cache is compared by SHA-256 too, and ``--out`` must be a
+new or empty folder or an earlier cache: a folder with another ``manifest.json`` (e.g. the
+one ``lasil-pyg synth`` writes) is refused rather than overwritten.
+
 Split: the last ``test_days`` recording days (file-name dates) are ``test``, the others
 ``train``; the first period (earliest start time) of the first day is ``excluded`` unless
 ``keep_first_period`` (as in the paper).
@@ -39,6 +51,7 @@ Split: the last ``test_days`` recording days (file-name dates) are ``test``, the
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import shutil
@@ -49,7 +62,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lasil_pyg.data.cache import CacheManifest, PeriodData, PeriodInfo
+from lasil_pyg.data.cache import CACHE_FORMAT_VERSION, CacheManifest, PeriodData, PeriodInfo
 from lasil_pyg.features import STEP_DT
 
 FAULT_ENV = "LASIL_PYG_PREPARE_FAULT"
@@ -80,6 +93,7 @@ class _Job:
     rules: PrepareRules
     matcher_kw: dict = field(default_factory=dict)
     truth_routes: str | None = None
+    inputs: dict = field(default_factory=dict)  # period_inputs(), stored in summary.json
 
 
 # ----------------------------------------------------------------------------- workers
@@ -290,7 +304,8 @@ def process_file(job: _Job) -> dict:
         route_width=cat(R["route_width"], (0,), np.float32),
         route_edge=cat(R["route_edge"], (0,), np.int32),
         lights=lights, dt=STEP_DT, route_ds=rules.route_ds)
-    summary = {"period_id": pid, "raw_file": raw.name, "n_raw_tracks": n_raw,
+    summary = {"period_id": pid, "raw_file": raw.name, "inputs": job.inputs,
+               "n_raw_tracks": n_raw,
                "n_vehicles": nv, "n_total_steps": n_total_steps, "dropped": dropped,
                "lights": "net" if job.lights_from_net else "estimated"}
     # accuracy against ground truth, when the data set has it (synthetic data)
@@ -334,6 +349,89 @@ def _save_period_atomically(period: PeriodData, summary: dict, out: Path) -> Non
 
 def _run_job(job: _Job) -> dict:
     return process_file(job)
+
+
+# ----------------------------------------------------------------------------- resume keys
+def file_digest(path: Path) -> dict:
+    """``{"bytes", "sha256"}`` of the whole file (streamed): identity by content, not name."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return {"bytes": path.stat().st_size, "sha256": h.hexdigest()}
+
+
+def period_inputs(raw: dict, net: dict, truth: dict | None, lights_from_net: bool,
+                  time_shift: float | None, rules: PrepareRules, matcher_kw: dict) -> dict:
+    """Everything a prepared period depends on (JSON-able); equal dicts = same period.
+
+    ``raw``, ``net``, ``truth``: :func:`file_digest` of the raw file, the network and the
+    ground-truth routes (None without). ``strict`` is left out on purpose: a run that
+    succeeds with ``--strict`` writes the same arrays as one without.
+    """
+    return json.loads(json.dumps({
+        "cache_format": CACHE_FORMAT_VERSION, "raw": raw, "network": net,
+        "ground_truth": truth, "lights_from_net": bool(lights_from_net),
+        "time_shift": time_shift, "rules": asdict(rules),
+        "matcher": {str(k): matcher_kw[k] for k in sorted(matcher_kw)},
+    }, default=str))
+
+
+def _differences(old: object, new: object, prefix: str = "") -> list[str]:
+    """Human-readable ``key: cache X vs now Y`` lines where two input records differ."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        out: list[str] = []
+        for k in sorted(set(old) | set(new)):
+            out += _differences(old.get(k), new.get(k), f"{prefix}{k}.")
+        return out
+    if old == new:
+        return []
+    def short(v: object) -> str:
+        t = repr(v)
+        return t[:14] + "..." if len(t) > 17 else t
+    return [f"{prefix.rstrip('.')}: cache {short(old)} vs now {short(new)}"]
+
+
+def _stale_reason(period_dir: Path, inputs: dict) -> str | None:
+    """Why the done period in ``period_dir`` was not prepared from ``inputs`` (None: it was)."""
+    try:
+        stored = json.loads((period_dir / "summary.json").read_text()).get("inputs")
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return "its summary.json is missing or unreadable"
+    if not stored:
+        return "it has no record of its inputs (prepared by an older lasil-pyg)"
+    diff = _differences(stored, inputs)
+    if not diff:
+        return None
+    return "; ".join(diff[:3]) + (f"; and {len(diff) - 3} more" if len(diff) > 3 else "")
+
+
+def _check_out_dir(out: Path) -> None:
+    """Refuse an ``out`` that is neither new/empty nor a (possibly interrupted) cache."""
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out}: exists and is not a folder")
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    man = out / "manifest.json"
+    if man.is_file():
+        try:
+            raw = json.loads(man.read_text())
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+            raw = None
+        if not (isinstance(raw, dict) and isinstance(raw.get("format"), int)
+                and "periods" in raw and "network" in raw):
+            kind = raw.get("format") if isinstance(raw, dict) else None
+            what = f"format {kind!r}" if kind else "not a prepared cache's"
+            raise FileExistsError(
+                f"--out {out}: holds a manifest.json that is not a lasil-pyg cache manifest "
+                f"({what}); preparing there would replace it: choose another --out")
+        if raw["format"] != CACHE_FORMAT_VERSION:
+            raise FileExistsError(f"--out {out}: a cache of format {raw['format']} (this "
+                                  f"version writes {CACHE_FORMAT_VERSION}): use a new --out")
+        return
+    if not (out / "periods").is_dir():
+        raise FileExistsError(f"--out {out}: folder is not empty and not a lasil-pyg cache; "
+                              "choose a new or empty folder")
 
 
 # ----------------------------------------------------------------------------- driver
@@ -388,9 +486,12 @@ def assign_splits(stems: list[str], test_days: int = 1, keep_first_period: bool 
 def prepare(raw_dir: str | Path, net_path: str | Path, out_dir: str | Path, workers: int = 1,
             lights_from_net: bool = False, test_days: int = 1, keep_first_period: bool = False,
             strict: bool = False, rules: PrepareRules | None = None,
-            matcher_kw: dict | None = None, progress: bool = True) -> CacheManifest:
+            matcher_kw: dict | None = None, progress: bool = True,
+            overwrite: bool = False) -> CacheManifest:
     """Prepare every ``*.csv`` of ``raw_dir`` into the cache ``out_dir`` (resumable).
 
+    Done periods are reused only when their recorded inputs equal this run's (see the module
+    docstring); a mismatch raises ``ValueError`` unless ``overwrite``, which redoes them.
     Returns the written :class:`CacheManifest`.
     """
     from lasil_pyg.roads.network import RoadNetwork
@@ -404,25 +505,51 @@ def prepare(raw_dir: str | Path, net_path: str | Path, out_dir: str | Path, work
     files = sorted(p for p in raw_dir.iterdir() if p.suffix == ".csv" and p.is_file())
     if not files:
         raise FileNotFoundError(f"{raw_dir}: no raw *.csv files")
+    _check_out_dir(out)
     net = RoadNetwork.load(net_path)
     net.require_geo()
     rules = rules or PrepareRules()
+    matcher_kw = dict(matcher_kw or {})
+    meta = _synth_manifest(raw_dir)
+    truth_dir = raw_dir.parent / "ground_truth"
+    net_digest = file_digest(net_path)
+    periods_dir = out / "periods"
+    truth: dict[str, str | None] = {}
+    inputs: dict[str, dict] = {}
+    for f in files:
+        tr = truth_dir / f"{f.stem}.routes.json"
+        truth[f.stem] = str(tr) if truth_dir.is_dir() else None
+        inputs[f.stem] = period_inputs(file_digest(f), net_digest,
+                                       file_digest(tr) if tr.is_file() else None,
+                                       lights_from_net, _time_shift(meta, f.name), rules,
+                                       matcher_kw)
+    # done periods must come from the same inputs: checked before anything is written
+    todo = []
+    for f in files:
+        pdir = periods_dir / f.stem
+        if not (pdir / "meta.json").is_file():
+            todo.append(f)
+            continue
+        reason = _stale_reason(pdir, inputs[f.stem])
+        if reason is None:
+            continue
+        if not overwrite:
+            raise ValueError(f"{pdir}: cached period does not match {f} ({reason}); use a new "
+                             "--out, or --overwrite to prepare it again")
+        shutil.rmtree(pdir)
+        todo.append(f)
     out.mkdir(parents=True, exist_ok=True)
     net_name = "network.net.xml.gz" if net_path.name.endswith(".gz") else "network.net.xml"
     dst = out / net_name
-    if not dst.is_file() or dst.stat().st_size != net_path.stat().st_size:
+    if not dst.is_file() or file_digest(dst)["sha256"] != net_digest["sha256"]:
         shutil.copyfile(net_path, str(dst) + ".tmp")
         os.replace(str(dst) + ".tmp", dst)
-    periods_dir = out / "periods"
     periods_dir.mkdir(exist_ok=True)
     for stale in periods_dir.glob(".*.tmp-*"):
         shutil.rmtree(stale, ignore_errors=True)
-    meta = _synth_manifest(raw_dir)
-    truth_dir = raw_dir.parent / "ground_truth"
-    todo = [f for f in files if not (periods_dir / f.stem / "meta.json").is_file()]
     jobs = [_Job(str(f), str(net_path.resolve()), str(out), lights_from_net,
-                 _time_shift(meta, f.name), strict, rules, dict(matcher_kw or {}),
-                 str(truth_dir / f"{f.stem}.routes.json") if truth_dir.is_dir() else None)
+                 _time_shift(meta, f.name), strict, rules, matcher_kw, truth[f.stem],
+                 inputs[f.stem])
             for f in todo]
     bar = _progress(len(files), len(files) - len(todo), progress)
     if workers <= 1 or len(jobs) <= 1:
@@ -506,6 +633,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--strict", action="store_true",
                         help="stop at the first malformed raw line instead of skipping it")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="redo cached periods whose raw file, network or options differ "
+                             "from this run's (default: refuse them)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -513,8 +643,8 @@ def run(args: argparse.Namespace) -> int:
         manifest = prepare(args.raw, args.net, args.out, workers=args.workers,
                            lights_from_net=args.lights_from_net, test_days=args.test_days,
                            keep_first_period=args.keep_first_period, strict=args.strict,
-                           progress=not args.no_progress)
-    except (FileNotFoundError, ValueError) as err:
+                           progress=not args.no_progress, overwrite=args.overwrite)
+    except (FileNotFoundError, FileExistsError, ValueError) as err:
         print(f"lasil-pyg prepare: error: {err}", file=sys.stderr)
         return 2
     n = sum(p.n_vehicles for p in manifest.periods)
