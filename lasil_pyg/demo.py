@@ -130,7 +130,9 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, budget_min: float = 
     raw, net_path = _raw_dir(data_root), _find_net(data_root)
     clock.log(f"2/5 preparing the cache from {raw}")
     cache_dir = out / "cache" / preset
-    prepare(raw, net_path, cache_dir, workers=1, lights_from_net=True)
+    # the demo's own cache: periods of an earlier run with other data (another --seed) are
+    # redone instead of refused; identical ones are reused
+    prepare(raw, net_path, cache_dir, workers=1, lights_from_net=True, overwrite=True)
     cache = Cache(cache_dir)
     net = RoadNetwork.load(cache.network_path)
     steps = 20 if quick else None  # None: the configs' CPU-sized step counts
