@@ -24,10 +24,17 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "stats": ("lasil_pyg.stats", "realism table of raw pNEUMA folders: speeds, stops, jerk"),
 }
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
+USER_ERRORS = (FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError,
+               PermissionError, ValueError, KeyError)
+"""Errors that report bad input (arguments, files, caches, checkpoints; the package raises
+these with a message naming the file / field): printed as one line, exit status 2.
+``--debug`` (anywhere on the command line) or ``LASIL_PYG_TRACEBACK=1`` shows the traceback."""
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lasil-pyg", description=__doc__.splitlines()[0])
+    parser.add_argument("--debug", action="store_true",
+                        help="show the traceback of input errors (anywhere on the line)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, help_text) in COMMANDS.items():
         sub.add_parser(name, help=help_text, add_help=False)
@@ -40,6 +47,9 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("WANDB_MODE", "offline")  # no network here; `wandb sync` later
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    if debug:
+        argv = [a for a in argv if a != "--debug"]
     if not argv or argv[0] in ("-h", "--help") or (
             argv[0] not in COMMANDS and argv[0] not in LIGHTNING_COMMANDS):
         _parser().print_help()
@@ -48,12 +58,26 @@ def main(argv: list[str] | None = None) -> int:
     if name in LIGHTNING_COMMANDS:
         from lasil_pyg.train_cli import main as lightning_main
 
-        return lightning_main([name, *rest])
+        saved = os.environ.get("LASIL_PYG_TRACEBACK")
+        if debug:  # train_cli's own switch for its one-line errors
+            os.environ["LASIL_PYG_TRACEBACK"] = "1"
+        try:
+            return lightning_main([name, *rest])
+        finally:
+            if debug and saved is None:
+                os.environ.pop("LASIL_PYG_TRACEBACK", None)
     module = importlib.import_module(COMMANDS[name][0])
     parser = argparse.ArgumentParser(prog=f"lasil-pyg {name}", description=COMMANDS[name][1])
     module.add_arguments(parser)
     args = parser.parse_args(rest)
-    return int(module.run(args) or 0)
+    try:
+        return int(module.run(args) or 0)
+    except USER_ERRORS as err:
+        if debug or os.environ.get("LASIL_PYG_TRACEBACK"):
+            raise
+        msg = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"lasil-pyg {name}: error: {msg} (--debug shows the traceback)", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

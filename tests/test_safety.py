@@ -473,3 +473,17 @@ def test_manifest_network_must_stay_inside_cache(tmp_path, bad):
     with pytest.raises(ValueError, match="field network"):
         CacheManifest([], network=bad).save(root / "m2.json")
     assert os.path.exists(root / "manifest.json")
+
+
+# ----------------------------------------------------------------------------- clean errors
+def test_user_errors_are_one_line_and_debug_shows_traceback(tmp_path, capsys):
+    args = ["simulate", "--cache", str(tmp_path / "missing"), "--period", "p", "--out",
+            str(tmp_path / "o"), "--policy", "cv"]
+    assert cli_main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("lasil-pyg simulate: error:") and "missing" in err
+    assert len(err.splitlines()) == 1
+    with pytest.raises(FileNotFoundError):
+        cli_main(["--debug", *args])
+    with pytest.raises(FileNotFoundError):
+        cli_main([*args, "--debug"])
