@@ -1,24 +1,35 @@
-"""The results benchmark: BC vs LASIL vs SUMO on the synthetic town, 3 training seeds.
+"""The results benchmark: the paper's rows on a synthetic 15-minute benchmark, several seeds.
 
-For each seed: train BC and LASIL (CPU-sized demo configs, ``seed_everything`` = seed),
-evaluate both with the paper's protocols (evaluation seed = training seed), and the SUMO
-baseline (IDM calibrated once on the training periods, simulated with SUMO seed = seed).
-Prints the results table (mean ± std over the seeds; the data is SYNTHETIC) and one verdict
-line per claim of the issue:
+Per seed: train BC (variant ``bc``) and LASIL (and, with ``--naive-vae``, the naive VAE) from
+the CPU-sized demo configs with ``seed_everything = seed``; evaluate the paper's rows
+(:data:`lasil_pyg.evaluate.PAPER_ROWS`: SUMO, BC, LASIL, w/o Augmentation, [w/o
+Context-conditioned], w/o On-road Projection, w/o LQR) with the paper's short- and long-term
+protocols on the test day (evaluation seed = training seed), and the SUMO baseline (IDM
+calibrated once on the training periods). Trainings of different seeds run in parallel
+processes (``--jobs``), each on one thread.
 
-- LASIL better than BC on long-term density RMSE, speed RMSE and off-road rate;
-- LASIL better than SUMO on short-term position RMSE.
+Prints and writes (``OUT/results``): the table (mean ± std over seeds; the data is
+SYNTHETIC), one verdict line per claim of issue 10 (a claim holds when it holds in a
+majority of seeds), ``learning_curves.png`` (validation NLL and closed-loop validation
+position RMSE against training steps, LASIL vs w/o Augmentation, from the runs' logs) and
+``bench_meta.json`` (settings, budget and wall time).
 
-Usage (hours on 2 CPU cores at the paper's protocol sizes; use the size options)::
+Usage (the README's run)::
 
-    python benchmarks/bench_results.py --out bench_out [--seeds 3] [--max-steps N]
-        [--scenes 32 --rollouts 20] [--long-seconds 800] [--cache EXISTING_CACHE]
+    lasil-pyg synth --preset bench --out data/bench
+    lasil-pyg prepare --raw data/bench/raw --net data/bench/network.net.xml \\
+        --out data/bench_cache --lights-from-net
+    python benchmarks/bench_results.py --cache data/bench_cache --out bench_out \\
+        --seeds 3 --max-steps 3000 --batch-size 2 --scenes 16 --rollouts 5 --jobs 2
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -26,14 +37,16 @@ import numpy as np
 
 CLAIMS = [
     ("LASIL", "BC", "long", "density_rmse", "long-term density RMSE"),
-    ("LASIL", "BC", "long", "speed_rmse", "long-term speed RMSE"),
+    ("LASIL", "w/o Augmentation", "long", "density_rmse", "long-term density RMSE"),
     ("LASIL", "BC", "long", "offroad", "long-term off-road rate"),
+    ("LASIL", "w/o Augmentation", "long", "offroad", "long-term off-road rate"),
     ("LASIL", "SUMO", "short", "pos_rmse", "short-term position RMSE"),
 ]
+TRAININGS = {"bc": "demo_bc.yaml", "lasil": "demo_lasil.yaml", "naive_vae": "demo_no_context.yaml"}
 
 
 def verdicts(results: dict) -> list[str]:
-    """One line per claim: means, per-seed wins, and whether the gap exceeds the spread."""
+    """One line per claim: means, per-seed wins, PASS when the claim holds in a majority."""
     lines = []
     for a, b, proto, key, label in CLAIMS:
         va = np.asarray(results.get(a, {}).get(proto, {}).get(key, []), dtype=np.float64)
@@ -44,92 +57,216 @@ def verdicts(results: dict) -> list[str]:
         n = min(len(va), len(vb))
         wins = int((va[:n] < vb[:n]).sum())
         ma, mb = float(np.nanmean(va)), float(np.nanmean(vb))
-        spread = float(np.nanstd(va) + np.nanstd(vb))
-        ok = ma < mb
-        clear = abs(ma - mb) > spread
-        tag = "PASS" if ok else "FAIL"
-        lines.append(f"[{tag}] {a} {'<' if ok else '>='} {b} on {label}: {ma:.4g} vs {mb:.4g} "
-                     f"(lower is better; {a} wins {wins}/{n} seeds; gap "
-                     f"{'exceeds' if clear else 'within'} the summed std {spread:.3g})")
+        tag = "PASS" if wins * 2 > n else "FAIL"
+        lines.append(f"[{tag}] {a} < {b} on {label}: {ma:.4g} vs {mb:.4g} (lower is better; "
+                     f"{a} wins {wins}/{n} seeds; std {np.nanstd(va):.3g} / {np.nanstd(vb):.3g})")
     return lines
 
 
+def _train_one(kind: str, seed: int, cache: Path, runs: Path, steps: int, batch: int,
+               val_every: int) -> Path:
+    """One training in a subprocess (one thread), through `lasil-pyg fit`; returns last.ckpt.
+    A run that already finished (its last.ckpt reached ``steps``) is reused."""
+    name = f"{kind}_seed{seed}"
+    last = runs / name / "checkpoints" / "last.ckpt"
+    done = runs / name / "DONE"
+    if done.is_file() and last.is_file():
+        return last
+    from lasil_pyg.demo import _config
+
+    cmd = [sys.executable, "-m", "lasil_pyg.cli", "fit", "--config", str(_config(TRAININGS[kind])),
+           "--data.cache_dir", str(cache), "--run_root", str(runs), "--run_name", name,
+           "--logger", "csv", "--seed_everything", str(seed), "--trainer.max_steps", str(steps),
+           "--data.batch_size", str(batch), "--trainer.val_check_interval", str(val_every),
+           "--trainer.enable_progress_bar", "false", "--overwrite_run", "true"]
+    if last.is_file():  # an interrupted run: resume it
+        cmd = [c for c in cmd if c not in ("--overwrite_run", "true")] + ["--ckpt_path", "last"]
+    log = (runs / f"{name}.log").open("w")
+    env = dict(__import__("os").environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+    if code or not last.is_file():
+        raise RuntimeError(f"training {name} failed (exit {code}); see {runs / name}.log")
+    done.write_text("ok\n")
+    return last
+
+
+def _curves(runs: Path, kind: str, seeds: list[int], key: str) -> dict[int, list[float]]:
+    """``{step: [value per seed]}`` of a logged metric from the runs' CSV logs."""
+    out: dict[int, list[float]] = {}
+    for seed in seeds:
+        for f in sorted((runs / f"{kind}_seed{seed}").rglob("metrics.csv")):
+            for row in csv.DictReader(f.open()):
+                if row.get(key):
+                    out.setdefault(int(row["step"]), []).append(float(row[key]))
+    return dict(sorted(out.items()))
+
+
+def plot_curves(runs: Path, seeds: list[int], path: Path) -> dict:
+    """Learning curves of LASIL vs w/o Augmentation (the ``bc`` runs validate with
+    projection and LQR); returns the plotted numbers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [("val/policy_nll", "validation NLL (expert, perturbed frames)"),
+            ("val_closed/pos_rmse", "closed-loop validation pos. RMSE (m), 10 s"),
+            ("diag/vae_err_m_t-3.6s", "LASIL VAE reconstruction error at -3.6 s (m)")]
+    fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.6))
+    data: dict = {}
+    for ax, (key, title) in zip(axes, keys):
+        for kind, label in (("lasil", "LASIL"), ("bc", "w/o Augmentation")):
+            c = _curves(runs, kind, seeds, key)
+            if not c:
+                continue
+            steps = np.array(list(c))
+            if key.startswith("diag/"):  # training-step diagnostics: bin them
+                bins = np.linspace(0, steps.max() + 1, 21)
+                vals = [np.mean([v for s, vs in c.items() if lo <= s < hi for v in vs])
+                        for lo, hi in zip(bins[:-1], bins[1:])]
+                steps, mean, sd = (bins[:-1] + bins[1:]) / 2, np.array(vals), None
+            else:
+                mean = np.array([np.mean(v) for v in c.values()])
+                sd = np.array([np.std(v) for v in c.values()])
+            ax.plot(steps, mean, "-o", ms=3, label=label)
+            if sd is not None:
+                ax.fill_between(steps, mean - sd, mean + sd, alpha=0.2)
+            data[f"{label}:{key}"] = {"steps": steps.tolist(), "mean": np.asarray(mean).tolist()}
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("training step")
+        ax.legend(fontsize=8)
+    fig.suptitle("SYNTHETIC bench preset; mean ± std over seeds", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return data
+
+
 def main(argv: list[str] | None = None) -> int:
-    import torch
-
-    from lasil_pyg import synth
-    from lasil_pyg.baselines.cli import calibrate_cache
-    from lasil_pyg.data.cache import Cache
-    from lasil_pyg.data.prepare import prepare
-    from lasil_pyg.demo import SYNTHETIC_NOTE, _find_net, _raw_dir, train
-    from lasil_pyg.evaluate import (
-        EvalConfig,
-        evaluate_methods,
-        learned_method,
-        sumo_method,
-        write_results,
-    )
-    from lasil_pyg.roads.network import RoadNetwork
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cache", required=True, help="prepared cache (e.g. of `synth --preset "
+                    "bench`)")
     ap.add_argument("--out", default="bench_out")
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--preset", default="town")
-    ap.add_argument("--cache", default=None, help="use an existing prepared cache")
-    ap.add_argument("--max-steps", type=int, default=None,
-                    help="training steps (default: the demo configs' own)")
-    ap.add_argument("--scenes", type=int, default=32)
-    ap.add_argument("--rollouts", type=int, default=20)
+    ap.add_argument("--max-steps", type=int, default=3000, help="training steps per model")
+    ap.add_argument("--batch-size", type=int, default=2, help="whole scenes per batch")
+    ap.add_argument("--val-every", type=int, default=250, help="validation interval (steps)")
+    ap.add_argument("--naive-vae", action="store_true", help="also train w/o Context-cond.")
+    ap.add_argument("--scenes", type=int, default=16)
+    ap.add_argument("--rollouts", type=int, default=5)
     ap.add_argument("--long-seconds", type=float, default=800.0)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--jobs", type=int, default=2, help="parallel processes")
     args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
+    for name in ("seeds", "max_steps", "batch_size", "val_every", "scenes", "rollouts", "jobs"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"bench_results: --{name.replace('_', '-')} must be >= 1")
     t0 = time.perf_counter()
-    out = Path(args.out)
-    print(SYNTHETIC_NOTE, flush=True)
-    if args.cache:
-        cache_dir = Path(args.cache)
-    else:
-        root = Path(synth.generate(preset=args.preset, out=out / "data", seed=0))
-        cache_dir = out / "cache"
-        if not (cache_dir / "manifest.json").is_file():
-            prepare(_raw_dir(root), _find_net(root), cache_dir, workers=1, lights_from_net=True)
-    cache = Cache(cache_dir)
-    net = RoadNetwork.load(cache.network_path)
-    cfg = EvalConfig(n_scenes=args.scenes, n_rollouts=args.rollouts, long_s=args.long_seconds)
-    cal = calibrate_cache(cache, out / "results")
+    out, cache_dir = Path(args.out), Path(args.cache)
+    runs = out / "runs"
+    runs.mkdir(parents=True, exist_ok=True)
+    seeds = list(range(args.seeds))
+    kinds = ["lasil", "bc"] + (["naive_vae"] if args.naive_vae else [])
+    print("NOTE: SYNTHETIC data (SUMO-generated), not real pNEUMA recordings.", flush=True)
+
+    # 1. trainings, `jobs` at a time
+    from concurrent.futures import ThreadPoolExecutor
+
+    jobs = [(k, s) for s in seeds for k in kinds]
+    with ThreadPoolExecutor(args.jobs) as pool:
+        futs = {(k, s): pool.submit(_train_one, k, s, cache_dir, runs, args.max_steps,
+                                    args.batch_size, args.val_every) for k, s in jobs}
+        ckpts = {key: f.result() for key, f in futs.items()}
+    t_train = time.perf_counter() - t0
+    print(f"[bench {t_train:.0f}s] trainings done", flush=True)
+
+    # 2. evaluation of every seed in its own process (`_eval_seed`), `jobs` at a time
+    def run_eval(seed: int) -> dict:
+        dst = out / "eval" / f"seed{seed}"
+        cmd = [sys.executable, __file__, "--_eval-seed", str(seed), "--cache", str(cache_dir),
+               "--out", str(dst), "--scenes", str(args.scenes), "--rollouts",
+               str(args.rollouts), "--long-seconds", str(args.long_seconds)]
+        for k in kinds:
+            cmd += [f"--{k.replace('_', '-')}-ckpt", str(ckpts[(k, seed)])]
+        env = dict(__import__("os").environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        with (out / "eval" / f"seed{seed}.log").open("w") as log:
+            code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+        if code:
+            raise RuntimeError(f"evaluation of seed {seed} failed; see {out}/eval/seed{seed}.log")
+        return json.loads((dst / "raw_results.json").read_text())
+
+    (out / "eval").mkdir(parents=True, exist_ok=True)
+    with ThreadPoolExecutor(args.jobs) as pool:
+        per_seed = list(pool.map(run_eval, seeds))
     results: dict = {}
-    for seed in range(args.seeds):
-        methods = {}
-        for name, config in (("BC", "demo_bc.yaml"), ("LASIL", "demo_lasil.yaml")):
-            print(f"[bench {time.perf_counter() - t0:.0f}s] seed {seed}: training {name}",
-                  flush=True)
-            ck = train(config, cache_dir, out / "runs", f"{name.lower()}_seed{seed}",
-                       args.max_steps, ["--seed_everything", str(seed)])
-            methods[name] = learned_method(ck, net)
-        methods["SUMO"] = sumo_method(net, cache.network_path, cal)
-        r, _ = evaluate_methods(cache, methods, net, "all", [seed], cfg)
+    for r in per_seed:
         for name, d in r.items():
             dst = results.setdefault(name, {"short": {}, "long": {}})
             for proto, metrics in d.items():
                 for k, v in metrics.items():
                     dst[proto].setdefault(k, []).extend(v)
-        # partial results after every seed, so a killed run still leaves tables
-        write_results(results, out / "results", f"Benchmark ({seed + 1} seed(s), "
-                      f"{args.preset})", synthetic=True, cfg=cfg)
+    from lasil_pyg.evaluate import PAPER_ROWS, EvalConfig, write_results
+
+    order = [r for r in PAPER_ROWS if r in results] + [r for r in results if r not in PAPER_ROWS]
+    results = {r: results[r] for r in order}
+    cfg = EvalConfig(n_scenes=args.scenes, n_rollouts=args.rollouts, long_s=args.long_seconds)
     table = write_results(results, out / "results", f"Benchmark: {args.seeds} seeds, "
-                          f"{args.preset} (SYNTHETIC)", synthetic=True, cfg=cfg)
+                          f"{args.max_steps} steps, bench preset (SYNTHETIC)", True, cfg)
     lines = verdicts(results)
     (out / "results" / "verdicts.txt").write_text("\n".join(lines) + "\n")
+    curves = plot_curves(runs, seeds, out / "results" / "learning_curves.png")
+    (out / "results" / "learning_curves.json").write_text(json.dumps(curves, indent=1))
+    wall = time.perf_counter() - t0
     (out / "results" / "bench_meta.json").write_text(json.dumps(
-        {"seeds": args.seeds, "preset": args.preset, "max_steps": args.max_steps,
-         "scenes": args.scenes, "rollouts": args.rollouts, "long_seconds": args.long_seconds,
-         "wall_s": time.perf_counter() - t0}, indent=1))
+        {**{k: v for k, v in vars(args).items()}, "trainings": kinds,
+         "train_wall_s": t_train, "wall_s": wall, "machine": "2-core CPU, one thread per job"},
+        indent=1))
     print(table)
     print("\n".join(lines))
-    print(f"wall time {time.perf_counter() - t0:.0f} s")
+    print(f"wall time {wall:.0f} s (trainings {t_train:.0f} s)")
+    return 0
+
+
+def eval_seed(argv: list[str]) -> int:
+    """Evaluate one seed's checkpoints (a subprocess of :func:`main`)."""
+    import torch
+
+    torch.set_num_threads(1)
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--_eval-seed", type=int, dest="seed", required=True)
+    ap.add_argument("--cache", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--scenes", type=int, required=True)
+    ap.add_argument("--rollouts", type=int, required=True)
+    ap.add_argument("--long-seconds", type=float, required=True)
+    for k in TRAININGS:
+        ap.add_argument(f"--{k.replace('_', '-')}-ckpt", default=None)
+    a = ap.parse_args(argv)
+    from lasil_pyg.baselines.cli import calibrate_cache
+    from lasil_pyg.data.cache import Cache
+    from lasil_pyg.evaluate import (
+        EvalConfig,
+        evaluate_methods,
+        paper_methods,
+        sumo_method,
+        write_results,
+    )
+    from lasil_pyg.roads.network import RoadNetwork
+
+    out = Path(a.out)
+    cache = Cache(a.cache)
+    net = RoadNetwork.load(cache.network_path)
+    cal = calibrate_cache(cache, out)
+    methods = {"SUMO": sumo_method(net, cache.network_path, cal)}
+    methods.update(paper_methods(net, a.bc_ckpt, a.lasil_ckpt, a.naive_vae_ckpt))
+    cfg = EvalConfig(n_scenes=a.scenes, n_rollouts=a.rollouts, long_s=a.long_seconds)
+    results, _ = evaluate_methods(cache, methods, net, "all", [a.seed], cfg)
+    write_results(results, out, f"seed {a.seed} (SYNTHETIC)", True, cfg)
+    (out / "raw_results.json").write_text(json.dumps(results))
     return 0
 
 
 if __name__ == "__main__":
+    if "--_eval-seed" in sys.argv:
+        raise SystemExit(eval_seed(sys.argv[1:]))
     raise SystemExit(main())

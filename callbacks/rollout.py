@@ -11,6 +11,9 @@ DDP: every rank rolls out on its own, from a seed derived from ``(seed, global_r
 global_step)``, so ranks explore different states; no collective operation is involved, so
 no rank can wait on another (no deadlock), and the buffers are rank-local.
 
+Diagnostics: ``rollout/cross_track_p50_m`` / ``_p90_m`` (distance of the learner's positions
+from its own route) and ``rollout/reached_share`` (removed vehicles that reached their goal).
+
 Cost: the wall time of every rollout is accumulated and compared with the total training
 wall time (:attr:`LearnerRolloutCallback.share`, logged as ``rollout/share``).
 """
@@ -148,12 +151,17 @@ class LearnerRolloutCallback(Callback):
         t0 = time.perf_counter()
         scenes = []
         n_agents = 0
+        cross, reached = [], []
         for r in range(self.n_rollouts):
             period, start = self._pick_start(rng, periods, pl_module.scene_cfg.n_past)
             out = learner_rollout(pl_module, period, dm.surface, start, self.rollout_steps,
                                   seed + r)
             scenes.extend(out.scenes or [])
             n_agents += int(out.counters.get("agent_steps", 0))
+            cross.append(out.cross_track)
+            st = out.route_stats()
+            if np.isfinite(st["reached_share"]):
+                reached.append(st["reached_share"])
         buf = pl_module.learner_buffer
         buf.clear()
         buf.n_fills += 1
@@ -164,6 +172,14 @@ class LearnerRolloutCallback(Callback):
         self.last_refill_step = trainer.global_step
         self.last_scenes = stored
         self._session_refilled = True
+        ct = np.concatenate(cross) if cross else np.zeros(0)
+        if len(ct):
+            # how far the learner strays from its own route, and whether it gets there
+            pl_module.log_dict({"rollout/cross_track_p50_m": float(np.percentile(ct, 50)),
+                                "rollout/cross_track_p90_m": float(np.percentile(ct, 90))},
+                               batch_size=1)
+        if reached:
+            pl_module.log("rollout/reached_share", float(np.mean(reached)), batch_size=1)
         pl_module.log_dict({"rollout/seconds": dt, "rollout/scenes": float(stored),
                             "rollout/agents": float(n_agents),
                             "rollout/total_seconds": self.rollout_seconds,

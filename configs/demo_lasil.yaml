@@ -25,6 +25,10 @@ trainer:
     - class_path: lasil_pyg.callbacks.TrajectoryFigureCallback
       init_args:
         every_n_validations: 2
+    - class_path: lasil_pyg.callbacks.RolloutAnimationCallback
+      init_args:
+        every_n_validations: 4
+        rollout_steps: 25
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         monitor: val/policy_nll

@@ -40,7 +40,8 @@ SHORT_METRICS = [("pos_rmse", "Pos. RMSE (m)"), ("vel_rmse", "Vel. RMSE (m/s)"),
 LONG_METRICS = [("density_rmse", "Density RMSE (veh/km)"), ("speed_rmse", "Speed RMSE (m/s)"),
                 ("offroad", "Off-road (%)")]
 EXTRA_METRICS = ["w1_speed", "w1_acceleration", "w1_jerk", "w1_gap", "jsd_speed", "jsd_gap",
-                 "reached", "collision", "stuck", "nan_guard", "not_inserted", "teleports"]
+                 "reached", "collision", "stuck", "nan_guard", "not_inserted", "teleports",
+                 "cross_track_p90"]
 PERCENT = {"offroad", "collision", "reached"}
 
 RolloutFn = Callable[..., object]
@@ -76,11 +77,11 @@ def learned_method(ckpt: str | Path, net, device: str = "cpu", project: bool | N
                    lqr: bool | None = None) -> RolloutFn:
     """Rollouts of a checkpoint's policy in :class:`~lasil_pyg.sim.Simulator` on ``net``;
     ``project`` / ``lqr`` override the checkpoint's simulator switches (ablations)."""
-    from lasil_pyg.models.lasil_module import LASILModule
+    from lasil_pyg.checkpoints import load_lasil_module
     from lasil_pyg.sim.policies import LearnedPolicy
     from lasil_pyg.sim.simulator import Simulator
 
-    module = LASILModule.load_from_checkpoint(str(ckpt), map_location=device)
+    module = load_lasil_module(ckpt, map_location=device)  # weights_only: no code runs
     module.eval()
     base = replace(module.sim_cfg, device=device)
     if project is not None:
@@ -241,6 +242,8 @@ def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
         # vehicles of the record that never appear in the simulation (SUMO insertion failures)
         s["not_inserted"] = float((M.present(rec).any(0) & ~M.present(sim).any(0)).sum())
         s["teleports"] = float(counters.get("teleports", 0))
+        if hasattr(ro, "route_stats"):  # simulator rollouts: distance from the own route
+            s["cross_track_p90"] = ro.route_stats()["cross_track_p90"]
         scores.append(s)
         # per-edge maps (mean over steps) for the density/speed figure
         for pos, d_out, v_out in ((sim, dens, spd), (rec, rdens, rspd)):
@@ -344,8 +347,8 @@ def results_table(results: dict, title: str = "", synthetic: bool = False,
     extra = [k for k in EXTRA_METRICS if any(k in r["long"] for r in results.values())]
     if extra:
         lines.append("\nBeyond the paper (long term): W1 = Wasserstein-1 (unit of the "
-                     "quantity), JSD in bits, reached/collision in %, stuck / not_inserted = "
-                     "vehicles, nan_guard / teleports = events\n")
+                     "quantity), JSD in bits, reached/collision in %, cross_track_p90 in m, "
+                     "stuck / not_inserted = vehicles, nan_guard / teleports = events\n")
         lines.append("| method | " + " | ".join(extra) + " |")
         lines.append("|---" * (len(extra) + 1) + "|")
         for name, r in results.items():

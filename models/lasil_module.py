@@ -130,7 +130,9 @@ class LASILModule(pl.LightningModule):
             rest see their recorded state); 1.0, the paper's procedure, augments every agent.
         augment_sample: augment with a decoder sample (the paper) instead of its mean.
         cv_residual: the policy predicts its mean as a correction of the constant-velocity
-            extrapolation of its (augmented) past (see :class:`GaussianPolicy`).
+            extrapolation of its (augmented) past (see :class:`GaussianPolicy`). Off by
+            default: an error in the augmented last displacement is multiplied by the step
+            index (10x at step 10); measured in README ("constant-velocity residual").
         n_past, n_future, n_waypoints, waypoint_spacing, radius, max_neighbors, self_loop,
             edge_heading: the :class:`~lasil_pyg.scene.SceneConfig` (:attr:`scene_cfg`).
         project, lqr, sample: simulator post-processing switches (:attr:`sim_cfg`): road
@@ -160,7 +162,7 @@ class LASILModule(pl.LightningModule):
         origin_noise_std: float = 2.0,
         augment_prob: float = 1.0,
         augment_sample: bool = True,
-        cv_residual: bool = True,
+        cv_residual: bool = False,
         n_past: int = 10,
         n_future: int = 10,
         n_waypoints: int = 30,

@@ -223,3 +223,18 @@ def test_old_checkpoint_format_is_refused():
 def test_demo_configs_train_on_whole_scenes(name):
     cfg = yaml.safe_load((Path(__file__).parents[1] / "configs" / name).read_text())
     assert cfg["data"]["crop_radius"] is None and cfg["data"]["max_agents"] is None
+
+
+# ------------------------------------------------------------------ diagnostics
+def test_rollout_gif_and_route_stats(toy, tmp_path):
+    from lasil_pyg.callbacks.animation import write_rollout_gif
+    from lasil_pyg.sim.policies import ConstantVelocityPolicy
+    from lasil_pyg.sim.simulator import Simulator
+
+    period, road = toy
+    ro = Simulator(period, road, ConstantVelocityPolicy()).run(20, 12)
+    st = ro.route_stats()
+    assert len(ro.cross_track) == ro.counters["agent_steps"]
+    assert 0 <= st["cross_track_p50"] <= st["cross_track_p90"] < 5.0
+    path = write_rollout_gif(ro.pos, ro.recorded(period), tmp_path / "r.gif")
+    assert path.read_bytes()[:6] in (b"GIF89a", b"GIF87a")

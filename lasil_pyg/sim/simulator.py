@@ -144,6 +144,20 @@ class Rollout:
     memory_mb: list = field(default_factory=list)  # (step, resident MB) samples
     scenes: list = field(default_factory=list)
     dt: float = 0.4
+    cross_track: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    """[agent-steps] distance (m) of every simulated position from its route point (the
+    vehicle's route progress): how far vehicles stray from their own road."""
+
+    def route_stats(self) -> dict[str, float]:
+        """Cross-track error p50 / p90 (m) and the share of removed vehicles that reached
+        their goal (the rest ran off the end of their route)."""
+        ct = self.cross_track
+        removed = self.removal_code > 0
+        goal = self.removal_code == REASONS.index("goal")
+        return {"cross_track_p50": float(np.percentile(ct, 50)) if len(ct) else math.nan,
+                "cross_track_p90": float(np.percentile(ct, 90)) if len(ct) else math.nan,
+                "reached_share": float(goal.sum() / removed.sum()) if removed.any()
+                else math.nan}
 
     @property
     def removal_reason(self) -> list[str]:
@@ -442,6 +456,7 @@ class Simulator:
                     "agent_steps": 0}
         scenes: list = []
         memory: list = []
+        self._cross: list[torch.Tensor] = []
         finished = getattr(self.policy, "finished", None)
         scene_cfg = getattr(self.policy, "scene_cfg", None)
         post = bool(getattr(self.policy, "postprocess", True))
@@ -517,6 +532,8 @@ class Simulator:
             counters=counters,
             timings=dict(timer.total),
             memory_mb=memory,
+            cross_track=(torch.cat(self._cross).cpu().numpy() if self._cross
+                         else np.zeros(0, np.float32)),
             scenes=scenes,
             dt=dt,
         )
@@ -590,6 +607,8 @@ class Simulator:
             [self.hist_mask[idx, 1:], torch.ones_like(self.hist_mask[idx, :1])], dim=1)
         moved = (new - cur).norm(dim=1)
         self._update_progress(idx, new, moved)
+        here = self.route_off[idx] + torch.minimum(self.prog[idx], self.route_len[idx] - 1)
+        self._cross.append((new - self.route_xy.index_select(0, here)).norm(dim=1))
         speed = moved / dt
         still = torch.where(speed < cfg.stuck_speed, self.still_s[idx] + dt,
                             torch.zeros_like(speed))
