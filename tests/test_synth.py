@@ -165,6 +165,9 @@ def test_population_mixes_car_following_models():
             assert a["cc1"] == a["tau"] and a["cc8"] == a["accel"] and "cc2" in a
         if m == "BKerner":
             assert "k" in a and "phi" in a
+        if m == "PWagner2009":
+            assert float(a["tauLast"]) >= 0.4 and float(a["apProb"]) >= 2.0
+        assert "lcSigma" not in a
         assert a["laneChangeModel"] == "SL2015" and "lcSpeedGain" in a
         moto = a["class"] == "motorcycle"
         assert (a["latAlignment"] == "arbitrary") == moto

@@ -18,7 +18,8 @@ its own acceleration, deceleration, time headway ``tau``, minimum gap, reaction 
 sampled by SUMO per vehicle), gap acceptance at unsignalised minor links (``impatience``,
 ``jmTimegapMinor``) and lane-change style (SL2015 sublane model: ``lcStrategic``,
 ``lcCooperative``, ``lcSpeedGain``, ``lcKeepRight``, ``lcAssertive``, ``lcPushy``,
-``lcImpatience``, ``lcSigma``). A latent per-driver aggressiveness ``style`` (standard
+``lcImpatience``; no lateral imperfection ``lcSigma``, which made side collisions
+on the Athens demand). A latent per-driver aggressiveness ``style`` (standard
 normal) shifts these draws together (more acceleration, shorter headways and gaps, more
 speed-gain lane changes and a higher desired speed), so traits are correlated as in real
 populations. Motorcycles align arbitrarily in the lane with a small lateral gap and a high
@@ -108,21 +109,21 @@ _MODEL_PARAMS: dict[str, dict[str, tuple[float, float, float, float]]] = {
             "cc6": (6.0, 1.5, 3.0, 9.0), "cc7": (0.25, 0.08, 0.1, 0.45),
             "cc9": (1.5, 0.3, 0.8, 2.2)},
     "Wiedemann": {"security": (0.5, 0.2, 0.1, 0.9), "estimation": (0.5, 0.2, 0.1, 0.9)},
-    "BKerner": {"k": (0.5, 0.15, 0.2, 0.9), "phi": (5.0, 1.5, 2.0, 8.0)},
-    "PWagner2009": {"tauLast": (0.35, 0.08, 0.2, 0.6), "apProb": (1.5, 0.3, 1.0, 2.5),
+    "BKerner": {"k": (0.5, 0.15, 0.2, 0.9), "phi": (1.0, 0.3, 0.5, 2.0)},
+    "PWagner2009": {"tauLast": (0.5, 0.1, 0.4, 0.8), "apProb": (3.0, 0.5, 2.0, 4.0),
                     "sigma": (0.5, 0.2, 0.1, 1.0)},
 }
 # Lane-change style (SL2015), per driver; motorcycles override some (see _MOTO_LC).
 _LC_PARAMS: dict[str, tuple[float, float, float, float]] = {
     "lcStrategic": (1.0, 0.3, 0.3, 2.0), "lcCooperative": (0.8, 0.15, 0.3, 1.0),
     "lcSpeedGain": (1.0, 0.4, 0.2, 2.5), "lcKeepRight": (0.8, 0.3, 0.1, 1.5),
-    "lcAssertive": (1.0, 0.15, 0.7, 1.5), "lcPushy": (0.1, 0.08, 0.0, 0.4),
-    "lcImpatience": (0.3, 0.15, 0.0, 0.7), "lcSigma": (0.1, 0.08, 0.0, 0.3),
+    "lcAssertive": (1.0, 0.1, 0.8, 1.3), "lcPushy": (0.1, 0.05, 0.0, 0.25),
+    "lcImpatience": (0.3, 0.15, 0.0, 0.7),
 }
 _MOTO_LC: dict[str, tuple[float, float, float, float]] = {
-    "lcSpeedGain": (1.8, 0.4, 0.8, 3.0), "lcAssertive": (1.5, 0.2, 1.0, 2.0),
-    "lcPushy": (0.4, 0.15, 0.1, 0.8), "lcSublane": (4.0, 1.0, 2.0, 6.0),
-    "minGapLat": (0.25, 0.06, 0.15, 0.4), "maxSpeedLat": (1.5, 0.3, 0.8, 2.2),
+    "lcSpeedGain": (1.8, 0.4, 0.8, 3.0), "lcAssertive": (1.4, 0.15, 1.0, 1.8),
+    "lcPushy": (0.35, 0.1, 0.1, 0.6), "lcSublane": (4.0, 1.0, 2.0, 6.0),
+    "minGapLat": (0.3, 0.05, 0.2, 0.4), "maxSpeedLat": (1.5, 0.25, 1.0, 2.0),
 }
 # How a driver's aggressiveness (style z ~ N(0, 1)) shifts a draw: mean + coef * z * sd.
 _STYLE_COEF: dict[str, float] = {
@@ -167,7 +168,8 @@ def population_spec(step_length: float) -> dict:
         "action_step_length": {"k_times_step": list(range(1, len(_ACTION_K_WEIGHTS) + 1)),
                                "weights": list(_ACTION_K_WEIGHTS),
                                "step_length": step_length},
-        "tau_rule": "tau >= actionStepLength + step_length (no headway below the step)",
+        "tau_rule": "tau >= actionStepLength + step_length (no headway below the step); "
+                    "PWagner2009 tauLast >= step_length",
         "step_reaction_models": sorted(STEP_REACTION_MODELS),
         "size_m": {t: [VEHICLE_LENGTH_M[i], VEHICLE_WIDTH_M[i]]
                    for i, t in enumerate(VEHICLE_TYPES)},
@@ -261,6 +263,8 @@ def sample_population(rng: np.random.Generator, types_per_class: int, step_lengt
                 attrs["sigma"] = f"{_draw(rng, _KRAUSS_SIGMA[name], z):.3f}"
             for key, spec in _MODEL_PARAMS[model].items():
                 attrs[key] = f"{_draw(rng, spec, z):.3f}"
+            if model == "PWagner2009":  # its safe speed assumes a reaction of tauLast
+                attrs["tauLast"] = f"{max(float(attrs['tauLast']), step_length):.3f}"
             if model == "W99":
                 attrs["cc1"] = attrs["tau"]
                 attrs["cc8"] = attrs["accel"]
