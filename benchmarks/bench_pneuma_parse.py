@@ -1,22 +1,27 @@
-"""Raw pNEUMA parsing speed: ``read_pneuma_csv`` vs a plain ``csv``-module loop.
+"""Raw pNEUMA parsing speed: ``read_pneuma_csv`` vs a plain ``str.split`` + ``float`` loop.
 
-Writes a synthetic raw file of about ``--mb`` MB with :func:`write_pneuma_csv` in a
-temporary folder, parses it with both and prints MB/s and the ratio. With
-``--sample PATH`` (the 6-vehicle long-format sample, e.g.
+Writes a synthetic raw file of about ``--mb`` MB with :func:`write_pneuma_csv` (the decimals
+of the real files) in a temporary folder, then times both readers on it in the same
+process, alternating ``--repeats`` times so that load from other processes hits both alike,
+and prints MB/s, the ratio (median and per pair, wall clock and CPU time) and the load
+average. The values are checked bit for bit against the exact per-line parser on the first
+``--verify-mb`` MB of lines. With ``--sample PATH`` (the 6-vehicle long-format sample, e.g.
 ``../shared/data/pneuma_sample/sample_long.csv``) it also converts the sample to the raw
 format, reads it back and checks the values are identical.
 
-    python benchmarks/bench_pneuma_parse.py --mb 100 \
+    python benchmarks/bench_pneuma_parse.py --mb 400 --repeats 3 \
         --sample ../shared/data/pneuma_sample/sample_long.csv
 
-Measured (100 MB, 2 shared CPU cores under load ~6): read_pneuma_csv 45-54 MB/s, 3.7-3.9x the
-csv loop (the per-line np.fromstring reader it replaced: ~11 MB/s, 1.1x).
+The baseline is the loop anyone would write first: ``line.split(";")``, ``int``/``float``
+of the fixed fields and a list of ``float`` per frame field (nothing kept, no frames built),
+so the ratio is against the cheapest pure-Python reading, not against the ``csv`` module.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
+import os
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -24,7 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from lasil_pyg.data.pneuma import (
+    HEADER,
     PneumaTracks,
+    _parse_line,
     read_pneuma_csv,
     vehicle_type_code,
     write_pneuma_csv,
@@ -32,6 +39,7 @@ from lasil_pyg.data.pneuma import (
 
 
 def synthetic_tracks(target_mb: float, seed: int = 0) -> PneumaTracks:
+    """Tracks whose raw file is about ``target_mb`` MB (values like Athens, 0.04 s frames)."""
     rng = np.random.default_rng(seed)
     n_points = int(target_mb * 1e6 / 56)  # ~56 bytes per frame group
     n = max(1, n_points // 2500)
@@ -50,23 +58,40 @@ def synthetic_tracks(target_mb: float, seed: int = 0) -> PneumaTracks:
     )
 
 
-def csv_loop(path: Path) -> int:
-    """The straightforward reader: csv module, float() per field, lists of frames."""
+def plain_loop(path: Path) -> int:
+    """The baseline: ``str.split`` and ``float`` per field; returns the number of frames."""
     n = 0
-    with open(path, newline="") as fh:
-        rows = csv.reader(fh, delimiter=";")
-        next(rows)
-        for row in rows:
-            if row and row[-1].strip() == "":
-                row = row[:-1]
-            int(row[0])
-            row[1].strip()
-            float(row[2])
-            float(row[3])
-            vals = [float(v) for v in row[4:]]
-            frames = [vals[i:i + 6] for i in range(0, len(vals), 6)]
-            n += len(frames)
+    with open(path) as fh:
+        next(fh)
+        for line in fh:
+            parts = line.split(";")
+            if parts[-1].strip() == "":
+                parts.pop()
+            int(parts[0])
+            parts[1].strip()
+            float(parts[2])
+            float(parts[3])
+            vals = [float(v) for v in parts[4:]]
+            n += len(vals) // 6
     return n
+
+
+def verify_exact(path: Path, tracks: PneumaTracks, max_mb: float) -> int:
+    """Bit-compare ``tracks`` with the exact per-line parser on the first ``max_mb`` MB."""
+    ref = []
+    size = 0
+    with open(path, encoding="utf-8", newline="") as fh:
+        next(fh)
+        for line in fh:
+            if size > max_mb * 1e6:
+                break
+            size += len(line)
+            ref.append(_parse_line(line.rstrip("\r\n"))[4])
+    pts = np.concatenate(ref)
+    got = np.stack([getattr(tracks, n)[:len(pts)] for n in HEADER[4:]], axis=1)
+    if not np.array_equal(got.view(np.int64), pts.view(np.int64)):
+        raise SystemExit("MISMATCH: read_pneuma_csv differs from the exact parser")
+    return len(pts)
 
 
 def sample_check(sample: Path, tmp: Path) -> None:
@@ -82,38 +107,65 @@ def sample_check(sample: Path, tmp: Path) -> None:
         lat=data["lat"], lon=data["lon"], speed=data["v"], lon_acc=data["a_x"],
         lat_acc=data["a_y"], time=data["frame"],
     )
-    back = read_pneuma_csv(write_pneuma_csv(tmp / "sample_raw.csv", tr))
+    raw = write_pneuma_csv(tmp / "sample_raw.csv", tr)
+    back = read_pneuma_csv(raw)
     same = {n: bool(np.array_equal(getattr(back, n), getattr(tr, n)))
             for n in ("lat", "lon", "speed", "lon_acc", "lat_acc", "time", "offsets")}
     again = read_pneuma_csv(write_pneuma_csv(tmp / "sample_raw2.csv", back))
+    n_exact = verify_exact(raw, back, max_mb=1e9)
     print(f"sample: {len(uniq)} vehicles, {len(ids)} frames; raw round trip identical per "
-          f"field: {same}; read(write(read)) == read: {again.equals(back)}")
+          f"field: {same}; read(write(read)) == read: {again.equals(back)}; "
+          f"bit-identical to the exact parser: {n_exact} frames")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mb", type=float, default=100.0)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--verify-mb", type=float, default=20.0)
     ap.add_argument("--sample", type=Path, default=None)
+    ap.add_argument("--tmp", type=Path, default=None, help="folder for the file (default /tmp)")
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as d:
+    with tempfile.TemporaryDirectory(dir=args.tmp) as d:
         tmp = Path(d)
         tr = synthetic_tracks(args.mb)
         t = time.perf_counter()
         path = write_pneuma_csv(tmp / "20181024_d1_0800_0830.csv", tr)
         t_write = time.perf_counter() - t
+        del tr
         mb = path.stat().st_size / 1e6
-        t = time.perf_counter()
-        back = read_pneuma_csv(path)
-        t_ours = time.perf_counter() - t
-        t = time.perf_counter()
-        n = csv_loop(path)
-        t_csv = time.perf_counter() - t
-        assert n == back.n_points
-        print(f"file: {mb:.1f} MB, {len(tr)} tracks, {tr.n_points} frames "
-              f"(written in {t_write:.2f} s, {mb / t_write:.1f} MB/s)")
-        print(f"read_pneuma_csv: {t_ours:.2f} s = {mb / t_ours:.1f} MB/s")
-        print(f"csv-module loop: {t_csv:.2f} s = {mb / t_csv:.1f} MB/s")
-        print(f"speed-up: {t_csv / t_ours:.1f}x")
+        print(f"file: {mb:.1f} MB (written in {t_write:.1f} s); load average before: "
+              f"{os.getloadavg()[0]:.2f}")
+        walls: dict[str, list[float]] = {"ours": [], "plain": []}
+        cpus: dict[str, list[float]] = {"ours": [], "plain": []}
+        back = None
+        for _ in range(args.repeats):
+            for name in ("ours", "plain"):
+                t, c = time.perf_counter(), time.process_time()
+                if name == "ours":
+                    back = None
+                    back = read_pneuma_csv(path)
+                else:
+                    n = plain_loop(path)
+                walls[name].append(time.perf_counter() - t)
+                cpus[name].append(time.process_time() - c)
+        assert back is not None and n == back.n_points
+        n_checked = verify_exact(path, back, args.verify_mb)
+        print(f"{len(back)} tracks, {back.n_points} frames; first {n_checked} frames "
+              f"bit-identical to the exact parser")
+        for name, label in (("ours", "read_pneuma_csv"), ("plain", "str.split + float loop")):
+            w = statistics.median(walls[name])
+            print(f"{label}: {w:.2f} s = {mb / w:.1f} MB/s (median of {args.repeats}; "
+                  f"CPU {statistics.median(cpus[name]):.2f} s)")
+        pairs = [p / o for p, o in zip(walls["plain"], walls["ours"])]
+        cpu_pairs = [p / o for p, o in zip(cpus["plain"], cpus["ours"])]
+        ratio = statistics.median(walls["plain"]) / statistics.median(walls["ours"])
+        pair_s = ", ".join(f"{r:.2f}" for r in pairs)
+        print(f"ratio vs plain loop: {ratio:.2f}x wall (pairs {pair_s}), "
+              f"{statistics.median(cpu_pairs):.2f}x CPU time "
+              f"(pairs {', '.join(f'{r:.2f}' for r in cpu_pairs)})")
+        print(f"load average after: {os.getloadavg()[0]:.2f} (1 min), "
+              f"{os.getloadavg()[1]:.2f} (5 min) on {os.cpu_count()} CPUs")
         if args.sample is not None:
             sample_check(args.sample, tmp)
 

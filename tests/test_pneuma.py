@@ -338,3 +338,102 @@ def test_text_fallback_non_ascii_and_old_mac_lines(tmp_path):
     tr = read_pneuma_csv(g)
     assert list(tr.track_id) == [1, 2] and list(tr.lengths) == [2, 3]
     _assert_bits_equal(tr, _exact_frames(g))
+
+
+# --------------------------------------------------- canonical (dot-anchored) decoder
+
+
+def _canon_counts(monkeypatch):
+    """Count the lines the canonical decoder takes and those it leaves to the other tiers."""
+    import lasil_pyg.data.pneuma as pn
+
+    seen = {"taken": 0, "left": 0}
+    real = pn._canon_line
+
+    def spy(*args):
+        out = real(*args)
+        seen["taken" if out is not None else "left"] += 1
+        return out
+
+    monkeypatch.setattr(pn, "_canon_line", spy)
+    return seen
+
+
+def test_canonical_writer_file_all_canonical(tmp_path, monkeypatch):
+    import lasil_pyg.data.pneuma as pn
+
+    seen = _canon_counts(monkeypatch)
+    monkeypatch.setattr(pn, "_CHUNK_BYTES", 700)  # many line groups
+    tr = _random_tracks(25, seed=8)
+    tr.lon_acc[::7] = -0.0  # "-0.0000" must stay -0.0
+    for eol in ("\n", "\r\n"):
+        f = write_pneuma_csv(tmp_path / "c.csv", tr)
+        f.write_bytes(f.read_bytes().replace(b"\n", eol.encode()))
+        seen.update(taken=0, left=0)
+        got = read_pneuma_csv(f)
+        assert seen == {"taken": 25, "left": 0}
+        _assert_bits_equal(got, _exact_frames(f))
+        assert np.signbit(got.lon_acc[::7]).all()
+
+
+@pytest.mark.parametrize("field", [
+    "12", "1.2.3", "+1.5", "1.5x", "-.5", ".5", "12345.5", "1.1234567", "1e3", "- 1.5",
+    "1-2.5", "1.5 ", " 1.5", "", "0x1.5", "1,5", "--1.5", "nan", "9.", "-0.0000", "007.50",
+    "1.5;2.5"])
+def test_canonical_odd_field_same_as_exact(tmp_path, monkeypatch, field):
+    """One odd field inside an otherwise canonical line: same values or errors as before."""
+    import lasil_pyg.data.pneuma as pn
+
+    seen = _canon_counts(monkeypatch)
+    frames = [f"{v:.4f}" for v in _frames(3)]
+    frames[7] = field  # frame 2, lon
+    line = "; ".join(["4", "Car", "1.00", "2.000000", *frames]) + "; \n"
+    f = tmp_path / "o.csv"
+    f.write_text(HEAD + _line(1, "Car", _frames(2)) + line + _line(2, "Bus", _frames(2)))
+    try:
+        expect = pn._parse_line(line.rstrip("\n"))[4]
+    except pn._LineError:
+        expect = None
+    if expect is None:
+        with pytest.raises(ValueError, match=r"o\.csv:3: "):
+            read_pneuma_csv(f)
+        assert list(read_pneuma_csv(f, strict=False).track_id) == [1, 2]
+        assert seen["taken"] <= 2 * 2  # the odd line was never taken
+        return
+    tr = read_pneuma_csv(f)
+    _assert_bits_equal(tr, _exact_frames(f))
+    canonical = field in ("-0.0000", "007.50", "9.")
+    assert seen["left"] == (0 if canonical else 1)
+
+
+def test_canonical_dots_close_together_and_long_lines(tmp_path, monkeypatch):
+    """Short fields (dots 5 bytes apart), a line longer than a line group, mixed lines."""
+    import lasil_pyg.data.pneuma as pn
+
+    seen = _canon_counts(monkeypatch)
+    monkeypatch.setattr(pn, "_CHUNK_BYTES", 64)
+    frames = sum(([f"{k % 10}.{k % 7}", "1.2", "0.0", "-0.0", "5.0", f"{k}.{k % 10}"]
+                  for k in range(1, 60)), [])
+    short = "; ".join(["7", "Taxi", "0.5", "0.5", *frames])
+    long_tr = _random_tracks(3, seed=1)
+    f = write_pneuma_csv(tmp_path / "l.csv", long_tr)
+    body = f.read_text().splitlines()
+    text = "\n".join(body[:2] + [short + "; "] + body[2:] + [short.replace("7; Taxi", "8; Bus")
+                                                             + ";"]) + "\n"
+    f.write_text(text)
+    tr = read_pneuma_csv(f)
+    assert list(tr.track_id) == [3, 7, 6, 9, 8]
+    _assert_bits_equal(tr, _exact_frames(f))
+    assert seen == {"taken": 5, "left": 0}
+
+
+def test_canonical_line_without_dot_field_not_dropped(tmp_path):
+    """A frame of integers (no dots) inside a canonical line is read, not skipped."""
+    frames = [f"{v:.4f}" for v in _frames(3)]
+    frames[6:12] = ["37", "23", "4", "0", "0", "1"]  # frame 2 without dots; time 1 > 0.04
+    frames[17] = "2.00"
+    line = "; ".join(["4", "Car", "1.00", "2.000000", *frames]) + "; \n"
+    f = tmp_path / "d.csv"
+    f.write_text(HEAD + line)
+    tr = read_pneuma_csv(f)
+    assert tr.n_points == 3 and tr.lat[1] == 37.0 and tr.time.tolist() == [0.0, 1.0, 2.0]

@@ -427,45 +427,9 @@ def _decode_fields(buf: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 _BLANK = frozenset(b" \t\r\n")
 _LEAD = b"0" * _FIELD_BYTES  # dummy first field of a batch buffer (see _decode_fields)
-_PLAIN_BYTES = bytes(range(32, 128)) + b"\t\n"
 _NON_BLANK = re.compile(rb"[^ \t\r\n]")
-
-
-def _plain_lines(data: bytes) -> tuple[str, list[tuple[int, int]]] | None:
-    """Raw file -> (header line, ``(start, end)`` byte span of every data line, no EOL).
-
-    ``None`` unless the data lines are plain ASCII broken by '\\n' or '\\r\\n' only:
-    otherwise (other characters, control characters, lone '\\r') ``str.splitlines`` could
-    break lines differently, and the file is read by the text path instead.
-    """
-    if not data:
-        return None
-    h = data.find(b"\n")
-    h = len(data) if h < 0 else h
-    try:
-        head = data[:h].decode("utf-8")
-    except UnicodeDecodeError:
-        return None
-    if head.endswith("\r"):
-        head = head[:-1]
-    if head and head.splitlines() != [head]:
-        return None
-    rest = data.translate(None, _PLAIN_BYTES)
-    rest = rest[len(data[:h].translate(None, _PLAIN_BYTES)):]  # what is left of the body
-    if rest.strip(b"\r") or rest and (data.count(b"\r")
-                                       != data.count(b"\r\n") + data.endswith(b"\r")):
-        return None
-    spans = []
-    s = h + 1
-    while s < len(data):
-        e = data.find(b"\n", s)
-        e = len(data) if e < 0 else e
-        nxt = e + 1
-        if e > s and data[e - 1] == 13:
-            e -= 1
-        spans.append((s, e))
-        s = nxt
-    return head, spans
+_NOT_PLAIN = re.compile(rb"[^\x20-\x7e\t]")  # bytes that make the text path necessary
+_BLANKS = re.compile(rb"[ \t]*")
 
 
 class _Pending:
@@ -502,37 +466,34 @@ def _decode_batch(tails: list, pending: list[_Pending]) -> int:
     return taken
 
 
-def _fast_entries(data: bytes, spans: list[tuple[int, int]]) -> list[list]:
-    """Data lines -> ``[lineno, parsed or None, span]`` per non-blank line.
+class _GeneralPath:
+    """Second tier: lines the canonical decoder does not take go through ``_decode_fields``.
 
-    ``parsed`` is what :func:`_parse_line` returns, filled by the vectorised decoder; lines
-    it does not take keep ``parsed=None`` and their ``(start, end)`` span in ``data`` for the
-    exact per-line parser.
+    Collects the tails of such lines into batches of about ``_BATCH_BYTES`` (what the old
+    reader did for every line); a line this decoder does not take either keeps
+    ``parsed=None`` and is left to the exact per-line parser.
     """
-    entries: list[list] = []
-    tails: list = []
-    pending: list[_Pending] = []
-    n_bytes = tried = taken = 0
-    view = memoryview(data)
-    for lineno, (s, e) in enumerate(spans, start=2):
-        if _NON_BLANK.search(data, s, e) is None:
-            continue
-        entry = [lineno, None, (s, e)]
-        entries.append(entry)
-        if tried >= 16 and 10 * taken < tried:  # the numbers are not plain decimals (e.g.
-            continue  # 17-digit reprs): leave every line to the exact parser
+
+    def __init__(self, data: bytearray):
+        self.data, self.view = data, memoryview(data)
+        self.tails: list = []
+        self.pending: list[_Pending] = []
+        self.n_bytes = self.tried = self.taken = 0
+
+    def add(self, entry: list, s: int, e: int) -> None:
+        data = self.data
+        if self.tried >= 16 and 10 * self.taken < self.tried:  # the numbers are not plain
+            return  # decimals (e.g. 17-digit reprs): leave every line to the exact parser
         i = s - 1
         for _ in range(4):
             i = data.find(b";", i + 1, e)
             if i < 0:
-                break
-        if i < 0:
-            continue
+                return
         tid_s, type_s, dist_s, avg_s = data[s:i].decode("ascii").split(";")
         try:
             tid, dist, avg = _parse_fixed(tid_s, dist_s, avg_s)
         except _LineError:
-            continue
+            return
         # Same trimming as _parse_tail: strip, one trailing ';', strip.
         s = i + 1
         while s < e and data[s] in _BLANK:
@@ -544,25 +505,297 @@ def _fast_entries(data: bytes, spans: list[tuple[int, int]]) -> list[list]:
             while e > s and data[e - 1] in _BLANK:
                 e -= 1
         if e <= s:
-            continue
-        tails.append(view[s:e])
-        pending.append(_Pending(entry, tid, type_s.strip(), dist, avg))
-        n_bytes += e - s
-        if n_bytes >= _BATCH_BYTES:
-            taken += _decode_batch(tails, pending)
-            tried += len(pending)
-            tails, pending, n_bytes = [], [], 0
-    if pending:
-        _decode_batch(tails, pending)
+            return
+        self.tails.append(self.view[s:e])
+        self.pending.append(_Pending(entry, tid, type_s.strip(), dist, avg))
+        self.n_bytes += e - s
+        if self.n_bytes >= _BATCH_BYTES:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.pending:
+            self.taken += _decode_batch(self.tails, self.pending)
+            self.tried += len(self.pending)
+        self.tails, self.pending, self.n_bytes = [], [], 0
+
+
+# ------------------------------------------------------------ canonical fast path
+#
+# First tier, for the layout real pNEUMA files (and write_pneuma_csv) use throughout: every
+# frame field is ``"; " "-"? digit{1,4} "." digit{0,6}`` followed by ';'. Fields are found by
+# their dot, not by their separators: a byte marker of '.' viewed as uint32 words has at most
+# one dot per 4-byte word in such a line (two frame dots are >= 5 bytes apart), so one
+# ``np.flatnonzero`` over words (not bytes) lists every dot. Around the dot at byte p two
+# little-endian uint64 words are cut from the file's aligned words by funnel shifts:
+# ``A`` = bytes p-8..p-1 (separator, sign and integer digits at its top) and ``B`` =
+# bytes p+1..p+7 (fraction digits and the ';' at its bottom). In both, digits are told from
+# other bytes with one add (x ^ '0' is 0..9 for a digit; + 0x76 sets bit 7 for any other
+# ASCII byte); the lowest non-digit of B ends the fraction and must be ';', the highest
+# non-digit of A starts the integer part and must be the ' ' of "; " or the '-' of "; -".
+# Both parts go through the SWAR digit sums as ``I`` and ``F * 10**(8-k)`` (k decimals), so
+# ``(I * 10**8 + F * 10**(8-k)) / 10**8`` is one IEEE division of two exact integers below
+# 2**53: the correctly rounded value of the text, i.e. bit-identical to ``float(text)``.
+# A line is taken only if its valid dots tile its frame fields exactly (see _canon_line);
+# anything else (other spacing, integers without a dot, exponents, long numbers, errors)
+# goes to the second tier and the exact parser, which also write the error messages.
+
+_PAD = 8  # zero bytes before the file in its buffer (word j-1 exists for every dot)
+_CHUNK_BYTES = 1 << 17  # lines are decoded in groups of about this many bytes:
+# one numpy pass per step over ~128 KB keeps every temporary in cache
+_U32 = np.uint32
+_C30 = _U64(0x3030303030303030)  # '0' in every byte
+_C76 = _U64(0x7676767676767676)  # + 0x76 sets bit 7 of a byte x ^ '0' that is not a digit
+_C80 = _U64(0x8080808080808080)
+_M16 = _U64(0x00FF00FF00FF00FF)
+_M32 = _U64(0x0000FFFF0000FFFF)
+_K1, _K2, _K3 = _U64(2561), _U64(6553601), _U64(42949672960001)  # SWAR digit-sum factors
+_K1W, _K2W, _M16W = _U32(2561), _U32(6553601), _U32(0x00FF00FF)
+_SH = {n: _U64(n) for n in (7, 8, 16, 32, 40, 48, 64)}
+_SH8W, _SH16W = _U32(8), _U32(16)
+_INT_LO = _U64(1 << 31)  # highest non-digit of A at byte 3..6: 1..4 integer digits
+_INT_SPAN = _U64((1 << 56) - (1 << 31))
+_SEMI_SP = _U64(0x203B)  # bytes ';', ' ' (little-endian)
+_SEMI_SP_MINUS = _U64(0x2D203B)  # bytes ';', ' ', '-'
+_E8 = _U64(10**8)
+_SIGN = _U64(1 << 63)
+
+
+def _canon_batch(buf: np.ndarray, words: np.ndarray, h0: int,
+                 h1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Dots in the 4-byte words ``h0..h1`` of ``buf`` -> (byte position, value, valid).
+
+    ``words`` is ``buf`` viewed as uint64 (``buf`` is 8-byte aligned and has >= 24 zero bytes
+    after the text). ``value[i]`` is ``float()`` of the field around dot ``i`` wherever
+    ``valid[i]``; ``valid`` means the field is ``"; " "-"? digit{1,4} "." digit{0,6} ";"``.
+    Only the lowest dot of each 4-byte word is looked at (enough for canonical lines; a line
+    with more dots fails its tiling check). Written with in-place operations on few arrays:
+    the cost is numpy passes over memory, so fewer and narrower passes are what makes it fast.
+    """
+    marks = (buf[4 * h0:4 * h1] == 46).view(_U32)
+    pos = np.flatnonzero(marks != 0)
+    d = marks[pos]
+    d &= _U32(0) - d  # lowest dot: 1 << 8s
+    s8 = d.astype(np.float32).view(np.int32)  # exponent field = 127 + 8s
+    s8 >>= 23
+    pos += h0
+    pos <<= 5
+    pos += s8
+    pos -= 127  # 8 * byte position of the dot
+    i = pos >> 6
+    i -= 1  # word holding byte p-8
+    sh = (pos & 63).view(_U64)
+    w0 = words[:-2].take(i)
+    w1 = words[1:-1].take(i)
+    w2 = words[2:].take(i)
+    r = _SH[64] - sh
+    a = w0 >> sh
+    w0 = w1 << r
+    a |= w0  # bytes p-8..p-1
+    b = w1 >> sh
+    w2 <<= r
+    b |= w2
+    b >>= _SH[8]  # bytes p+1..p+7
+    # Fraction: digits up to the lowest non-digit, which must be ';' (x ^ '0' == 0x0B).
+    b ^= _C30
+    t = b + _C76
+    t &= _C80
+    u = _U64(0) - t
+    u &= t
+    u >>= _SH[7]  # 1 << 8k for k decimals; 0 if none of bytes 0..6 ends the fraction
+    ok = u != 0
+    t = u * _U64(255)
+    t &= b
+    w1 = u * _U64(11)
+    ok &= t == w1
+    u -= _U64(1)
+    b &= u  # fraction digits in bytes 0..k-1
+    # Integer part: digits above the highest non-digit (byte t), which must be 3..6.
+    a ^= _C30
+    t = a + _C76
+    t &= _C80
+    ok &= (t - _INT_LO) < _INT_SPAN
+    h = t.view(np.int64).astype(np.float64).view(np.int64)
+    h >>= 52  # 1023 + 8t + 7
+    hp1 = (h - 1022).view(_U64)
+    dig = a >> hp1
+    dig <<= hp1  # integer digits, at the top of the word
+    a ^= _C30
+    h -= 1086
+    np.negative(h, out=h)  # 63 - (8t + 7): moves byte t to byte 7
+    a <<= h.view(_U64)
+    ok &= ((a >> _SH[48]) == _SEMI_SP) | ((a >> _SH[40]) == _SEMI_SP_MINUS)
+    a <<= _SH[7]
+    a &= _SIGN  # bit 0 of byte t: 1 for '-', 0 for ' '
+    # SWAR digit sums: F * 10**(8-k) over 8 bytes, I over the top 4 bytes (uint32).
+    b *= _K1
+    b >>= _SH[8]
+    b &= _M16
+    b *= _K2
+    b >>= _SH[16]
+    b &= _M32
+    b *= _K3
+    b >>= _SH[32]
+    dig >>= _SH[32]
+    v = dig.astype(_U32)
+    v *= _K1W
+    v >>= _SH8W
+    v &= _M16W
+    v *= _K2W
+    v >>= _SH16W
+    m = v.astype(_U64)
+    m *= _E8
+    m += b
+    val = m.view(np.int64).astype(np.float64)
+    val /= 1e8
+    bits = val.view(_U64)
+    bits |= a
+    pos >>= 3
+    return pos, val, ok
+
+
+def _canon_line(data: bytearray, buf: np.ndarray, dots: tuple, s: int,
+                e: int) -> tuple | None:
+    """Line bytes ``s..e`` -> what :func:`_parse_line` returns, from the canonical decoder.
+
+    ``None`` when the line is not entirely canonical. The frame fields are taken only if the
+    valid dots between the 4th ';' (at p4) and the last ';' (at q, followed by blanks only)
+    number exactly one less than the ';' in ``p4..q``: every valid dot owns the ';' before
+    its field and the one after it, with only digits, one blank and a sign between, so
+    ``n`` valid dots need ``n + 1`` distinct ';' and reach that minimum only if consecutive
+    fields share their separator, the first starts at p4 and the last ends at q. Then no
+    byte of ``p4..q`` is outside a checked field: no field was skipped or misread.
+    """
+    p4 = s - 1
+    for _ in range(4):
+        p4 = data.find(b";", p4 + 1, e)
+        if p4 < 0:
+            return None
+    if _NOT_PLAIN.search(data, s, p4) is not None:  # the rest is plain once checked
+        return None
+    q = data.rfind(b";", p4, e)
+    if _BLANKS.fullmatch(data, q + 1, e) is None:
+        return None
+    pos, val, ok = dots
+    a, b = np.searchsorted(pos, (p4, q)).tolist()
+    n = b - a
+    if n == 0 or n % 6 or not ok[a:b].all() or np.count_nonzero(buf[p4:q + 1] == 59) != n + 1:
+        return None
+    tid_s, type_s, dist_s, avg_s = data[s:p4].decode("ascii").split(";")
+    try:
+        tid, dist, avg = _parse_fixed(tid_s, dist_s, avg_s)
+    except _LineError:
+        return None
+    frames = val[a:b].reshape(-1, 6)
+    t = frames[:, 5]
+    if len(t) > 1 and not bool((t[1:] > t[:-1]).all()):
+        return None
+    return tid, type_s.strip(), dist, avg, frames
+
+
+def _read_padded(path: Path) -> tuple[bytearray, np.ndarray, int] | None:
+    """File -> (buffer, its uint8 view, end of the text); None if empty.
+
+    The text sits at ``_PAD`` in a zero-padded, 8-byte aligned buffer.
+
+    A ``bytearray`` so that ``find``/``rfind`` (memchr) work on it and numpy views it
+    without a copy; the file is read straight into it.
+    """
+    size = path.stat().st_size
+    if size == 0:
+        return None
+    data = bytearray(_PAD + size + 24 + (-size) % 8)
+    with open(path, "rb") as fh:
+        got = fh.readinto(memoryview(data)[_PAD:_PAD + size])
+    if got != size:  # file changed while reading: take what the text path sees instead
+        return None
+    buf = np.frombuffer(data, dtype=np.uint8)
+    if buf.ctypes.data % 8:  # not expected from malloc; keep the uint64 view aligned
+        data = bytearray(data)
+        buf = np.frombuffer(data, dtype=np.uint8)
+    return data, buf, _PAD + size
+
+
+def _byte_entries(data: bytearray, buf: np.ndarray, end: int,
+                  where: str) -> list[list] | None:
+    """Raw file in its padded buffer -> ``[lineno, parsed or None, span]`` per data line.
+
+    ``parsed`` is what :func:`_parse_line` returns, from the canonical decoder or the
+    second tier; lines neither takes keep ``parsed=None`` and their ``(start, end)`` byte
+    span for the exact parser. ``None`` unless every line is plain ASCII broken by '\\n' or
+    '\\r\\n' only: otherwise ``str.splitlines`` could break lines differently, and the file
+    is read by the text path instead. Bytes inside canonical fields are plain by
+    construction, so only the rest of each line is checked.
+    """
+    h = data.find(b"\n", _PAD, end)
+    h = end if h < 0 else h
+    try:
+        head = data[_PAD:h].decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    if head.endswith("\r"):
+        head = head[:-1]
+    if head and head.splitlines() != [head]:
+        return None
+    _check_header(head, where)
+    words = buf.view(_U64)
+    general = _GeneralPath(data)
+    entries: list[list] = []
+    group: list[list] = []
+    s, lineno, g0 = h + 1, 2, h + 1
+    while s < end:
+        e = data.find(b"\n", s, end)
+        nxt = end if e < 0 else e + 1
+        e = end if e < 0 else e
+        if e > s and data[e - 1] == 13:
+            e -= 1
+        if _NON_BLANK.search(data, s, e) is not None:
+            entry = [lineno, None, (s, e)]
+            entries.append(entry)
+            group.append(entry)
+        lineno += 1
+        s = nxt
+        if group and (s - g0 >= _CHUNK_BYTES or s >= end):
+            dots = _canon_batch(buf, words, g0 // 4, -(-s // 4))
+            for entry in group:
+                a, b = entry[2]
+                parsed = _canon_line(data, buf, dots, a, b)
+                if parsed is not None:
+                    entry[1] = parsed
+                    entry[2] = None
+                    continue
+                if _NOT_PLAIN.search(data, a, b) is not None:
+                    return None
+                general.add(entry, a, b)
+            group = []
+        if not group:
+            g0 = s
+    general.flush()
     return entries
+
+
+def _columns(chunks: list[np.ndarray]) -> np.ndarray:
+    """[F_i, 6] frame blocks -> [6, P] (one contiguous row per point field).
+
+    Copied block by block while each is small enough to sit in cache: one strided gather
+    of the whole [P, 6] array per column would read all of it six times from memory.
+    """
+    total = sum(len(c) for c in chunks)
+    out = np.empty((6, total), dtype=np.float64)
+    at = 0
+    for c in chunks:
+        out[:, at:at + len(c)] = c.T
+        at += len(c)
+    return out
 
 
 def read_pneuma_csv(path: str | Path, strict: bool = True) -> PneumaTracks:
     """Read one raw pNEUMA file (see the module docstring for the rules).
 
-    Plain-ASCII files go through a vectorised decoder (~4x a ``csv``-module loop, ~50 MB/s);
-    lines it does not take, and files with other characters, use the exact per-line parser.
-    Both give the same values bit for bit and the same errors.
+    Plain-ASCII files go through vectorised decoders: canonical lines (``"; "`` separators,
+    at most 4 integer digits and 6 decimals per frame field, as in the real files) through
+    one that finds fields by their dot, other lines through a general fixed-point decoder;
+    lines neither takes, and files with other characters, use the exact per-line parser.
+    All give the same values bit for bit and the same errors.
 
     Args:
         path: the raw CSV file.
@@ -573,14 +806,15 @@ def read_pneuma_csv(path: str | Path, strict: bool = True) -> PneumaTracks:
     """
     path = Path(path)
     where = str(path)
-    data = path.read_bytes()
-    split = _plain_lines(data)
-    if split is not None:
-        head, spans = split
-        _check_header(head, where)
-        entries = _fast_entries(data, spans)
-        del spans
-    else:
+    raw = _read_padded(path)
+    entries = None
+    data: bytearray | bytes = b""
+    if raw is not None:
+        data, buf, end = raw
+        entries = _byte_entries(data, buf, end, where)
+        del buf
+    if entries is None:
+        data = b""  # not needed by the text path
         with open(path, encoding="utf-8", newline="") as fh:
             text = fh.read()
         lines = text.splitlines()
@@ -590,7 +824,6 @@ def read_pneuma_csv(path: str | Path, strict: bool = True) -> PneumaTracks:
         entries = [[lineno, None, line] for lineno, line in enumerate(lines[1:], start=2)
                    if line.strip()]
         del text, lines
-        data = b""  # not needed by the text path
     skipped: dict[str, int] = {}
     errors: list[str] = []
     tids: list[int] = []
@@ -634,11 +867,12 @@ def read_pneuma_csv(path: str | Path, strict: bool = True) -> PneumaTracks:
     lens = np.array([len(c) for c in chunks], dtype=np.int64)
     offsets = np.zeros(len(chunks) + 1, dtype=np.int64)
     np.cumsum(lens, out=offsets[1:])
-    pts = np.concatenate(chunks) if chunks else np.empty((0, 6))
+    cols = _columns(chunks)
+    del chunks
     return PneumaTracks(
         track_id=np.array(tids, dtype=np.int64), vtype=np.array(codes, dtype=np.int8),
         traveled_d=np.array(dists), avg_speed=np.array(avgs), offsets=offsets,
-        **{name: np.ascontiguousarray(pts[:, c]) for c, name in enumerate(POINT_FIELDS)},
+        **{name: cols[c] for c, name in enumerate(POINT_FIELDS)},
         skipped=skipped, errors=errors, source=where,
     )
 
