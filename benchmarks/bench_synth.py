@@ -7,6 +7,8 @@ The Athens part runs one shortened period of the real demand
 (``../shared/data/athens/all.net.xml.gz`` + ``routes15.rou.xml.gz``) with the generator's
 driver population and prints SUMO's counts: insertions, never inserted (pending), arrivals,
 teleports, collisions. Goal: teleports and collisions < 1 %, never inserted < 2 % of vehicles.
+Each run also prints its driver population (car-following models per class) and its
+kinematics from positions (``lasil_pyg.stats``: stopped share, speed p50/p90, accel. std).
 """
 
 from __future__ import annotations
@@ -41,6 +43,17 @@ def _report(out: Path, seconds: float, label: str) -> None:
     if veh:
         print(f"  teleports {100 * tot['teleports'] / veh:.2f} %, collisions "
               f"{100 * tot['collisions'] / veh:.2f} %, pending {100 * pend / veh:.2f} %")
+    counts = man["population"].get("model_counts")
+    if counts:
+        print("  population: " + "; ".join(
+            f"{c} " + ", ".join(f"{m} {n}" for m, n in sorted(per.items()))
+            for c, per in counts.items()))
+    from lasil_pyg import stats
+
+    k = stats.summarize(stats.load_kinematics(out / "raw"))
+    print(f"  kinematics (positions at 0.4 s): stopped share {k['stopped_share']:.3f}, speed "
+          f"p50 {k['speed_p50']:.2f} / p90 {k['speed_p90']:.2f} m/s, accel. std "
+          f"{k['accel_std']:.2f} m/s2, |jerk| p90 {k['jerk_abs_p90']:.2f} m/s3")
 
 
 def main() -> None:
