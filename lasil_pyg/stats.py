@@ -432,13 +432,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Print the table (and write ``--json``); bad input raises ``FileNotFoundError`` or
+    ``ValueError`` naming the file, line and field (the CLI prints it as one line)."""
     paths = [args.raw_dir] + ([args.against] if args.against is not None else [])
     results: dict[str, dict] = {}
     for p in paths:
-        try:
-            kin = load_kinematics(p, dt=float(args.dt), strict=not args.lenient)
-        except (OSError, ValueError) as err:
-            raise SystemExit(f"lasil-pyg stats: {err}") from None
+        kin = load_kinematics(p, dt=float(args.dt), strict=not args.lenient)
         results[_label(p, set(results))] = realism(kin, float(args.stop_speed))
     print(format_table(results))
     if args.json_out is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -163,7 +164,7 @@ def test_short_tracks_and_stop_speed(tmp_path):
     ("long_dup", "frame 0.04 of id 1 repeated"),
     ("long_lat", "field 4 (lat): 137.0 is not a WGS84 lat"),
 ])
-def test_errors(tmp_path, case, message):
+def test_errors(tmp_path, capsys, case, message):
     d = tmp_path / "d"
     d.mkdir()
     if case == "missing":
@@ -184,6 +185,8 @@ def test_errors(tmp_path, case, message):
         else:
             rows[2] = "1,0.04,23.73,137.0,0"
         (d / "x.csv").write_text("\n".join(rows) + "\n")
-    with pytest.raises(SystemExit, match=None) as err:
-        main(["stats", str(d)])
-    assert message in str(err.value) and str(err.value).startswith("lasil-pyg stats: ")
+    assert main(["stats", str(d)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.startswith("lasil-pyg stats: error: ")
+    with pytest.raises((ValueError, FileNotFoundError), match=re.escape(message)):
+        S.load_kinematics(d)
