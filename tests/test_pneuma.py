@@ -437,3 +437,39 @@ def test_canonical_line_without_dot_field_not_dropped(tmp_path):
     f.write_text(HEAD + line)
     tr = read_pneuma_csv(f)
     assert tr.n_points == 3 and tr.lat[1] == 37.0 and tr.time.tolist() == [0.0, 1.0, 2.0]
+
+
+def test_mapped_file_end_and_reread(tmp_path, monkeypatch):
+    """Files read through a memory map: last line without '\\n' near the end of the map,
+    the map released (the file can be rewritten and read again), same bits as exact."""
+
+    seen = _canon_counts(monkeypatch)
+    f = write_pneuma_csv(tmp_path / "m.csv", _random_tracks(12, seed=6))
+    raw = f.read_bytes()
+    assert len(raw) > 8192  # memory-mapped, several line groups
+    for cut in (0, 1, 3):  # drop '\n', then also '; ' and '\n' of the last line
+        f.write_bytes(raw[:len(raw) - cut] if cut != 3 else raw[:-3] + b";")
+        seen.update(taken=0, left=0)
+        tr = read_pneuma_csv(f)
+        assert len(tr) == 12 and seen == {"taken": 12, "left": 0}
+        _assert_bits_equal(tr, _exact_frames(f))
+    f.write_bytes(raw[:-3] + b"\n")  # last line without trailing separator: second tier
+    tr = read_pneuma_csv(f)
+    assert len(tr) == 12 and seen["left"] == 1
+    _assert_bits_equal(tr, _exact_frames(f))
+
+
+def test_group_dots_near_end_same_as_padded():
+    """The padded copy used at the end of an unpadded (mapped) text finds the same dots."""
+    import lasil_pyg.data.pneuma as pn
+
+    text = b"x" * 40 + b"; 12.5; -3.25; 7.125; 0.5;" * 20 + b"; 1.5"
+    padded = np.zeros(8 + len(text) + 40 + (-len(text)) % 8, np.uint8)
+    padded[8:8 + len(text)] = np.frombuffer(text, np.uint8)
+    ref = pn._canon_batch(padded, padded.view(np.uint64), 2, -(-(8 + len(text)) // 4))
+    bare = np.frombuffer(text, np.uint8)
+    words = np.frombuffer(text, np.uint64, count=len(text) // 8)
+    got = pn._group_dots(bare, words, 0, len(text))
+    assert np.array_equal(got[0], ref[0] - 8)
+    assert np.array_equal(got[1].view(np.int64), ref[1].view(np.int64))
+    assert np.array_equal(got[2], ref[2]) and got[2].sum() == 80  # last field: no ';' after

@@ -27,6 +27,13 @@ Reading rules (:func:`read_pneuma_csv`):
   Blank lines carry no data and are ignored.
 - Numbers are parsed exactly (correctly rounded to float64, no truncation of times).
 
+Speed: a plain-ASCII file is read through a memory map by vectorised decoders, a
+dot-anchored one for the canonical layout of real files (``"; "`` separators, frame fields
+with at most 4 integer digits and 6 decimals) and a general fixed-point one for other plain
+decimals; lines neither takes, and files with other characters, go through an exact
+per-line parser. All give the same float64 bits and the same errors (see the comments
+above :func:`_canon_batch`; ``benchmarks/bench_pneuma_parse.py`` measures the speed).
+
 Writing (:func:`write_pneuma_csv`) uses the decimals of real pNEUMA files by default
 (:data:`DEFAULT_DECIMALS`: lat/lon 6, speed and accelerations 4, time 2, traveled_d 2,
 avg_speed 6); ``decimals=None`` writes the shortest exact representation instead. A file
@@ -692,13 +699,11 @@ def _canon_line(data: bytearray, buf: np.ndarray, dots: tuple, s: int,
     return tid, type_s.strip(), dist, avg, frames
 
 
-def _read_padded(path: Path) -> tuple[bytearray, np.ndarray, int] | None:
-    """File -> (buffer, its uint8 view, end of the text); None if empty.
+def _read_padded(path: Path) -> tuple[bytearray, np.ndarray, int, int] | None:
+    """File -> (buffer, its uint8 view, start, end of the text); None if empty.
 
-    The text sits at ``_PAD`` in a zero-padded, 8-byte aligned buffer.
-
-    A ``bytearray`` so that ``find``/``rfind`` (memchr) work on it and numpy views it
-    without a copy; the file is read straight into it.
+    The text sits at ``_PAD`` in a zero-padded, 8-byte aligned ``bytearray`` (``find`` and
+    ``rfind`` work on it, numpy views it without a copy); the file is read straight into it.
     """
     size = path.stat().st_size
     if size == 0:
@@ -712,11 +717,55 @@ def _read_padded(path: Path) -> tuple[bytearray, np.ndarray, int] | None:
     if buf.ctypes.data % 8:  # not expected from malloc; keep the uint64 view aligned
         data = bytearray(data)
         buf = np.frombuffer(data, dtype=np.uint8)
-    return data, buf, _PAD + size
+    return data, buf, _PAD, _PAD + size
 
 
-def _byte_entries(data: bytearray, buf: np.ndarray, end: int,
-                  where: str) -> list[list] | None:
+def _open_text(path: Path) -> tuple[object, np.ndarray, int, int] | None:
+    """File -> (bytes-like with ``find``, its uint8 view, start, end of the text).
+
+    A read-only memory map where possible: the page cache is used in place, without the
+    copy and the page faults of a fresh buffer as large as the file (as costly as decoding
+    it on a loaded machine). Small or unmappable files are read into a padded buffer.
+    """
+    import mmap
+
+    size = path.stat().st_size
+    if size < 4096:
+        return _read_padded(path)
+    try:
+        with open(path, "rb") as fh:
+            if hasattr(mmap, "MAP_POPULATE"):  # Linux: map every page in one call
+                mm = mmap.mmap(fh.fileno(), 0, flags=mmap.MAP_SHARED | mmap.MAP_POPULATE,
+                               prot=mmap.PROT_READ)
+            else:
+                mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+    except (OSError, ValueError):
+        return _read_padded(path)
+    if len(mm) != size:
+        mm.close()
+        return _read_padded(path)
+    return mm, np.frombuffer(mm, dtype=np.uint8), 0, size
+
+
+def _group_dots(buf: np.ndarray, words: np.ndarray, lo: int,
+                hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_canon_batch` over bytes ``lo..hi``; near the end of an unpadded text (a memory
+    map), over a zero-padded copy of the range laid out like the file (same byte offsets
+    modulo 8), so that the words after the last dot exist."""
+    h0, h1 = lo // 4, -(-hi // 4)
+    if 4 * h1 <= 8 * (len(words) - 2) and lo >= 16:
+        return _canon_batch(buf, words, h0, h1)
+    base = max(0, (lo // 8 - 1) * 8)
+    seg = np.zeros(hi - base + 40 + (-(hi - base)) % 8, dtype=np.uint8)
+    seg[8:8 + hi - base] = buf[base:hi]  # 8 more zero bytes in front: word i-1 exists
+    pos, val, ok = _canon_batch(seg, seg.view(_U64), (lo - base + 8) // 4,
+                                -(-(hi - base + 8) // 4))
+    pos += base - 8
+    return pos, val, ok
+
+
+def _byte_entries(data, buf: np.ndarray, start: int, end: int, where: str,
+                  store: _FrameStore) -> list[list] | None:
     """Raw file in its padded buffer -> ``[lineno, parsed or None, span]`` per data line.
 
     ``parsed`` is what :func:`_parse_line` returns, from the canonical decoder or the
@@ -726,10 +775,10 @@ def _byte_entries(data: bytearray, buf: np.ndarray, end: int,
     is read by the text path instead. Bytes inside canonical fields are plain by
     construction, so only the rest of each line is checked.
     """
-    h = data.find(b"\n", _PAD, end)
+    h = data.find(b"\n", start, end)
     h = end if h < 0 else h
     try:
-        head = data[_PAD:h].decode("utf-8")
+        head = data[start:h].decode("utf-8")
     except UnicodeDecodeError:
         return None
     if head.endswith("\r"):
@@ -737,7 +786,7 @@ def _byte_entries(data: bytearray, buf: np.ndarray, end: int,
     if head and head.splitlines() != [head]:
         return None
     _check_header(head, where)
-    words = buf.view(_U64)
+    words = np.frombuffer(buf, dtype=_U64, count=len(buf) // 8)
     general = _GeneralPath(data)
     entries: list[list] = []
     group: list[list] = []
@@ -755,12 +804,13 @@ def _byte_entries(data: bytearray, buf: np.ndarray, end: int,
         lineno += 1
         s = nxt
         if group and (s - g0 >= _CHUNK_BYTES or s >= end):
-            dots = _canon_batch(buf, words, g0 // 4, -(-s // 4))
+            dots = _group_dots(buf, words, g0, s)
             for entry in group:
                 a, b = entry[2]
                 parsed = _canon_line(data, buf, dots, a, b)
-                if parsed is not None:
-                    entry[1] = parsed
+                block = None if parsed is None else store.put(parsed[4])
+                if block is not None:
+                    entry[1] = (*parsed[:4], block)
                     entry[2] = None
                     continue
                 if _NOT_PLAIN.search(data, a, b) is not None:
@@ -773,19 +823,65 @@ def _byte_entries(data: bytearray, buf: np.ndarray, end: int,
     return entries
 
 
-def _columns(chunks: list[np.ndarray]) -> np.ndarray:
-    """[F_i, 6] frame blocks -> [6, P] (one contiguous row per point field).
+def _close(data: object) -> None:
+    """Close a memory map now if nothing views it any more (else it closes when collected)."""
+    close = getattr(data, "close", None)
+    if close is not None:
+        try:
+            close()
+        except BufferError:
+            pass
 
-    Copied block by block while each is small enough to sit in cache: one strided gather
-    of the whole [P, 6] array per column would read all of it six times from memory.
+
+class _Block:
+    """Frames of a canonical line, already stored in :attr:`_FrameStore.out` columns."""
+
+    __slots__ = ("start", "n")
+
+    def __init__(self, start: int, n: int):
+        self.start, self.n = start, n
+
+    def __len__(self) -> int:
+        return self.n
+
+
+class _FrameStore:
+    """The output columns, filled while the decoded text is still in cache.
+
+    ``out`` is ``[6, bound]`` with ``bound`` the most frames the file can hold (a canonical
+    frame takes >= 24 bytes); ``np.empty`` only reserves it, so the pages never written
+    cost nothing. Canonical lines are copied in as they are decoded (their decoded values
+    are then dropped, so the decoder's buffers are reused instead of piling up), and when
+    every kept line is such a block, in order, the result is a view of ``out``.
     """
-    total = sum(len(c) for c in chunks)
-    out = np.empty((6, total), dtype=np.float64)
-    at = 0
-    for c in chunks:
-        out[:, at:at + len(c)] = c.T
-        at += len(c)
-    return out
+
+    def __init__(self, size: int):
+        self.out = np.empty((6, size // 24 + 1), dtype=np.float64)
+        self.at = 0
+
+    def put(self, frames: np.ndarray) -> _Block | None:
+        n = len(frames)
+        if self.at + n > self.out.shape[1]:
+            return None
+        self.out[:, self.at:self.at + n] = frames.T
+        self.at += n
+        return _Block(self.at - n, n)
+
+    def columns(self, chunks: list) -> np.ndarray:
+        """[6, P] columns of the kept lines' frames (``_Block`` or ``[F, 6]`` arrays)."""
+        total = sum(len(c) for c in chunks)
+        if chunks and all(isinstance(c, _Block) for c in chunks) and chunks[0].start == 0 \
+                and chunks[-1].start + chunks[-1].n == total:
+            return self.out[:, :total]  # blocks in order without gaps
+        out = np.empty((6, total), dtype=np.float64)
+        at = 0
+        for c in chunks:
+            if isinstance(c, _Block):
+                out[:, at:at + c.n] = self.out[:, c.start:c.start + c.n]
+            else:
+                out[:, at:at + len(c)] = c.T  # block by block: each one is small
+            at += len(c)
+        return out
 
 
 def read_pneuma_csv(path: str | Path, strict: bool = True) -> PneumaTracks:
@@ -806,14 +902,21 @@ def read_pneuma_csv(path: str | Path, strict: bool = True) -> PneumaTracks:
     """
     path = Path(path)
     where = str(path)
-    raw = _read_padded(path)
+    raw = _open_text(path)
     entries = None
-    data: bytearray | bytes = b""
+    data: object = b""
+    store = _FrameStore(0)
     if raw is not None:
-        data, buf, end = raw
-        entries = _byte_entries(data, buf, end, where)
-        del buf
+        data, buf, start, end = raw
+        store = _FrameStore(end - start)
+        try:
+            entries = _byte_entries(data, buf, start, end, where, store)
+        finally:
+            del buf
+        if entries is None:
+            _close(data)
     if entries is None:
+        store = _FrameStore(0)
         data = b""  # not needed by the text path
         with open(path, encoding="utf-8", newline="") as fh:
             text = fh.read()
@@ -830,7 +933,7 @@ def read_pneuma_csv(path: str | Path, strict: bool = True) -> PneumaTracks:
     codes: list[int] = []
     dists: list[float] = []
     avgs: list[float] = []
-    chunks: list[np.ndarray] = []
+    chunks: list = []
     seen: dict[int, int] = {}
     for lineno, parsed, line in entries:
         try:
@@ -863,12 +966,14 @@ def read_pneuma_csv(path: str | Path, strict: bool = True) -> PneumaTracks:
         dists.append(dist)
         avgs.append(avg)
         chunks.append(frames)
-    del entries, data
+    del entries
+    _close(data)
+    del data
     lens = np.array([len(c) for c in chunks], dtype=np.int64)
     offsets = np.zeros(len(chunks) + 1, dtype=np.int64)
     np.cumsum(lens, out=offsets[1:])
-    cols = _columns(chunks)
-    del chunks
+    cols = store.columns(chunks)
+    del chunks, store
     return PneumaTracks(
         track_id=np.array(tids, dtype=np.int64), vtype=np.array(codes, dtype=np.int8),
         traveled_d=np.array(dists), avg_speed=np.array(avgs), offsets=offsets,
