@@ -69,6 +69,8 @@ class EGATConv(MessagePassing):
     any ``[E, C]`` tensor; edges sorted by target, eager mode). Same function as ``fused=False``
     (PyG's literal ``propagate``/``message``, also used automatically by explainers) up to
     float rounding. ``fused`` and ``csr`` are plain attributes and may be switched at any time.
+    The fused path runs none of PyG's message-passing hooks; ``fused=False`` is PyG's full
+    machinery (hooks, explainers, ``SparseTensor`` / ``torch.sparse`` adjacencies).
 
     Self loops: the scene graphs already contain ``i -> i`` edges (``edge_attr`` = 0), so
     ``add_self_loops`` defaults to ``False``; set it to ``True`` for graphs without them.
@@ -285,10 +287,12 @@ class EGATConv(MessagePassing):
             h_src = self.lin_src(x_src).view(-1, H, C)
             h_dst = self.lin_dst(x_dst).view(-1, H, C)
 
-        # edge_updater_type: (alpha: PairTensor, edge_attr: OptTensor)
-        alpha = self.edge_updater(edge_index, alpha=(a_src, a_dst), edge_attr=edge_attr)
-
         if fused and isinstance(edge_index, Tensor) and edge_index.layout == torch.strided:
+            # the fused path computes edges and messages itself (no PyG hooks run, as in
+            # PyG's fused layers); alpha is what edge_updater -> edge_update would return
+            alpha = self.edge_update(a_src.index_select(0, edge_index[0]),
+                                     a_dst.index_select(0, edge_index[1]), edge_attr,
+                                     edge_index[1], None, x_dst.size(0))
             autocast = False
             if not torch.jit.is_scripting():
                 autocast = torch.is_autocast_enabled(h_src.device.type)
@@ -298,6 +302,8 @@ class EGATConv(MessagePassing):
             else:
                 out = self._fused_aggregate(edge_index, h_src, h_dst, edge_attr, alpha)
         else:
+            # edge_updater_type: (alpha: PairTensor, edge_attr: OptTensor)
+            alpha = self.edge_updater(edge_index, alpha=(a_src, a_dst), edge_attr=edge_attr)
             h_edge: OptTensor = None
             if self.lin_edge is not None and edge_attr is not None:
                 h_edge = self.lin_edge(edge_attr).view(-1, H, C)
