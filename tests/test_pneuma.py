@@ -443,7 +443,12 @@ def test_mapped_file_end_and_reread(tmp_path, monkeypatch):
     """Files read through a memory map: last line without '\\n' near the end of the map,
     the map released (the file can be rewritten and read again), same bits as exact."""
 
+    import lasil_pyg.data.pneuma as pn
+
     seen = _canon_counts(monkeypatch)
+    closed = []
+    real_close = pn._close
+    monkeypatch.setattr(pn, "_close", lambda d: real_close(d) or closed.append(d.closed))
     f = write_pneuma_csv(tmp_path / "m.csv", _random_tracks(12, seed=6))
     raw = f.read_bytes()
     assert len(raw) > 8192  # memory-mapped, several line groups
@@ -457,6 +462,7 @@ def test_mapped_file_end_and_reread(tmp_path, monkeypatch):
     tr = read_pneuma_csv(f)
     assert len(tr) == 12 and seen["left"] == 1
     _assert_bits_equal(tr, _exact_frames(f))
+    assert closed == [True] * 4  # every map released as soon as the file was read
 
 
 def test_group_dots_near_end_same_as_padded():

@@ -848,15 +848,16 @@ class _Block:
 class _FrameStore:
     """The output columns, filled while the decoded text is still in cache.
 
-    ``out`` is ``[6, bound]`` with ``bound`` the most frames the file can hold (a canonical
-    frame takes >= 24 bytes); ``np.empty`` only reserves it, so the pages never written
-    cost nothing. Canonical lines are copied in as they are decoded (their decoded values
-    are then dropped, so the decoder's buffers are reused instead of piling up), and when
-    every kept line is such a block, in order, the result is a view of ``out``.
+    ``out`` is ``[6, bound]``, ``bound`` = one frame per 32 bytes of file (real frames take
+    about 56; a line that does not fit any more goes to the second tier, which is only
+    slower); ``np.empty`` only reserves it, so the pages never written cost nothing.
+    Canonical lines are copied in as they are decoded (their decoded values are then
+    dropped, so the decoder's buffers are reused instead of piling up), and when every kept
+    line is such a block, in order, the result is a view of ``out``.
     """
 
     def __init__(self, size: int):
-        self.out = np.empty((6, size // 24 + 1), dtype=np.float64)
+        self.out = np.empty((6, size // 32 + 1), dtype=np.float64)
         self.at = 0
 
     def put(self, frames: np.ndarray) -> _Block | None:
@@ -908,6 +909,7 @@ def read_pneuma_csv(path: str | Path, strict: bool = True) -> PneumaTracks:
     store = _FrameStore(0)
     if raw is not None:
         data, buf, start, end = raw
+        raw = None  # the memory map can only be closed once nothing views it
         store = _FrameStore(end - start)
         try:
             entries = _byte_entries(data, buf, start, end, where, store)
