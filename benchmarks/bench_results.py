@@ -66,11 +66,16 @@ def verdicts(results: dict) -> list[str]:
 def _train_one(kind: str, seed: int, cache: Path, runs: Path, steps: int, batch: int,
                val_every: int) -> Path:
     """One training in a subprocess (one thread), through `lasil-pyg fit`; returns last.ckpt.
-    A run that already finished (its last.ckpt reached ``steps``) is reused."""
+
+    A run that already reached ``steps`` is reused; a run that stopped earlier (killed, or
+    finished with fewer ``--max-steps`` in an earlier call) is resumed from its last.ckpt to
+    ``steps`` (same optimiser state, learner buffer and logs), which is how the learning
+    curves extend from one budget to a longer one."""
     name = f"{kind}_seed{seed}"
     last = runs / name / "checkpoints" / "last.ckpt"
     done = runs / name / "DONE"
-    if done.is_file() and last.is_file():
+    reached = _done_steps(done)
+    if last.is_file() and reached >= steps:
         return last
     from lasil_pyg.demo import _config
 
@@ -81,13 +86,21 @@ def _train_one(kind: str, seed: int, cache: Path, runs: Path, steps: int, batch:
            "--trainer.enable_progress_bar", "false", "--overwrite_run", "true"]
     if last.is_file():  # an interrupted run: resume it
         cmd = [c for c in cmd if c not in ("--overwrite_run", "true")] + ["--ckpt_path", "last"]
-    log = (runs / f"{name}.log").open("w")
+    log = (runs / f"{name}.log").open("a")
     env = dict(__import__("os").environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
     if code or not last.is_file():
         raise RuntimeError(f"training {name} failed (exit {code}); see {runs / name}.log")
-    done.write_text("ok\n")
+    done.write_text(f"{steps} steps\n")
     return last
+
+
+def _done_steps(done: Path) -> int:
+    """Steps a finished run reached (its DONE file; 0 when unfinished or unreadable)."""
+    try:
+        return int(done.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 0
 
 
 def _curves(runs: Path, kind: str, seeds: list[int], key: str) -> dict[int, list[float]]:
@@ -157,13 +170,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rollouts", type=int, default=5)
     ap.add_argument("--long-seconds", type=float, default=800.0)
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes")
+    ap.add_argument("--runs", default=None,
+                    help="training runs folder (default OUT/runs); runs there that stopped "
+                         "at fewer steps are resumed to --max-steps")
     args = ap.parse_args(argv)
     for name in ("seeds", "max_steps", "batch_size", "val_every", "scenes", "rollouts", "jobs"):
         if getattr(args, name) < 1:
             raise SystemExit(f"bench_results: --{name.replace('_', '-')} must be >= 1")
     t0 = time.perf_counter()
     out, cache_dir = Path(args.out), Path(args.cache)
-    runs = out / "runs"
+    runs = Path(args.runs) if args.runs else out / "runs"
     runs.mkdir(parents=True, exist_ok=True)
     seeds = list(range(args.seeds))
     kinds = ["lasil", "bc"] + (["naive_vae"] if args.naive_vae else [])

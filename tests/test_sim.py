@@ -336,3 +336,35 @@ def test_cli_simulate_smoke(tmp_path):
     with np.load(out / "rollout.npz") as f:
         assert f["pos"].shape == (51, summary["vehicles"], 2)
     assert (out / "simulated.fcd.xml").stat().st_size > 0
+
+
+def test_reset_step_drive_the_simulator_like_run(toy):
+    """`run` is `reset` + `step`: stepping by hand with the policy's own plans reproduces it,
+    and a caller's plan (an RL agent's action) is what the vehicles execute."""
+    from lasil_pyg.sim.simulator import SimConfig, Simulator
+
+    period, road = toy
+    policy = ConstantVelocityPolicy()
+    ref = Simulator(period, road, policy, SimConfig(seed=3)).run(30, 25)
+    sim = Simulator(period, road, policy, SimConfig(seed=3))
+    state = sim.reset(30, 25)
+    n_exit = 0
+    while not state.done:
+        plan = policy.plan(state.obs) if state.obs is not None else None
+        state = sim.step(state, plan)
+        n_exit += int(state.exited.sum())
+        assert state.obs is None or state.obs.n == state.slots.numel()
+    got = sim.rollout()
+    np.testing.assert_array_equal(got.pos, ref.pos)
+    np.testing.assert_array_equal(got.removal_code, ref.removal_code)
+    assert n_exit == int((ref.removal_code > 0).sum())
+    with pytest.raises(RuntimeError, match="episode is over"):
+        sim.step(state)
+    # an external plan: hold everyone in place (no post-processing moves a held vehicle)
+    hold = Simulator(period, road, policy, SimConfig(lqr=False))
+    s0 = hold.reset(30, 3)
+    cur = s0.obs.current.clone()
+    s1 = hold.step(s0, cur[:, None, :].expand(-1, 10, 2).contiguous())
+    pos = hold.rollout().pos
+    np.testing.assert_allclose(pos[1][s0.slots.numpy()], cur.numpy(), atol=1e-3)
+    assert s1.step == 31

@@ -200,6 +200,31 @@ class Rollout:
                             dt=self.dt)
 
 
+@dataclass
+class SimState:
+    """The simulator's state at one period step, as :meth:`Simulator.reset` /
+    :meth:`Simulator.step` return it (``V_w`` window vehicles, ``N`` active ones).
+
+    Attributes:
+        step: period step of this state.
+        slots: [N] long window slots of the active vehicles (index ``Rollout.agents``).
+        obs: their :class:`~lasil_pyg.sim.policies.Observation` (``obs.scene(cfg)`` gives the
+            policy's scene graph); None when nobody is active or the episode is over.
+        entered: [V_w] bool, became active at this step.
+        exited: [V_w] bool, removed at this step (``Rollout.removal_code`` says why).
+        done: the episode's ``n_steps`` are simulated.
+        info: counts of this step (active, entered, exited).
+    """
+
+    step: int
+    slots: torch.Tensor
+    obs: Observation | None
+    entered: torch.Tensor
+    exited: torch.Tensor
+    done: bool
+    info: dict = field(default_factory=dict)
+
+
 def _rss_mb() -> float:
     try:
         with open("/proc/self/statm") as f:
@@ -431,112 +456,155 @@ class Simulator:
         return torch.from_numpy(proj).to(plan.device).view_as(plan)
 
     # --------------------------------------------------------------------- run
-    def run(self, start_step: int, n_steps: int, progress: bool = False,
-            callback: Callable[[int, Simulator], None] | None = None) -> Rollout:
-        """Simulate ``n_steps`` steps from period step ``start_step``.
+    def reset(self, start_step: int, n_steps: int) -> SimState:
+        """Start an episode of at most ``n_steps`` steps from period step ``start_step``.
 
-        ``callback(step, simulator)`` (optional) runs after each step, e.g. for a live view.
+        Vehicles recorded at ``start_step`` start from their recorded state; the returned
+        :class:`SimState` holds the observation of the active vehicles for the policy.
         """
         if n_steps < 0 or start_step < 0:
             raise ValueError(f"Simulator.run: start_step {start_step} and n_steps {n_steps} "
                              f"must be >= 0")
-        cfg, dev, dt = self.cfg, self.device, float(self.period.dt)
+        dev = self.device
         self._setup(start_step, n_steps)
         v = len(self.veh_np)
         T = n_steps + 1
-        gen = torch.Generator(device=dev)
-        gen.manual_seed(int(cfg.seed))
-        pos_out = torch.full((T, v, 2), float("nan"), device=dev)
-        act_out = torch.zeros(T, v, dtype=torch.bool, device=dev)
-        removal_step = torch.full((v,), -1, dtype=torch.long, device=dev)
-        removal_code = torch.zeros(v, dtype=torch.int8, device=dev)
-        stuck_any = torch.zeros(v, dtype=torch.bool, device=dev)
-        off_any = torch.zeros(v, dtype=torch.bool, device=dev)
-        counters = {"entries": 0, "initial": 0, "nan_guard": 0, "stuck": 0, "offroad": 0,
-                    "agent_steps": 0}
-        scenes: list = []
-        memory: list = []
+        self._start, self._n_steps, self._k = int(start_step), int(n_steps), 0
+        self._gen = torch.Generator(device=dev)
+        self._gen.manual_seed(int(self.cfg.seed))
+        self._pos_out = torch.full((T, v, 2), float("nan"), device=dev)
+        self._act_out = torch.zeros(T, v, dtype=torch.bool, device=dev)
+        self._removal_step = torch.full((v,), -1, dtype=torch.long, device=dev)
+        self._removal_code = torch.zeros(v, dtype=torch.int8, device=dev)
+        self._stuck_any = torch.zeros(v, dtype=torch.bool, device=dev)
+        self._off_any = torch.zeros(v, dtype=torch.bool, device=dev)
+        self._counters = {"entries": 0, "initial": 0, "nan_guard": 0, "stuck": 0, "offroad": 0,
+                          "agent_steps": 0}
+        self._scenes: list = []
+        self._memory: list = []
         self._cross: list[torch.Tensor] = []
-        finished = getattr(self.policy, "finished", None)
-        scene_cfg = getattr(self.policy, "scene_cfg", None)
-        post = bool(getattr(self.policy, "postprocess", True))
-        timer = _Timer(dev)
+        self._timer = _Timer(dev)
+        return self._arrive(0)
+
+    def step(self, state: SimState, plan: torch.Tensor | None = None) -> SimState:
+        """Advance ``state`` by one step.
+
+        ``plan`` [N, F, 2] (network coordinates, steps ``t+1 .. t+F``) of the active
+        vehicles ``state.slots`` comes from the caller (e.g. an RL agent that sampled its
+        action from ``state.obs``); None asks the simulator's policy. The plan is guarded
+        against NaN, post-processed (projection, LQR; unless the policy opts out) and every
+        vehicle moves to its first planned position; then entries, recording and exits of
+        the next step happen and its state is returned.
+        """
+        if state.done:
+            raise RuntimeError("Simulator.step: the episode is over (state.done); reset first")
+        if state.step != self._start + self._k:
+            raise RuntimeError("Simulator.step: state is not the simulator's current state")
+        if state.slots.numel():
+            self._move(state.slots, state.step, state.obs, plan)
+        self._k += 1
+        return self._arrive(self._k)
+
+    def rollout(self) -> Rollout:
+        """The :class:`Rollout` of the episode since :meth:`reset` (steps simulated so far)."""
+        T = self._k + 1
+        cfg = self.cfg
+        if cfg.memory_every:
+            self._memory.append((int(self._start + self._k), round(_rss_mb(), 1)))
+        enter = self.enter_step.cpu().numpy()
+        end = self._start + self._k
+        return Rollout(
+            start_step=int(self._start),
+            steps=np.arange(self._start, self._start + T, dtype=np.int64),
+            agents=self.veh_np.copy(),
+            pos=self._pos_out[:T].cpu().numpy(),
+            active=self._act_out[:T].cpu().numpy(),
+            removal_step=self._removal_step.cpu().numpy(),
+            removal_code=self._removal_code.cpu().numpy(),
+            entry_step=np.where(enter <= end, enter, -1),
+            stuck=self._stuck_any.cpu().numpy(),
+            offroad=self._off_any.cpu().numpy(),
+            counters=dict(self._counters),
+            timings=dict(self._timer.total),
+            memory_mb=list(self._memory),
+            scenes=self._scenes,
+            dt=float(self.period.dt),
+            cross_track=(torch.cat(self._cross).cpu().numpy() if self._cross
+                         else np.zeros(0, np.float32)),
+        )
+
+    def run(self, start_step: int, n_steps: int, progress: bool = False,
+            callback: Callable[[int, Simulator], None] | None = None) -> Rollout:
+        """Simulate ``n_steps`` steps from period step ``start_step`` with the simulator's
+        policy (:meth:`reset`, then :meth:`step` until done).
+
+        ``callback(step, simulator)`` (optional) runs after each step, e.g. for a live view.
+        """
+        state = self.reset(start_step, n_steps)
         bar = None
         if progress:
             from tqdm import tqdm
 
             bar = tqdm(total=n_steps, unit="step", dynamic_ncols=True)
-        n_active = 0
-        for k in range(T):
-            s = start_step + k
-            # 1. entries
-            entering = (self.state == 0) & (self.enter_step == s)
-            n_enter = int(entering.sum())
-            if n_enter:
-                self.state[entering] = 1
-                counters["initial" if k == 0 else "entries"] += n_enter
-            active = self.state == 1
-            # 2. record
-            cur = self.hist[:, -1]
-            pos_out[k] = torch.where(active[:, None], cur, pos_out[k])
-            act_out[k] = active
-            # 3. exits
-            idx = torch.nonzero(active).squeeze(1)
-            if idx.numel():
-                here = cur[idx]
-                if finished is not None:
-                    done = finished(self.agents[idx], s).to(dev)
-                    code = torch.full_like(idx, REASONS.index("end_of_log"))
-                else:
-                    goal = (here - self.dest[idx]).norm(dim=1) <= cfg.goal_threshold
-                    eor = self._past_route_end(idx, here) & ~goal
-                    done = goal | eor
-                    code = torch.where(goal, REASONS.index("goal"), REASONS.index("end_of_route"))
-                if bool(done.any()):
-                    gone = idx[done]
-                    self.state[gone] = 2
-                    removal_step[gone] = s
-                    removal_code[gone] = code[done].to(torch.int8)
-                    idx = idx[~done]
-            timer.lap("bookkeeping")
-            if k == n_steps:
-                break
-            n_active = int(idx.numel())
-            if n_active:
-                self._step(idx, s, dt, gen, scene_cfg, post, finished, counters, timer,
-                           scenes, stuck_any, off_any)
-            if cfg.memory_every and k % cfg.memory_every == 0:
-                memory.append((int(s), round(_rss_mb(), 1)))
+        while not state.done:
+            s, n_active = state.step, int(state.slots.numel())
+            state = self.step(state)
+            if self.cfg.memory_every and (s - start_step) % self.cfg.memory_every == 0:
+                self._memory.append((int(s), round(_rss_mb(), 1)))
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(active=n_active, refresh=False)
             if callback is not None:
                 callback(s, self)
-            timer.lap("bookkeeping")
+            self._timer.lap("bookkeeping")
         if bar is not None:
             bar.close()
-        if cfg.memory_every:
-            memory.append((int(start_step + n_steps), round(_rss_mb(), 1)))
-        enter = self.enter_step.cpu().numpy()
-        return Rollout(
-            start_step=int(start_step),
-            steps=np.arange(start_step, start_step + T, dtype=np.int64),
-            agents=self.veh_np.copy(),
-            pos=pos_out.cpu().numpy(),
-            active=act_out.cpu().numpy(),
-            removal_step=removal_step.cpu().numpy(),
-            removal_code=removal_code.cpu().numpy(),
-            entry_step=np.where(enter <= start_step + n_steps, enter, -1),
-            stuck=stuck_any.cpu().numpy(),
-            offroad=off_any.cpu().numpy(),
-            counters=counters,
-            timings=dict(timer.total),
-            memory_mb=memory,
-            cross_track=(torch.cat(self._cross).cpu().numpy() if self._cross
-                         else np.zeros(0, np.float32)),
-            scenes=scenes,
-            dt=dt,
-        )
+        return self.rollout()
+
+    def _arrive(self, k: int) -> SimState:
+        """Entries, recording and exits at episode step ``k``; the state there."""
+        cfg, dev = self.cfg, self.device
+        s = self._start + k
+        counters = self._counters
+        # 1. entries
+        entering = (self.state == 0) & (self.enter_step == s)
+        n_enter = int(entering.sum())
+        if n_enter:
+            self.state[entering] = 1
+            counters["initial" if k == 0 else "entries"] += n_enter
+        active = self.state == 1
+        # 2. record
+        cur = self.hist[:, -1]
+        self._pos_out[k] = torch.where(active[:, None], cur, self._pos_out[k])
+        self._act_out[k] = active
+        # 3. exits
+        idx = torch.nonzero(active).squeeze(1)
+        exited = torch.zeros_like(active)
+        if idx.numel():
+            here = cur[idx]
+            finished = getattr(self.policy, "finished", None)
+            if finished is not None:
+                done = finished(self.agents[idx], s).to(dev)
+                code = torch.full_like(idx, REASONS.index("end_of_log"))
+            else:
+                goal = (here - self.dest[idx]).norm(dim=1) <= cfg.goal_threshold
+                eor = self._past_route_end(idx, here) & ~goal
+                done = goal | eor
+                code = torch.where(goal, REASONS.index("goal"), REASONS.index("end_of_route"))
+            if bool(done.any()):
+                gone = idx[done]
+                self.state[gone] = 2
+                self._removal_step[gone] = s
+                self._removal_code[gone] = code[done].to(torch.int8)
+                exited[gone] = True
+                idx = idx[~done]
+        self._timer.lap("bookkeeping")
+        over = k >= self._n_steps
+        obs = self.observe(idx, s, self._gen) if (idx.numel() and not over) else None
+        return SimState(step=int(s), slots=idx, obs=obs, entered=entering, exited=exited,
+                        done=bool(over), info={"active": int(idx.numel()),
+                                               "entered": n_enter,
+                                               "exited": int(exited.sum())})
 
     def observe(self, idx: torch.Tensor, s: int, gen: torch.Generator | None = None
                 ) -> Observation:
@@ -552,19 +620,23 @@ class Simulator:
             waypoints=wp, waypoint_width=width, light=self.light_state(edge, s * self.period.dt),
             dt=float(self.period.dt), sample=self.cfg.sample, generator=gen, speed=speed)
 
-    def _step(self, idx, s, dt, gen, scene_cfg, post, finished, counters, timer, scenes,
-              stuck_any, off_any) -> None:
-        cfg = self.cfg
-        obs = self.observe(idx, s, gen)
+    def _move(self, idx: torch.Tensor, s: int, obs: Observation,
+              plan: torch.Tensor | None) -> None:
+        """Plan (unless given), guard, post-process and move the active slots ``idx``."""
+        cfg, dt, timer, counters = self.cfg, float(self.period.dt), self._timer, self._counters
+        post = bool(getattr(self.policy, "postprocess", True))
         cur = obs.current
         timer.lap("bookkeeping")
-        if scene_cfg is not None:
-            with _time_neighbours() as nb:
-                obs.scene(scene_cfg)
-            timer.lap("scene")
-            timer.total["scene"] -= nb[0]
-            timer.total["neighbours"] += nb[0]
-        plan = self.policy.plan(obs).to(self.device, torch.float32)
+        if plan is None:
+            scene_cfg = getattr(self.policy, "scene_cfg", None)
+            if scene_cfg is not None:
+                with _time_neighbours() as nb:
+                    obs.scene(scene_cfg)
+                timer.lap("scene")
+                timer.total["scene"] -= nb[0]
+                timer.total["neighbours"] += nb[0]
+            plan = self.policy.plan(obs)
+        plan = plan.to(self.device, torch.float32)
         timer.lap("policy")
         if plan.ndim != 3 or plan.shape[0] != idx.numel() or plan.shape[2] != 2:
             raise ValueError(f"policy {type(self.policy).__name__}: plan must be "
@@ -615,15 +687,15 @@ class Simulator:
         self.still_s[idx] = still
         is_stuck = still >= cfg.stuck_after_s - 1e-6
         counters["stuck"] += int(is_stuck.sum())
-        stuck_any[idx] |= is_stuck
+        self._stuck_any[idx] |= is_stuck
         if self.surface is not None:
             d = self.surface.distance_to_road(new.detach().cpu().numpy())
             off = torch.as_tensor(np.asarray(d) > cfg.offroad_distance, device=self.device)
             counters["offroad"] += int(off.sum())
-            off_any[idx] |= off
+            self._off_any[idx] |= off
         if cfg.record_scenes and obs.has_scene:
             with torch.inference_mode(False):
-                scenes.append(obs._scene.clone().to("cpu"))
+                self._scenes.append(obs._scene.clone().to("cpu"))
         timer.lap("bookkeeping")
 
 
