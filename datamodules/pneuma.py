@@ -163,6 +163,15 @@ class PneumaDataModule(pl.LightningDataModule):
                  min_agents: int = 2, surface_class: str | None = None,
                  surface_kwargs: dict[str, Any] | None = None):
         super().__init__()
+        from lasil_pyg.validation import require_float, require_int
+
+        for name, value, lo in (("batch_size", batch_size, 1), ("train_stride", train_stride, 1),
+                                ("val_stride", val_stride, 1),
+                                ("val_max_scenes", val_max_scenes, 1),
+                                ("num_workers", num_workers, 0), ("min_agents", min_agents, 1)):
+            require_int(value, f"data.{name}", lo)
+        require_int(max_agents, "data.max_agents", 1, optional=True)
+        require_float(crop_radius, "data.crop_radius", 0.0, lo_open=True, optional=True)
         self.save_hyperparameters()
         self.cache_dir = Path(cache_dir)
         self.batch_size = int(batch_size)

@@ -66,8 +66,11 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             if debug and saved is None:
                 os.environ.pop("LASIL_PYG_TRACEBACK", None)
+    from lasil_pyg.validation import OneLineArgumentParser
+
     module = importlib.import_module(COMMANDS[name][0])
-    parser = argparse.ArgumentParser(prog=f"lasil-pyg {name}", description=COMMANDS[name][1])
+    # arguments are validated by their argparse types (lasil_pyg.validation): one line, exit 2
+    parser = OneLineArgumentParser(prog=f"lasil-pyg {name}", description=COMMANDS[name][1])
     module.add_arguments(parser)
     args = parser.parse_args(rest)
     try:

@@ -18,6 +18,8 @@ import argparse
 import time
 from pathlib import Path
 
+from lasil_pyg import validation as V
+
 SYNTHETIC_NOTE = ("NOTE: all data in this demo is SYNTHETIC (SUMO-generated traffic written in "
                   "pNEUMA's raw format), not real pNEUMA drone recordings.")
 
@@ -184,11 +186,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="demo_out", help="output directory")
     parser.add_argument("--quick", action="store_true",
                         help="tiny preset, very few steps (smoke test, minutes)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--budget-min", type=float, default=20.0,
+    parser.add_argument("--seed", type=V.seed, default=0)
+    parser.add_argument("--budget-min", type=V.positive_float, default=20.0,
                         help="skip the ablations when they would exceed this budget")
     parser.add_argument("--no-ablations", action="store_true")
-    parser.add_argument("--threads", type=int, default=1,
+    parser.add_argument("--threads", type=V.non_negative_int, default=1,
                         help="torch threads (0: torch's default)")
 
 

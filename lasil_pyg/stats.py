@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lasil_pyg import validation as V
 from lasil_pyg.features import VEHICLE_TYPES
 
 UNKNOWN_TYPE = -1
@@ -421,9 +422,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "a `lasil-pyg synth` output folder (its raw/ is read)")
     parser.add_argument("--against", type=Path, default=None, metavar="OTHER_DIR",
                         help="second folder or file, printed side by side")
-    parser.add_argument("--dt", type=float, default=0.4,
+    parser.add_argument("--dt", type=V.float_in(0.0, 60.0, lo_open=True), default=0.4,
                         help="grid spacing of the finite differences in s (default 0.4)")
-    parser.add_argument("--stop-speed", type=float, default=0.5,
+    parser.add_argument("--stop-speed", type=V.non_negative_float, default=0.5,
                         help="speed below which a sample counts as stopped, m/s (default 0.5)")
     parser.add_argument("--lenient", action="store_true",
                         help="skip malformed lines of raw files instead of failing")

@@ -184,6 +184,20 @@ class LASILModule(pl.LightningModule):
         super().__init__()
         if variant not in VARIANTS:
             raise ValueError(f"model.variant must be one of {VARIANTS}, got {variant!r}")
+        from lasil_pyg.validation import require_float, require_int
+
+        for name, value, lo in (("hidden", hidden, 1), ("latent_dim", latent_dim, 1),
+                                ("num_layers", num_layers, 1), ("n_past", n_past, 2),
+                                ("n_future", n_future, 1), ("n_waypoints", n_waypoints, 1),
+                                ("max_neighbors", max_neighbors, 0),
+                                ("buffer_capacity", buffer_capacity, 1),
+                                ("learner_batch_size", learner_batch_size, 1), ("seed", seed, 0)):
+            require_int(value, f"model.{name}", lo)
+        require_float(lr, "model.lr", 0.0, 10.0, lo_open=True)
+        for name, value in (("weight_decay", weight_decay), ("vae_lambda", vae_lambda),
+                            ("radius", radius)):
+            require_float(value, f"model.{name}", 0.0)
+        require_float(waypoint_spacing, "model.waypoint_spacing", 0.0, lo_open=True)
         if not (origin_noise_std >= 0 and math.isfinite(origin_noise_std)):
             raise ValueError(f"model.origin_noise_std must be finite and >= 0, got "
                              f"{origin_noise_std}")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from lasil_pyg import validation as V
 from lasil_pyg.baselines.idm import IDMCalibration, calibrate
 
 
@@ -47,14 +48,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("which", choices=("sumo",), help="baseline (only 'sumo')")
     parser.add_argument("--cache", required=True, help="prepared cache directory")
     parser.add_argument("--protocol", choices=("short", "long", "all"), default="all")
-    parser.add_argument("--seeds", type=int, default=1)
-    parser.add_argument("--scenes", type=int, default=32)
-    parser.add_argument("--rollouts", type=int, default=20)
-    parser.add_argument("--long-seconds", type=float, default=800.0)
+    parser.add_argument("--seeds", type=V.positive_int, default=1)
+    parser.add_argument("--scenes", type=V.positive_int, default=32)
+    parser.add_argument("--rollouts", type=V.positive_int, default=20)
+    parser.add_argument("--long-seconds", type=V.sim_seconds, default=800.0)
     parser.add_argument("--area", default=None, help="evaluation-area file (edge ids)")
     parser.add_argument("--lights", choices=("schedule", "network"), default="schedule",
                         help="light programs: the period's schedule (default) or the net's")
-    parser.add_argument("--calibration-steps", type=int, default=None,
+    parser.add_argument("--calibration-steps", type=V.positive_int, default=None,
                         help="use only the first N steps of each training period")
     parser.add_argument("--out", default="results/sumo")
 

@@ -18,17 +18,21 @@ import json
 import time
 from pathlib import Path
 
+from lasil_pyg import validation as V
+
 EXPORTS = ("npz", "pneuma", "fcd")
 OUTPUT_FILES = ("rollout.npz", "summary.json", "simulated.csv", "simulated.fcd.xml")
 """Everything a run writes to ``--out``: the only files ``--overwrite`` removes."""
+MAX_ROLLOUT_BYTES = 8 * 2**30
+"""A ``--duration`` whose rollout arrays would exceed this is refused before simulating."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache", required=True, help="prepared cache directory")
     parser.add_argument("--period", required=True, help="period id in the cache")
-    parser.add_argument("--start", type=float, default=0.0,
+    parser.add_argument("--start", type=V.non_negative_float, default=0.0,
                         help="start time in s of period time (default 0)")
-    parser.add_argument("--duration", type=float, default=800.0,
+    parser.add_argument("--duration", type=V.sim_seconds, default=800.0,
                         help="simulated time in s (default 800)")
     parser.add_argument("--out", required=True,
                         help="output directory (must be empty or new, unless --overwrite)")
@@ -45,14 +49,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="do not project plans onto the road")
     parser.add_argument("--no-lqr", action="store_true", help="do not smooth plans with LQR")
     parser.add_argument("--lqr-discretisation", choices=("paper", "exact"), default="paper")
-    parser.add_argument("--goal-threshold", type=float, default=10.0,
+    parser.add_argument("--goal-threshold", type=V.positive_float, default=10.0,
                         help="exit distance to the final recorded position (m)")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", type=V.device, default="cpu")
+    parser.add_argument("--seed", type=V.seed, default=0)
     parser.add_argument("--export", default="npz",
                         help=f"comma-separated subset of {','.join(EXPORTS)} (default npz)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--threads", type=int, default=1,
+    parser.add_argument("--threads", type=V.non_negative_int, default=1,
                         help="torch intra-op threads (0: torch's default); 1 is fastest for "
                              "per-step graphs on small CPUs, as in `evaluate` and `demo`")
 
@@ -128,6 +132,11 @@ def run(args) -> int:
     if not 0 <= start < period.n_total_steps:
         raise SystemExit(f"lasil-pyg simulate: --start {args.start} s is outside period "
                          f"{args.period!r} (0 .. {period.n_total_steps * period.dt:.1f} s)")
+    need = (n_steps + 1) * max(period.n_vehicles, 1) * 9  # rollout: 2 x f32 + flag per slot
+    if need > MAX_ROLLOUT_BYTES:
+        raise ValueError(f"--duration {args.duration:g} s: the rollout of period "
+                         f"{args.period!r} ({period.n_vehicles} vehicles x {n_steps} steps) "
+                         f"would need {need / 2**30:.0f} GiB; give a shorter --duration")
     policy, scene_cfg = build_policy(args, period)
     cfg = SimConfig(project=not args.no_project, lqr=not args.no_lqr, sample=not args.mean,
                     goal_threshold=args.goal_threshold,

@@ -14,6 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from lasil_pyg import validation as V
 from lasil_pyg.synth.presets import PRESETS
 
 
@@ -29,26 +30,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "MediumVehicle/HeavyVehicle (default: generated trips)")
     parser.add_argument("--out", type=Path, default=Path("data_out/synth"),
                         help="output folder (raw/, ground_truth/, network.net.xml, manifest)")
-    parser.add_argument("--days", type=int, default=None, help="recording days (town: 4)")
-    parser.add_argument("--periods-per-day", type=int, default=None,
+    parser.add_argument("--days", type=V.positive_int, default=None,
+                        help="recording days (town: 4)")
+    parser.add_argument("--periods-per-day", type=V.positive_int, default=None,
                         help="consecutive recording periods per day (town: 2)")
-    parser.add_argument("--period-minutes", type=float, default=None,
+    parser.add_argument("--period-minutes", type=V.positive_float, default=None,
                         help="length of a period, whole minutes (town: 5)")
-    parser.add_argument("--frame-dt", type=float, default=None,
+    parser.add_argument("--frame-dt", type=V.float_in(0.0, 60.0, lo_open=True), default=None,
                         help="frame spacing of the written files in s (pNEUMA: 0.04; "
                              "town: 0.4 to stay tens of MB, tiny: 0.2, --net: 0.04)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of everything (default 0)")
-    parser.add_argument("--test-days", type=int, default=1,
+    parser.add_argument("--seed", type=V.seed, default=0, help="seed of everything (default 0)")
+    parser.add_argument("--test-days", type=V.non_negative_int, default=1,
                         help="last days marked 'test' in the manifest (default 1)")
-    parser.add_argument("--warmup", type=float, default=None, dest="warmup_s",
+    parser.add_argument("--warmup", type=V.non_negative_float, default=None, dest="warmup_s",
                         help="SUMO seconds simulated before the first period of a day")
-    parser.add_argument("--step-length", type=float, default=None,
+    parser.add_argument("--step-length", type=V.float_in(0.0, 10.0, lo_open=True), default=None,
                         help="SUMO step length in s (default 0.2)")
-    parser.add_argument("--veh-per-hour", type=float, default=None,
+    parser.add_argument("--veh-per-hour", type=V.positive_float, default=None,
                         help="generated demand (trips per hour)")
-    parser.add_argument("--lateral-resolution", type=float, default=None,
+    parser.add_argument("--lateral-resolution", type=V.positive_float, default=None,
                         help="SUMO sublane width in m (default 0.8)")
-    parser.add_argument("--noise", type=float, default=None, dest="noise_sigma_m",
+    parser.add_argument("--noise", type=V.non_negative_float, default=None, dest="noise_sigma_m",
                         help="std of the AR(1) position noise in m (default 0.15)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an earlier run's outputs in a non-empty --out (raw/, "
