@@ -132,8 +132,13 @@ def test_bad_input(tiny, tmp_path):
     tracks.lat = tracks.lat + 0.045
     off_name = src.name.replace("_0801_0802", "_0802_0803")
     write_pneuma_csv(raw_dir / off_name, tracks)
-    m = prepare(raw_dir, net, tmp_path / "c2", lights_from_net=True, keep_first_period=True,
+    # by default such a file is an error naming it and what to check (issue 15)
+    with pytest.raises(ValueError, match=rf"{off_name}: \d+ of \d+ tracks .* off the network.*"
+                                         r"lat/lon"):
+        prepare(raw_dir, net, tmp_path / "c2", lights_from_net=True, keep_first_period=True,
                 progress=False)
+    m = prepare(raw_dir, net, tmp_path / "c2", lights_from_net=True, keep_first_period=True,
+                progress=False, max_off_network=1.0)
     by_id = {p.period_id: p for p in m.periods}
     assert by_id[Path(off_name).stem].n_vehicles == 0
     assert m.dropped["off_network"] >= len(tracks) - m.dropped.get("too_short", 0) - 5

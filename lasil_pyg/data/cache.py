@@ -41,6 +41,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path, PurePosixPath, PureWindowsPath
+from typing import NoReturn
 
 import numpy as np
 
@@ -90,39 +91,13 @@ class PeriodData:
 
     # ------------------------------------------------------------------ checks
     def validate(self) -> None:
-        """Raise ``ValueError`` naming the field when the arrays are inconsistent."""
-        where = f"period {self.period_id!r}"
-        v = len(self.track_id)
-        for name in _VEHICLE_FIELDS:
-            if len(getattr(self, name)) != v:
-                raise ValueError(f"{where}: field {name} has {len(getattr(self, name))} rows, "
-                                 f"expected {v} vehicles")
-        p = len(self.pos)
-        if self.pos.ndim != 2 or self.pos.shape[1] != 2:
-            raise ValueError(f"{where}: field pos must be [P, 2], got {self.pos.shape}")
-        for name in ("speed", "edge", "prog"):
-            if len(getattr(self, name)) != p:
-                raise ValueError(f"{where}: field {name} has {len(getattr(self, name))} rows, "
-                                 f"expected {p} points")
-        if v and (self.n_steps < 1).any():
-            raise ValueError(f"{where}: field n_steps has vehicles with no observation")
-        if v and (self.offset + self.n_steps > p).any():
-            raise ValueError(f"{where}: field offset points past the end of the point arrays")
-        if v and ((self.first_step < 0).any()
-                  or (self.first_step + self.n_steps > self.n_total_steps).any()):
-            raise ValueError(f"{where}: field first_step outside [0, n_total_steps)")
-        if not np.isfinite(self.pos).all():
-            raise ValueError(f"{where}: field pos contains NaN or inf")
-        if len(self.route_offset) != v + 1:
-            raise ValueError(f"{where}: field route_offset must have V+1 = {v + 1} entries")
-        if v and (np.diff(self.route_offset) < 1).any():
-            raise ValueError(f"{where}: field route_offset has a vehicle with an empty route")
-        m = len(self.route_xy)
-        if int(self.route_offset[-1]) != m or len(self.route_width) != m or len(
-                self.route_edge) != m:
-            raise ValueError(f"{where}: route arrays disagree in length")
-        if v and (self.vtype.min() < 0 or self.vtype.max() >= len(VEHICLE_TYPES)):
-            raise ValueError(f"{where}: field vtype outside 0..{len(VEHICLE_TYPES) - 1}")
+        """Check every field's shape, range and consistency (see :func:`validate_period`).
+
+        Raises:
+            ValueError: ``period 'ID': field NAME[i] ...``, naming the first bad index
+                (and, for point fields, its vehicle and track).
+        """
+        validate_period(self)
 
     # --------------------------------------------------------------- queries
     @property
@@ -208,21 +183,227 @@ class PeriodData:
         meta_path = d / "meta.json"
         if not meta_path.is_file():
             raise FileNotFoundError(f"{d}: not a prepared period (no meta.json)")
-        meta = json.loads(meta_path.read_text())
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise ValueError(f"{meta_path}: not valid JSON ({err})") from None
+        if not isinstance(meta, dict):
+            raise ValueError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}")
         if meta.get("format") != CACHE_FORMAT_VERSION:
             raise ValueError(f"{meta_path}: cache format {meta.get('format')} != "
                              f"{CACHE_FORMAT_VERSION}; re-run lasil-pyg prepare")
+        missing = [k for k in ("period_id", "n_total_steps", "dt", "route_ds") if k not in meta]
+        if missing:
+            raise ValueError(f"{meta_path}: missing field(s) {', '.join(missing)}")
         arrays = {}
         for name in {**_VEHICLE_FIELDS, **_POINT_FIELDS, **_ROUTE_FIELDS}:
             path = d / f"{name}.npy"
             if not path.is_file():
                 raise FileNotFoundError(f"{path}: missing field {name}")
-            arrays[name] = np.load(path, mmap_mode="r" if mmap else None)
+            try:  # allow_pickle=False (numpy's default, stated): a field never runs code
+                arrays[name] = np.load(path, mmap_mode="r" if mmap else None,
+                                       allow_pickle=False)
+            except (ValueError, OSError, EOFError) as err:
+                raise ValueError(f"{path}: field {name} is not a readable .npy array "
+                                 f"({err})") from None
         period = cls(period_id=meta["period_id"], n_total_steps=meta["n_total_steps"],
                      lights=LightSchedule.load(d / "lights.npz"), dt=meta["dt"],
                      route_ds=meta["route_ds"], **arrays)
-        period.validate()
+        try:
+            period.validate()
+        except ValueError as err:
+            raise ValueError(f"{d}: {err}; the cache is corrupted or from another version: "
+                             "prepare it again") from None
         return period
+
+
+MAX_PLAUSIBLE_SPEED_MS = 70.0
+"""Largest speed (m/s, 252 km/h) a prepared point may carry: no road vehicle in a city goes
+faster. ``prepare`` caps recorded speeds at its ``max_speed`` rule (40 m/s) long before, so a
+larger value means a corrupted or foreign cache."""
+SPLITS = ("train", "test", "excluded")
+_FLOAT_FIELDS = {"pos", "speed", "route_xy", "route_width"}
+
+
+def _first(mask: np.ndarray) -> int:
+    """Index of the first True of a non-empty-True ``mask``."""
+    return int(np.flatnonzero(mask)[0])
+
+
+def _check_period_id(pid: object, where: str) -> str:
+    if not isinstance(pid, str) or not pid.strip() or pid in (".", "..") or any(
+            c in pid for c in "/\\\0") or pid.startswith("."):
+        raise ValueError(f"{where}: period id {pid!r} must be a plain folder name (not empty, "
+                         "no '/', '\\', no leading '.')")
+    return pid
+
+
+def validate_period(p: PeriodData) -> None:
+    """Every field of ``p`` in range and consistent with the others (vectorised).
+
+    Checked: ``period_id`` a plain name; ``n_total_steps`` >= 0, ``dt`` and ``route_ds``
+    finite and > 0; dtypes and shapes of every field; vehicles: ``n_steps`` >= 1, the
+    observed steps inside ``[0, n_total_steps)``, ``offset`` exactly the running sum of
+    ``n_steps`` (monotone, contiguous, covering all points), ``vtype`` a known type,
+    ``track_id`` >= 0 and unique; routes: ``route_offset`` from 0, non-empty per vehicle, up
+    to the route point count; ``route_xy`` finite, ``route_width`` finite and >= 0,
+    ``route_edge`` in ``[-1, E)`` (``E`` = the light schedule's edge count, the network's);
+    points: ``pos`` finite, ``speed`` finite in ``[0, MAX_PLAUSIBLE_SPEED_MS]``, ``edge`` in
+    ``[-1, E)``, ``prog`` inside the point's own route.
+
+    Raises:
+        ValueError: ``period 'ID': field NAME[i] = VALUE (vehicle k, track t) ...`` for the
+            first bad index.
+    """
+    from lasil_pyg.validation import check_float, check_int
+
+    where = f"period {p.period_id!r}"
+    _check_period_id(p.period_id, "period")
+
+    def fail(msg: str) -> NoReturn:
+        raise ValueError(f"{where}: {msg}")
+
+    try:
+        n_total = check_int(p.n_total_steps, 0)
+    except ValueError as err:
+        fail(f"field n_total_steps {err}")
+    for name in ("dt", "route_ds"):
+        try:
+            check_float(getattr(p, name), 0.0, lo_open=True)
+        except ValueError as err:
+            fail(f"field {name} {err}")
+    for name in {**_VEHICLE_FIELDS, **_POINT_FIELDS, **_ROUTE_FIELDS}:
+        arr = getattr(p, name)
+        if not isinstance(arr, np.ndarray):
+            fail(f"field {name} must be a numpy array, got {type(arr).__name__}")
+        kind = "f" if name in _FLOAT_FIELDS else "iu"
+        if arr.dtype.kind not in kind:
+            fail(f"field {name} has dtype {arr.dtype}, expected "
+                 f"{'a float' if kind == 'f' else 'an integer'} type")
+        ndim = 2 if name in ("pos", "route_xy") else 1
+        if arr.ndim != ndim or (ndim == 2 and arr.shape[1] != 2):
+            fail(f"field {name} must be {'[N, 2]' if ndim == 2 else '1-D'}, got shape "
+                 f"{arr.shape}")
+    v = len(p.track_id)
+    for name in _VEHICLE_FIELDS:
+        if len(getattr(p, name)) != v:
+            fail(f"field {name} has {len(getattr(p, name))} rows, expected {v} vehicles")
+    n_pts = len(p.pos)
+    for name in ("speed", "edge", "prog"):
+        if len(getattr(p, name)) != n_pts:
+            fail(f"field {name} has {len(getattr(p, name))} rows, expected {n_pts} points")
+    m = len(p.route_xy)
+    for name in ("route_width", "route_edge"):
+        if len(getattr(p, name)) != m:
+            fail(f"field {name} has {len(getattr(p, name))} rows, expected {m} route points "
+                 "(as route_xy)")
+    if len(p.route_offset) != v + 1:
+        fail(f"field route_offset has {len(p.route_offset)} entries, expected V+1 = {v + 1}")
+
+    # vehicles
+    n_steps = np.asarray(p.n_steps, dtype=np.int64)
+    first = np.asarray(p.first_step, dtype=np.int64)
+    offset = np.asarray(p.offset, dtype=np.int64)
+    track = np.asarray(p.track_id, dtype=np.int64)
+    vtype = np.asarray(p.vtype, dtype=np.int64)
+    bad = n_steps < 1
+    if bad.any():
+        i = _first(bad)
+        fail(f"field n_steps[{i}] = {n_steps[i]}: every vehicle needs >= 1 observed step")
+    bad = first < 0
+    if bad.any():
+        i = _first(bad)
+        fail(f"field first_step[{i}] = {first[i]} is negative")
+    bad = first + n_steps > n_total
+    if bad.any():
+        i = _first(bad)
+        fail(f"field first_step[{i}] + n_steps[{i}] = {first[i] + n_steps[i]} exceeds "
+             f"n_total_steps {n_total}")
+    expect = np.concatenate([[0], np.cumsum(n_steps)[:-1]]) if v else offset
+    bad = offset != expect
+    if bad.any():
+        i = _first(bad)
+        fail(f"field offset[{i}] = {offset[i]}, expected {expect[i]} (offsets must be the "
+             "running sum of n_steps: each vehicle's points right after the previous one's)")
+    total = int(n_steps.sum())
+    if total != n_pts:
+        fail(f"field n_steps sums to {total} points but the point arrays hold {n_pts}")
+    bad = (vtype < 0) | (vtype >= len(VEHICLE_TYPES))
+    if bad.any():
+        i = _first(bad)
+        fail(f"field vtype[{i}] = {vtype[i]} outside 0..{len(VEHICLE_TYPES) - 1}")
+    bad = track < 0
+    if bad.any():
+        i = _first(bad)
+        fail(f"field track_id[{i}] = {track[i]} is negative")
+    if v > 1:
+        order = np.argsort(track, kind="stable")
+        dup = np.flatnonzero(track[order][1:] == track[order][:-1])
+        if len(dup):
+            i = int(order[dup + 1].min())
+            fail(f"field track_id[{i}] = {track[i]} repeats an earlier vehicle's track id")
+
+    # routes
+    n_edges = p.lights.n_edges
+    ro = np.asarray(p.route_offset, dtype=np.int64)
+    if ro[0] != 0:
+        fail(f"field route_offset[0] = {ro[0]}, expected 0")
+    bad = np.diff(ro) < 1
+    if bad.any():
+        i = _first(bad)
+        fail(f"field route_offset[{i + 1}] = {ro[i + 1]} <= route_offset[{i}] = {ro[i]}: "
+             f"vehicle {i} (track {track[i]}) has an empty route")
+    if int(ro[-1]) != m:
+        fail(f"field route_offset[{v}] = {ro[-1]}, expected the route point count {m}")
+
+    def route_fail(name: str, j: int, value: object, what: str) -> NoReturn:
+        k = int(np.searchsorted(ro, j, side="right") - 1)
+        fail(f"field {name}[{j}] = {value} (route of vehicle {k}, track {track[k]}) {what}")
+
+    rxy = np.asarray(p.route_xy)
+    bad = ~np.isfinite(rxy).all(axis=1)
+    if bad.any():
+        j = _first(bad)
+        route_fail("route_xy", j, rxy[j].tolist(), "is not finite")
+    rw = np.asarray(p.route_width)
+    bad = ~(np.isfinite(rw) & (rw >= 0))
+    if bad.any():
+        j = _first(bad)
+        route_fail("route_width", j, rw[j], "must be finite and >= 0 m")
+    re_ = np.asarray(p.route_edge, dtype=np.int64)
+    bad = (re_ < -1) | (re_ >= n_edges)
+    if bad.any():
+        j = _first(bad)
+        route_fail("route_edge", j, re_[j], f"outside [-1, {n_edges}) (the network's edges)")
+
+    # points
+    def point_fail(name: str, i: int, value: object, what: str) -> NoReturn:
+        k = int(np.searchsorted(offset, i, side="right") - 1)
+        fail(f"field {name}[{i}] = {value} (vehicle {k}, track {track[k]}) {what}")
+
+    pos = np.asarray(p.pos)
+    bad = ~np.isfinite(pos).all(axis=1)
+    if bad.any():
+        i = _first(bad)
+        point_fail("pos", i, pos[i].tolist(), "contains NaN or inf")
+    speed = np.asarray(p.speed)
+    bad = ~(np.isfinite(speed) & (speed >= 0) & (speed <= MAX_PLAUSIBLE_SPEED_MS))
+    if bad.any():
+        i = _first(bad)
+        point_fail("speed", i, float(speed[i]),
+                   f"must be finite and in [0, {MAX_PLAUSIBLE_SPEED_MS:g}] m/s")
+    edge = np.asarray(p.edge, dtype=np.int64)
+    bad = (edge < -1) | (edge >= n_edges)
+    if bad.any():
+        i = _first(bad)
+        point_fail("edge", i, edge[i], f"outside [-1, {n_edges}) (the network's edges)")
+    if v:
+        prog = np.asarray(p.prog, dtype=np.int64)
+        limit = np.repeat(np.diff(ro), n_steps)
+        bad = (prog < 0) | (prog >= limit)
+        if bad.any():
+            i = _first(bad)
+            point_fail("prog", i, prog[i], f"outside its route's points [0, {limit[i]})")
 
 
 @dataclass
@@ -266,15 +447,59 @@ class CacheManifest:
             path = path / "manifest.json"
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no cache manifest; run `lasil-pyg prepare` first")
-        raw = json.loads(path.read_text())
+        try:
+            raw = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise ValueError(f"{path}: not valid JSON ({err})") from None
+        if not isinstance(raw, dict):
+            raise ValueError(f"{path}: expected a JSON object, got {type(raw).__name__}")
         if raw.get("format") != CACHE_FORMAT_VERSION:
             raise ValueError(f"{path}: cache format {raw.get('format')} != {CACHE_FORMAT_VERSION}")
         if raw.get("vehicle_types") != list(VEHICLE_TYPES):
             raise ValueError(f"{path}: field vehicle_types {raw.get('vehicle_types')} differs from "
                              f"this version's {list(VEHICLE_TYPES)}")
         check_network_name(raw.get("network"), path)
-        raw["periods"] = [PeriodInfo(**p) for p in raw["periods"]]
-        return cls(**raw)
+        periods = raw.get("periods")
+        if not isinstance(periods, list):
+            raise ValueError(f"{path}: field periods must be a list")
+        try:
+            raw["periods"] = [PeriodInfo(**p) for p in periods]
+        except TypeError as err:
+            raise ValueError(f"{path}: field periods: {err}") from None
+        try:
+            manifest = cls(**raw)
+        except TypeError as err:
+            raise ValueError(f"{path}: {err}") from None
+        manifest.validate(path)
+        return manifest
+
+    def validate(self, where: str | Path = "manifest.json") -> None:
+        """Period entries unique, plainly named, in a known split, counts >= 0, ``dt`` > 0.
+
+        Raises:
+            ValueError: ``manifest.json: periods[i].FIELD ...``.
+        """
+        from lasil_pyg.validation import check_float, check_int
+
+        seen: set[str] = set()
+        for i, p in enumerate(self.periods):
+            _check_period_id(p.period_id, f"{where}: periods[{i}]")
+            if p.period_id in seen:
+                raise ValueError(f"{where}: periods[{i}].period_id {p.period_id!r} is listed "
+                                 "twice")
+            seen.add(p.period_id)
+            if p.split not in SPLITS:
+                raise ValueError(f"{where}: periods[{i}].split {p.split!r} must be one of "
+                                 f"{list(SPLITS)}")
+            for name in ("n_vehicles", "n_total_steps"):
+                try:
+                    check_int(getattr(p, name), 0)
+                except ValueError as err:
+                    raise ValueError(f"{where}: periods[{i}].{name} {err}") from None
+        try:
+            check_float(self.dt, 0.0, lo_open=True)
+        except ValueError as err:
+            raise ValueError(f"{where}: field dt {err}") from None
 
 
 def check_network_name(name: object, where: str | Path = "manifest.json") -> str:
@@ -320,9 +545,44 @@ class Cache:
         return self.manifest.split(split)
 
     def period(self, period_id: str) -> PeriodData:
+        """The period ``period_id``, loaded (memory-mapped) and validated on first use.
+
+        Besides :meth:`PeriodData.validate`, the period must be the one its folder and the
+        manifest say: same id, vehicle count and step count, ``dt`` as the manifest's.
+
+        Raises:
+            KeyError: no such period in the manifest.
+            ValueError: a field out of range or inconsistent (named with its first bad index).
+        """
         if period_id not in self._periods:
             known = self.period_ids()
             if period_id not in known:
                 raise KeyError(f"{self.root}: no period {period_id!r}; known: {known}")
-            self._periods[period_id] = PeriodData.load(self.root / "periods" / period_id)
+            d = self.root / "periods" / period_id
+            period = PeriodData.load(d)
+            info = next(p for p in self.manifest.periods if p.period_id == period_id)
+            checks = (("period_id", period.period_id, period_id),
+                      ("n_vehicles", period.n_vehicles, info.n_vehicles),
+                      ("n_total_steps", period.n_total_steps, info.n_total_steps),
+                      ("dt", float(period.dt), float(self.manifest.dt)))
+            for name, got, want in checks:
+                if got != want:
+                    raise ValueError(f"{d}: {name} {got!r} differs from the manifest's "
+                                     f"{want!r} (a copied, renamed or stale period?); prepare "
+                                     "the cache again")
+            self._periods[period_id] = period
         return self._periods[period_id]
+
+    def validate(self) -> None:
+        """Check the whole cache: the manifest, the network file and every period.
+
+        Loading a period (:meth:`period`) already validates it; this walks all of them, e.g.
+        after copying a cache.
+
+        Raises:
+            ValueError / FileNotFoundError: naming the file, period, field and first bad index.
+        """
+        self.manifest.validate(self.root / "manifest.json")
+        _ = self.network_path
+        for pid in self.period_ids():
+            self.period(pid)

@@ -20,6 +20,16 @@ Rules for bad records (every drop is counted in the manifest's ``dropped``, neve
 ``trimmed_points``     steps at the start/end of a track farther than ``trim_dist`` (15 m)
                        from its route (track beyond the network border) are cut away.
 ``route_error``        the matched route could not be turned into a polyline.
+``speed_capped``       recorded speeds above ``max_speed`` (counted in points) are capped to it
+                       (the jump rule already keeps no position step faster than that).
+
+A file whose share of ``off_network`` tracks (of those long enough to be matched) exceeds
+``max_off_network`` (0.5, ``--max-off-network``) is an error, not a nearly empty period: the
+network does not cover the recording (the wrong ``--net``, or lat/lon swapped), and the
+message says so. Raw files must be named like pNEUMA recordings
+(``YYYYMMDD_dN_HHMM_HHMM.csv``): the name gives the day (split) and the period; any other
+name is refused before anything is prepared, as is a ``--test-days`` that leaves no
+training day.
 
 Positions are resampled linearly onto the period's global grid ``t = k * 0.4`` (period time);
 speeds are the recorded speeds (km/h -> m/s) resampled the same way. ``prog`` is the nearest
@@ -62,6 +72,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lasil_pyg import validation as V
 from lasil_pyg.data.cache import CACHE_FORMAT_VERSION, CacheManifest, PeriodData, PeriodInfo
 from lasil_pyg.features import STEP_DT
 
@@ -94,6 +105,7 @@ class _Job:
     matcher_kw: dict = field(default_factory=dict)
     truth_routes: str | None = None
     inputs: dict = field(default_factory=dict)  # period_inputs(), stored in summary.json
+    max_off_network: float = 1.0  # refuse the file above this off-network share (not hashed)
 
 
 # ----------------------------------------------------------------------------- workers
@@ -261,7 +273,9 @@ def process_file(job: _Job) -> dict:
         V["first_step"].append(int(g_steps[a + lo]))
         V["n_steps"].append(hi - lo)
         P["pos"].append(pos)
-        P["speed"].append(np.maximum(g_vals[a + lo:a + hi, 2], 0.0))
+        speed = g_vals[a + lo:a + hi, 2]
+        _add(dropped, "speed_capped", int((speed > rules.max_speed).sum()))
+        P["speed"].append(np.clip(speed, 0.0, rules.max_speed))
         P["edge"].append(res.edge_per_step[lo:hi])
         P["prog"].append(prog)
         R["route_xy"].append(rxy)
@@ -270,6 +284,8 @@ def process_file(job: _Job) -> dict:
         route_len.append(len(rxy))
         kept_routes.append(res.route)
         kept_ids.append(int(tracks.track_id[i]))
+    _check_coverage(raw, job, len(candidates), dropped.get("off_network", 0), geo, x, y,
+                    tracks)
     nv = len(V["track_id"])
     n_steps = np.array(V["n_steps"], dtype=np.int32)
 
@@ -329,6 +345,30 @@ def process_file(job: _Job) -> dict:
     summary["cpu_seconds"] = time.process_time() - c_start
     _save_period_atomically(period, summary, Path(job.out))
     return summary
+
+
+def _check_coverage(raw: Path, job: _Job, n_matched: int, n_off: int, geo, x: np.ndarray,
+                    y: np.ndarray, tracks) -> None:
+    """Refuse a file whose off-network share exceeds ``job.max_off_network`` (see module doc).
+
+    Raises:
+        ValueError: naming the file, the share, what to check, and where the data lie
+            relative to the network's boundary.
+    """
+    if n_matched == 0 or n_off <= job.max_off_network * n_matched:
+        return
+    hint = ""
+    x0, y0, x1, y1 = geo.conv_boundary
+    if x1 > x0 and y1 > y0 and len(x):
+        inside = float(np.mean((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)))
+        hint = (f"; {100 * inside:.0f} % of its points lie inside the network's boundary, "
+                f"data centre lon {float(np.median(tracks.lon)):.5f}, lat "
+                f"{float(np.median(tracks.lat)):.5f}")
+    raise ValueError(
+        f"{raw}: {n_off} of {n_matched} tracks ({100 * n_off / n_matched:.0f} %) lie off the "
+        f"network {Path(job.net).name} (allowed: {100 * job.max_off_network:.0f} %, "
+        "--max-off-network): the network does not cover this recording; check that --net is "
+        "this data set's network and that the file's lat/lon are not swapped" + hint)
 
 
 def _save_period_atomically(period: PeriodData, summary: dict, out: Path) -> None:
@@ -456,22 +496,34 @@ def _time_shift(meta: dict, name: str) -> float | None:
     return None
 
 
+_NAME_HINT = ("the name gives the period's day (train/test split) and time: rename the file "
+              "or move it out of --raw")
+
+
 def assign_splits(stems: list[str], test_days: int = 1, keep_first_period: bool = False
                   ) -> dict[str, tuple[str, str]]:
-    """period id -> (day, split) from pNEUMA file names (see the module docstring)."""
+    """period id -> (day, split) from pNEUMA file names (see the module docstring).
+
+    Raises:
+        ValueError: a name that is not a pNEUMA recording's, or ``test_days`` < 1 or leaving
+            no training day (with a single day, ``test_days`` 1 makes every period test).
+    """
     from lasil_pyg.data.pneuma import parse_pneuma_filename
 
+    V.require_int(test_days, "--test-days", 1)
     info = {}
     for s in stems:
         try:
-            p = parse_pneuma_filename(s)
-            info[s] = (p.date, p.start)
-        except ValueError:
-            info[s] = ("unknown", s)
+            p = parse_pneuma_filename(s if s.endswith(".csv") else f"{s}.csv")
+        except ValueError as err:
+            raise ValueError(f"{err}; {_NAME_HINT}") from None
+        info[s] = (p.date, p.start)
     days = sorted({d for d, _ in info.values()})
-    test = set(days[len(days) - test_days:]) if test_days > 0 else set()
-    if len(days) <= test_days and test_days > 0 and len(days) > 1:
-        test = {days[-1]}
+    if test_days > max(len(days) - 1, 1):
+        raise ValueError(f"--test-days {test_days}: the raw files cover {len(days)} recording "
+                         f"day(s) ({', '.join(days)}); at least one day must stay for training "
+                         f"(--test-days at most {max(len(days) - 1, 1)})")
+    test = set(days[len(days) - test_days:])
     first_day = days[0] if days else None
     first_start = min((st for d, st in info.values() if d == first_day), default=None)
     out = {}
@@ -487,7 +539,7 @@ def prepare(raw_dir: str | Path, net_path: str | Path, out_dir: str | Path, work
             lights_from_net: bool = False, test_days: int = 1, keep_first_period: bool = False,
             strict: bool = False, rules: PrepareRules | None = None,
             matcher_kw: dict | None = None, progress: bool = True,
-            overwrite: bool = False) -> CacheManifest:
+            overwrite: bool = False, max_off_network: float = 0.5) -> CacheManifest:
     """Prepare every ``*.csv`` of ``raw_dir`` into the cache ``out_dir`` (resumable).
 
     Done periods are reused only when their recorded inputs equal this run's (see the module
@@ -505,6 +557,17 @@ def prepare(raw_dir: str | Path, net_path: str | Path, out_dir: str | Path, work
     files = sorted(p for p in raw_dir.iterdir() if p.suffix == ".csv" and p.is_file())
     if not files:
         raise FileNotFoundError(f"{raw_dir}: no raw *.csv files")
+    V.require_int(workers, "--workers", 1)
+    V.require_float(max_off_network, "--max-off-network", 0.0, 1.0)
+    # names and split first: a file not named like a recording is refused before any work
+    from lasil_pyg.data.pneuma import parse_pneuma_filename
+
+    for f in files:
+        try:
+            parse_pneuma_filename(f)
+        except ValueError as err:
+            raise ValueError(f"{err}; {_NAME_HINT}") from None
+    assign_splits([f.stem for f in files], test_days, keep_first_period)
     _check_out_dir(out)
     net = RoadNetwork.load(net_path)
     net.require_geo()
@@ -549,7 +612,7 @@ def prepare(raw_dir: str | Path, net_path: str | Path, out_dir: str | Path, work
         shutil.rmtree(stale, ignore_errors=True)
     jobs = [_Job(str(f), str(net_path.resolve()), str(out), lights_from_net,
                  _time_shift(meta, f.name), strict, rules, matcher_kw, truth[f.stem],
-                 inputs[f.stem])
+                 inputs[f.stem], max_off_network)
             for f in todo]
     bar = _progress(len(files), len(files) - len(todo), progress)
     if workers <= 1 or len(jobs) <= 1:
@@ -623,15 +686,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--raw", required=True, help="directory of raw pNEUMA *.csv files")
     parser.add_argument("--net", required=True, help="SUMO network (.net.xml[.gz])")
     parser.add_argument("--out", required=True, help="cache directory to write")
-    parser.add_argument("--workers", type=int, default=1, help="parallel processes (files)")
+    parser.add_argument("--workers", type=V.positive_int, default=1,
+                        help="parallel processes (files)")
     parser.add_argument("--lights-from-net", action="store_true",
                         help="take light schedules from the net's tlLogic instead of estimating")
-    parser.add_argument("--test-days", type=int, default=1,
+    parser.add_argument("--test-days", type=V.positive_int, default=1,
                         help="the last N recording days form the test split")
     parser.add_argument("--keep-first-period", action="store_true",
                         help="keep the first period of the first day (excluded by default)")
     parser.add_argument("--strict", action="store_true",
                         help="stop at the first malformed raw line instead of skipping it")
+    parser.add_argument("--max-off-network", type=V.float_in(0.0, 1.0), default=0.5,
+                        metavar="SHARE",
+                        help="refuse a raw file when more than this share of its tracks lie "
+                             "off the network (default 0.5: the wrong --net, or lat/lon "
+                             "swapped)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--overwrite", action="store_true",
                         help="redo cached periods whose raw file, network or options differ "
@@ -643,7 +712,8 @@ def run(args: argparse.Namespace) -> int:
         manifest = prepare(args.raw, args.net, args.out, workers=args.workers,
                            lights_from_net=args.lights_from_net, test_days=args.test_days,
                            keep_first_period=args.keep_first_period, strict=args.strict,
-                           progress=not args.no_progress, overwrite=args.overwrite)
+                           progress=not args.no_progress, overwrite=args.overwrite,
+                           max_off_network=args.max_off_network)
     except (FileNotFoundError, FileExistsError, ValueError) as err:
         print(f"lasil-pyg prepare: error: {err}", file=sys.stderr)
         return 2
