@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from lasil_pyg import metrics as M
+from lasil_pyg import validation as V
 
 SHORT_METRICS = [("pos_rmse", "Pos. RMSE (m)"), ("vel_rmse", "Vel. RMSE (m/s)"),
                  ("min_ade", "minADE (m)"), ("offroad", "Off-road (%)")]
@@ -41,8 +42,8 @@ LONG_METRICS = [("density_rmse", "Density RMSE (veh/km)"), ("speed_rmse", "Speed
                 ("offroad", "Off-road (%)")]
 EXTRA_METRICS = ["w1_speed", "w1_acceleration", "w1_jerk", "w1_gap", "jsd_speed", "jsd_gap",
                  "reached", "collision", "stuck", "nan_guard", "not_inserted", "teleports",
-                 "cross_track_p90"]
-PERCENT = {"offroad", "collision", "reached"}
+                 "cross_track_p90", "overspeed", "peak_speed", "no_entry"]
+PERCENT = {"offroad", "collision", "reached", "overspeed", "no_entry"}
 
 RolloutFn = Callable[..., object]
 
@@ -57,6 +58,13 @@ class EvalConfig:
     long_s: float = 800.0
     area: list[str] | None = None  # evaluation edge ids; None = all edges
     extended: bool = True
+
+    def __post_init__(self) -> None:
+        V.require_int(self.n_scenes, "EvalConfig.n_scenes (--scenes)")
+        V.require_int(self.n_rollouts, "EvalConfig.n_rollouts (--rollouts)")
+        for name in ("short_s", "long_s"):
+            V.require_float(getattr(self, name), f"EvalConfig.{name}", 0.0,
+                            V.MAX_SIM_SECONDS, lo_open=True)
 
 
 @dataclass
@@ -191,7 +199,9 @@ def evaluate_short(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
         agents, steps = ros[0].agents, ros[0].steps
         sims = np.stack([_align(r, agents) for r in ros]).astype(np.float64)
         rec = M.recorded_grid(period, steps, agents)
-        per_scene.append(M.short_term_scores(sims, rec, net))
+        scores = M.short_term_scores(sims, rec, net)
+        scores["overspeed"] = M.overspeed_share(sims)  # a flag, not a paper column
+        per_scene.append(scores)
         if (n + 1) % max(1, len(scenes) // 4) == 0:
             log(f"    short term: {n + 1}/{len(scenes)} scenes")
     return {k: float(_nanmean0(np.array([d[k] for d in per_scene]))) for k in per_scene[0]}
@@ -244,6 +254,10 @@ def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
         s["teleports"] = float(counters.get("teleports", 0))
         if hasattr(ro, "route_stats"):  # simulator rollouts: distance from the own route
             s["cross_track_p90"] = ro.route_stats()["cross_track_p90"]
+        # sanity (see method_flags): physical speed, and whether anything entered at all
+        s["overspeed"] = M.overspeed_share(sim)
+        s["peak_speed"] = M.peak_speed(sim)
+        s["no_entry"] = float(bool(M.present(rec).any()) and not M.present(sim).any())
         scores.append(s)
         # per-edge maps (mean over steps) for the density/speed figure
         for pos, d_out, v_out in ((sim, dens, spd), (rec, rdens, rspd)):
@@ -309,6 +323,50 @@ def evaluate_methods(cache, methods: dict[str, RolloutFn], net, protocol: str = 
     return results, details
 
 
+# ---------------------------------------------------------------- flags
+FLAG_OVERSPEED_SHARE = 0.0
+"""A run is flagged when more than this share of its agent-steps moves faster than
+:data:`lasil_pyg.metrics.PHYSICAL_SPEED_MAX_MS` (any at all, by default)."""
+
+
+def _worst(values: list[float] | None) -> float | None:
+    """Largest finite value over seeds (None when there is none)."""
+    a = np.asarray(values if values is not None else [], dtype=np.float64)
+    a = a[np.isfinite(a)]
+    return float(a.max()) if a.size else None
+
+
+def method_flags(r: dict) -> list[str]:
+    """Why the scores of one method (``results[method]``) are not normal scores.
+
+    Flags (worst seed): the NaN guard fired; agents moved faster than
+    :data:`lasil_pyg.metrics.PHYSICAL_SPEED_MAX_MS` between two steps (short or long
+    term); no vehicle entered a test period although the record has some; a paper metric
+    has no finite value. Empty list: nothing to flag.
+    """
+    short, long = r.get("short", {}), r.get("long", {})
+    flags = []
+    nan = _worst(long.get("nan_guard"))
+    if nan:
+        flags.append(f"NaN guard fired ({nan:.3g} events per test period)")
+    over = [v for v in (_worst(short.get("overspeed")), _worst(long.get("overspeed")))
+            if v is not None]
+    if over and max(over) > FLAG_OVERSPEED_SHARE:
+        peak = _worst(long.get("peak_speed"))
+        flags.append(f"{100 * max(over):.2g} % of agent-steps faster than "
+                     f"{M.PHYSICAL_SPEED_MAX_MS:.0f} m/s"
+                     + (f" (peak {peak:.0f} m/s)" if peak is not None else ""))
+    none = _worst(long.get("no_entry"))
+    if none:
+        flags.append(f"no vehicle entered in {100 * none:.0f} % of the test periods")
+    for proto, metrics in (("short", SHORT_METRICS), ("long", LONG_METRICS)):
+        d = r.get(proto, {})
+        for k, _ in metrics:
+            if k in d and _worst(d[k]) is None:
+                flags.append(f"no finite {proto}-term {k}")
+    return flags
+
+
 # ---------------------------------------------------------------- tables
 def _fmt(values: list[float], key: str) -> str:
     v = np.asarray(values, dtype=np.float64)
@@ -339,16 +397,26 @@ def results_table(results: dict, title: str = "", synthetic: bool = False,
                  f"{cfg.n_scenes} scenes x {cfg.n_rollouts} rollouts), LT = long term (up to "
                  f"{cfg.long_s:.0f} s from each test period's first step, clipped to the "
                  f"period)\n")
-    lines.append("| method | " + " | ".join(c[2] for c in cols) + " |")
-    lines.append("|---" * (len(cols) + 1) + "|")
+    flags = {name: method_flags(r) for name, r in results.items()}
+    flagged = any(flags.values())
+    lines.append("| method | " + " | ".join(c[2] for c in cols) + (" | flags" if flagged else "")
+                 + " |")
+    lines.append("|---" * (len(cols) + 1 + flagged) + "|")
     for name, r in results.items():
+        mark = (" | " + ("FLAGGED" if flags[name] else "–")) if flagged else ""
         lines.append(f"| {name} | " + " | ".join(_fmt(r[p].get(k, []), k) for p, k, _ in cols)
-                     + " |")
+                     + mark + " |")
+    if flagged:
+        lines.append("\nFLAGGED rows are failed or non-physical runs, not normal scores:")
+        lines += [f"- {name}: " + "; ".join(f) for name, f in flags.items() if f]
     extra = [k for k in EXTRA_METRICS if any(k in r["long"] for r in results.values())]
     if extra:
         lines.append("\nBeyond the paper (long term): W1 = Wasserstein-1 (unit of the "
                      "quantity), JSD in bits, reached/collision in %, cross_track_p90 in m, "
-                     "stuck / not_inserted = vehicles, nan_guard / teleports = events\n")
+                     "stuck / not_inserted = vehicles, nan_guard / teleports = events, "
+                     f"overspeed = % of agent-steps faster than {M.PHYSICAL_SPEED_MAX_MS:.0f} "
+                     "m/s, peak_speed in m/s, no_entry = % of test periods without any "
+                     "simulated vehicle\n")
         lines.append("| method | " + " | ".join(extra) + " |")
         lines.append("|---" * (len(extra) + 1) + "|")
         for name, r in results.items():
@@ -381,7 +449,8 @@ def write_results(results: dict, out: Path, title: str, synthetic: bool,
     table = results_table(results, title, synthetic, cfg)
     (out / "results.md").write_text(table + "\n")
     (out / "results.json").write_text(json.dumps(
-        {"title": title, "synthetic": synthetic, "results": summary(results)}, indent=1))
+        {"title": title, "synthetic": synthetic, "results": summary(results),
+         "flags": {name: method_flags(r) for name, r in results.items()}}, indent=1))
     return table
 
 
@@ -417,10 +486,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a `naive_vae` checkpoint: the paper's row w/o Context-conditioned")
     parser.add_argument("--cache", required=True, help="prepared cache directory")
     parser.add_argument("--protocol", choices=("short", "long", "all"), default="all")
-    parser.add_argument("--seeds", type=int, default=1, help="number of evaluation seeds")
-    parser.add_argument("--scenes", type=int, default=32, help="short-term scenes")
-    parser.add_argument("--rollouts", type=int, default=20, help="rollouts per scene (minADE)")
-    parser.add_argument("--long-seconds", type=float, default=800.0)
+    parser.add_argument("--seeds", type=V.positive_int, default=1,
+                        help="number of evaluation seeds")
+    parser.add_argument("--scenes", type=V.positive_int, default=32, help="short-term scenes")
+    parser.add_argument("--rollouts", type=V.positive_int, default=20,
+                        help="rollouts per scene (minADE)")
+    parser.add_argument("--long-seconds", type=V.sim_seconds, default=800.0)
     parser.add_argument("--area", default=None,
                         help="evaluation-area file (edge ids); default all edges")
     parser.add_argument("--ablations", action="store_true",
@@ -430,8 +501,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="results", help="output directory")
     parser.add_argument("--figures", action="store_true", help="write the figures (PNG)")
     parser.add_argument("--wandb-run", default=None, help="log figures to this wandb run name")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--threads", type=int, default=1,
+    parser.add_argument("--device", type=V.device, default="cpu")
+    parser.add_argument("--threads", type=V.non_negative_int, default=1,
                         help="torch threads (0: torch's default; 1 is fastest for the small "
                              "scene graphs on a CPU)")
 

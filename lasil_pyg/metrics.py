@@ -17,7 +17,8 @@ Paper metrics: :func:`position_rmse`, :func:`velocity_rmse`, :func:`min_ade`,
 :func:`offroad_rate` (short term, 20 s) and :func:`density_rmse`, :func:`speed_rmse`,
 :func:`offroad_rate` (long term, 800 s). Beyond the paper: :func:`distribution_distance`
 over :func:`kinematics` and :func:`leader_gaps`, :func:`destination_reached_share`,
-:func:`collision_rate` (oriented box overlap per step) and :func:`stuck_vehicles`.
+:func:`collision_rate` (oriented box overlap per step) and :func:`stuck_vehicles`. Sanity
+(flags of :mod:`lasil_pyg.evaluate`): :func:`overspeed_share`, :func:`peak_speed`.
 """
 
 from __future__ import annotations
@@ -468,6 +469,40 @@ def stuck_vehicles(pos: np.ndarray, dt: float = STEP_DT, min_speed: float = 0.1,
     np.maximum.accumulate(reset, axis=0, out=reset)
     run = c - reset
     return int((run.max(axis=0) * dt >= min_duration_s).sum()) if len(pos) else 0
+
+
+PHYSICAL_SPEED_MAX_MS = 40.0
+"""Fastest physically plausible speed between two steps (144 km/h, as ``prepare``'s jump
+rule): a simulated agent faster than this has jumped, not driven."""
+
+
+def _step_speeds(pos: np.ndarray, dt: float) -> np.ndarray:
+    """``[..., T, A, 2]`` -> ``[..., T-1, A]`` speed between consecutive steps (NaN where
+    either position is missing)."""
+    pos = np.asarray(pos, dtype=np.float64)
+    if pos.shape[-3] < 2:
+        return np.zeros(pos.shape[:-3] + (0,) + pos.shape[-2:-1])
+    return np.linalg.norm(np.diff(pos, axis=-3), axis=-1) / dt
+
+
+def overspeed_share(pos: np.ndarray, dt: float = STEP_DT,
+                    max_speed: float = PHYSICAL_SPEED_MAX_MS) -> float:
+    """Share of agent-step transitions faster than ``max_speed`` (m/s).
+
+    ``pos`` is ``[T, A, 2]`` or ``[K, T, A, 2]`` (K rollouts, differenced along T only); a
+    transition counts where the agent is present at both steps. NaN when there is none.
+    """
+    v = _step_speeds(pos, dt)
+    ok = np.isfinite(v)
+    n = int(ok.sum())
+    return float(np.count_nonzero(v[ok] > max_speed) / n) if n else float("nan")
+
+
+def peak_speed(pos: np.ndarray, dt: float = STEP_DT) -> float:
+    """Largest speed (m/s) between two consecutive steps of any agent; NaN when none."""
+    v = _step_speeds(pos, dt)
+    ok = np.isfinite(v)
+    return float(v[ok].max()) if ok.any() else float("nan")
 
 
 # ---------------------------------------------------------------- aggregation

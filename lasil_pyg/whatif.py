@@ -8,7 +8,10 @@ rebuilt on the modified geometry (``RoadNetwork.route_polyline``), and the proje
 off-road surface is the modified one. Vehicles whose route uses an edge the modified net
 lacks keep their original polyline. The output are maps of the change (modified -
 original) of mean density (veh/km) and mean speed (m/s) per edge, on the edges both nets
-share (by id), and a JSON with the numbers.
+share (by id), and a JSON with the numbers. A modified net that shares no edge id with the
+cache's is refused before any rollout; ``flags`` in the JSON (also printed) lists what makes
+the result suspect: few shared edges, no rebuilt route, the NaN guard, agents faster than
+40 m/s, no vehicle entered.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from lasil_pyg import metrics as M
+from lasil_pyg import validation as V
 
 
 def reroute_period(period, net_old, net_new):
@@ -92,14 +96,48 @@ def mean_maps(rollout, net) -> dict[str, np.ndarray]:
     return {"density": dens, "speed": sp}
 
 
+def rollout_flags(rollout, label: str) -> list[str]:
+    """Why one what-if rollout is not a normal result: NaN guard, overspeed, nothing entered."""
+    from lasil_pyg.evaluate import FLAG_OVERSPEED_SHARE
+
+    pos = np.asarray(rollout.pos, dtype=np.float64)
+    flags = []
+    nan = int((getattr(rollout, "counters", {}) or {}).get("nan_guard", 0))
+    if nan:
+        flags.append(f"{label}: NaN guard fired {nan} times")
+    share = M.overspeed_share(pos)
+    if np.isfinite(share) and share > FLAG_OVERSPEED_SHARE:
+        flags.append(f"{label}: {100 * share:.2g} % of agent-steps faster than "
+                     f"{M.PHYSICAL_SPEED_MAX_MS:.0f} m/s (peak {M.peak_speed(pos):.0f} m/s)")
+    if not M.present(pos).any():
+        flags.append(f"{label}: no vehicle entered")
+    return flags
+
+
+def shared_edges(net_old, net_new, new_path: str | Path = "--net") -> np.ndarray:
+    """[E_new] index into ``net_old`` of each edge of ``net_new`` (by id), -1 where new.
+
+    Raises:
+        ValueError: the nets share no edge id: ``net_new`` is not a modification of
+            ``net_old`` and every change map would be empty.
+    """
+    idx = np.array([net_old.edge_index.get(i, -1) for i in net_new.edge_ids], dtype=np.int64)
+    if not (idx >= 0).any():
+        raise ValueError(f"{new_path}: shares no edge id with the cache's network "
+                         f"({net_old.n_edges} edges, e.g. {list(net_old.edge_ids[:3])}): it is "
+                         "not a modification of that network; edit a copy of the cache's "
+                         "network.net.xml")
+    return idx
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ckpt", required=True)
     parser.add_argument("--cache", required=True)
     parser.add_argument("--net", required=True, help="the modified SUMO network (.net.xml)")
-    parser.add_argument("--seconds", type=float, default=800.0)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seconds", type=V.sim_seconds, default=800.0)
+    parser.add_argument("--seed", type=V.seed, default=0)
     parser.add_argument("--out", default="results/whatif")
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--device", type=V.device, default="cpu")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -111,6 +149,12 @@ def run(args: argparse.Namespace) -> int:
     cache = Cache(args.cache)
     net_old = RoadNetwork.load(cache.network_path)
     net_new = RoadNetwork.load(args.net)
+    idx = shared_edges(net_old, net_new, args.net)  # refused before any rollout
+    shared = idx >= 0
+    flags = []
+    if shared.mean() < 0.5:
+        flags.append(f"only {int(shared.sum())} of the modified net's {net_new.n_edges} edges "
+                     "exist in the cache's network")
     old_fn = learned_method(args.ckpt, net_old, args.device)
     new_fn = learned_method(args.ckpt, net_new, args.device)
     horizon = int(round(args.seconds / 0.4))
@@ -124,12 +168,15 @@ def run(args: argparse.Namespace) -> int:
         moved, n_rerouted = reroute_period(period, net_old, net_new)
         print(f"period {pid}: {n} steps; {n_rerouted}/{period.n_vehicles} routes rebuilt on "
               f"the modified net")
-        maps_old.append(mean_maps(old_fn(period, start, n, args.seed), net_old))
-        maps_new.append(mean_maps(new_fn(moved, start, n, args.seed), net_new))
+        if n_rerouted == 0 and period.n_vehicles:
+            flags.append(f"period {pid}: no route could be rebuilt on the modified net")
+        ro_old, ro_new = old_fn(period, start, n, args.seed), new_fn(moved, start, n, args.seed)
+        flags += rollout_flags(ro_old, f"period {pid}, base net")
+        flags += rollout_flags(ro_new, f"period {pid}, modified net")
+        maps_old.append(mean_maps(ro_old, net_old))
+        maps_new.append(mean_maps(ro_new, net_new))
     if not maps_old:
         raise SystemExit(f"{cache.root}: no test period long enough")
-    idx = np.array([net_old.edge_index.get(i, -1) for i in net_new.edge_ids])
-    shared = idx >= 0
     delta = {}
     with np.errstate(invalid="ignore"):
         for key in ("density", "speed"):
@@ -148,8 +195,11 @@ def run(args: argparse.Namespace) -> int:
               "edges_only_in_modified": [ids[i] for i in np.flatnonzero(~shared)],
               "largest_density_changes": {ids[i]: float(delta["density"][i]) for i in order},
               "mean_abs_density_change": float(np.nanmean(np.abs(delta["density"]))),
-              "mean_abs_speed_change": float(np.nanmean(np.abs(delta["speed"])))}
+              "mean_abs_speed_change": float(np.nanmean(np.abs(delta["speed"]))),
+              "flags": flags}
     (out / "whatif.json").write_text(json.dumps(report, indent=1))
     print(json.dumps(report, indent=1))
+    for flag in flags:
+        print(f"FLAGGED: {flag}")
     print(f"wrote {png}")
     return 0
