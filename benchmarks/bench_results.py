@@ -72,10 +72,9 @@ def _train_one(kind: str, seed: int, cache: Path, runs: Path, steps: int, batch:
     ``steps`` (same optimiser state, learner buffer and logs), which is how the learning
     curves extend from one budget to a longer one."""
     name = f"{kind}_seed{seed}"
-    last = runs / name / "checkpoints" / "last.ckpt"
     done = runs / name / "DONE"
-    reached = _done_steps(done)
-    if last.is_file() and reached >= steps:
+    last = _newest_last(runs / name / "checkpoints")
+    if last is not None and _done_steps(done) >= steps:
         return last
     from lasil_pyg.demo import _config
 
@@ -84,15 +83,30 @@ def _train_one(kind: str, seed: int, cache: Path, runs: Path, steps: int, batch:
            "--logger", "csv", "--seed_everything", str(seed), "--trainer.max_steps", str(steps),
            "--data.batch_size", str(batch), "--trainer.val_check_interval", str(val_every),
            "--trainer.enable_progress_bar", "false", "--overwrite_run", "true"]
-    if last.is_file():  # an interrupted run: resume it
-        cmd = [c for c in cmd if c not in ("--overwrite_run", "true")] + ["--ckpt_path", "last"]
+    if last is not None:  # an interrupted or shorter run: resume it
+        cmd = [c for c in cmd if c not in ("--overwrite_run", "true")] + ["--ckpt_path",
+                                                                          str(last)]
     log = (runs / f"{name}.log").open("a")
     env = dict(__import__("os").environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
-    if code or not last.is_file():
+    last = _newest_last(runs / name / "checkpoints")
+    if code or last is None:
         raise RuntimeError(f"training {name} failed (exit {code}); see {runs / name}.log")
+    import torch
+
+    reached = int(torch.load(last, map_location="cpu", weights_only=True)["global_step"])
+    if reached < steps:
+        raise RuntimeError(f"training {name}: its last checkpoint {last} is at step {reached}, "
+                           f"not {steps}")
     done.write_text(f"{steps} steps\n")
     return last
+
+
+def _newest_last(ckdir: Path) -> Path | None:
+    """The most recent ``last*.ckpt`` of a run (Lightning versions the name, ``last-v1``,
+    when a resumed run finds a ``last.ckpt`` it did not write itself)."""
+    hits = sorted(ckdir.glob("last*.ckpt"), key=lambda p: p.stat().st_mtime)
+    return hits[-1] if hits else None
 
 
 def _done_steps(done: Path) -> int:
@@ -170,6 +184,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rollouts", type=int, default=5)
     ap.add_argument("--long-seconds", type=float, default=800.0)
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes")
+    ap.add_argument("--no-ablations", action="store_true",
+                    help="skip the w/o On-road Projection / w/o LQR rows")
+    ap.add_argument("--sumo-from", default=None,
+                    help="an earlier run's OUT/eval folder: reuse its SUMO rows (SUMO does not "
+                         "depend on the training budget; same seeds, same protocol)")
     ap.add_argument("--runs", default=None,
                     help="training runs folder (default OUT/runs); runs there that stopped "
                          "at fewer steps are resumed to --max-steps")
@@ -204,6 +223,10 @@ def main(argv: list[str] | None = None) -> int:
                str(args.rollouts), "--long-seconds", str(args.long_seconds)]
         for k in kinds:
             cmd += [f"--{k.replace('_', '-')}-ckpt", str(ckpts[(k, seed)])]
+        if args.no_ablations:
+            cmd += ["--no-ablations"]
+        if args.sumo_from:
+            cmd += ["--sumo-from", str(Path(args.sumo_from) / f"seed{seed}")]
         env = dict(__import__("os").environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
         with (out / "eval" / f"seed{seed}.log").open("w") as log:
             code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
@@ -257,6 +280,8 @@ def eval_seed(argv: list[str]) -> int:
     ap.add_argument("--long-seconds", type=float, required=True)
     for k in TRAININGS:
         ap.add_argument(f"--{k.replace('_', '-')}-ckpt", default=None)
+    ap.add_argument("--no-ablations", action="store_true")
+    ap.add_argument("--sumo-from", default=None)
     a = ap.parse_args(argv)
     from lasil_pyg.baselines.cli import calibrate_cache
     from lasil_pyg.data.cache import Cache
@@ -272,11 +297,19 @@ def eval_seed(argv: list[str]) -> int:
     out = Path(a.out)
     cache = Cache(a.cache)
     net = RoadNetwork.load(cache.network_path)
-    cal = calibrate_cache(cache, out)
-    methods = {"SUMO": sumo_method(net, cache.network_path, cal)}
-    methods.update(paper_methods(net, a.bc_ckpt, a.lasil_ckpt, a.naive_vae_ckpt))
+    methods = {}
+    reused = {}
+    if a.sumo_from and (Path(a.sumo_from) / "raw_results.json").is_file():
+        reused = {"SUMO": json.loads((Path(a.sumo_from) / "raw_results.json").read_text())
+                  ["SUMO"]}
+    else:
+        cal = calibrate_cache(cache, out)
+        methods["SUMO"] = sumo_method(net, cache.network_path, cal)
+    methods.update(paper_methods(net, a.bc_ckpt, a.lasil_ckpt, a.naive_vae_ckpt,
+                                 ablations=not a.no_ablations))
     cfg = EvalConfig(n_scenes=a.scenes, n_rollouts=a.rollouts, long_s=a.long_seconds)
     results, _ = evaluate_methods(cache, methods, net, "all", [a.seed], cfg)
+    results = {**reused, **results}
     write_results(results, out, f"seed {a.seed} (SYNTHETIC)", True, cfg)
     (out / "raw_results.json").write_text(json.dumps(results))
     return 0
