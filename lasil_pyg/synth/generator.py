@@ -519,6 +519,10 @@ def _period_tracks(rec: dict, p: int, ws: float, we: float, step: float, frame_d
         np.diff(offsets), 1) * 3.6
     phi = float(np.exp(-frame_dt / tau_s)) if tau_s > 0 else 0.0
     noise = _ar1_noise(rng, newt, ~same_prev, P, sigma, phi)
+    # Real drone tracks of a standing vehicle stay put (the tracker holds the box); noise of
+    # full amplitude made stopped vehicles look like moving at ~0.5 m/s (stopped share 0.14
+    # instead of the SUMO truth's 0.25-0.28 on the town). Fade it out below 1 m/s.
+    noise = noise * np.clip(np.maximum(fspeed, 0.0) / 1.0, 0.0, 1.0)[:, None]
     lon, lat = geo.xy_to_lonlat(fx + noise[:, 0], fy + noise[:, 1])
     seg_ids = seg_order
     tracks = PneumaTracks(
