@@ -105,7 +105,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0, budget_min: float = 
     if threads:
         torch.set_num_threads(int(threads))
     from lasil_pyg import synth
-    from lasil_pyg.baselines.cli import calibrate_cache
+    from lasil_pyg.baselines.calibration import calibrate_cache
     from lasil_pyg.data.cache import Cache
     from lasil_pyg.data.prepare import prepare
     from lasil_pyg.evaluate import (

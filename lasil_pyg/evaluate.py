@@ -539,7 +539,7 @@ def run(args: argparse.Namespace) -> int:
                          "paper's rows with --bc / --lasil / --naive-vae")
     methods: dict[str, RolloutFn] = {}
     if args.sumo:
-        from lasil_pyg.baselines.cli import calibrate_cache
+        from lasil_pyg.baselines.calibration import calibrate_cache
 
         cal = calibrate_cache(cache, Path(args.out))
         methods["SUMO"] = sumo_method(net, cache.network_path, cal)

@@ -50,8 +50,8 @@ import lightning.pytorch as pl
 import torch
 from torch_geometric.data import Batch
 
-from lasil_pyg.datamodules.replay import LearnerReplayBuffer
 from lasil_pyg.features import STEP_DT, FeatureLayout
+from lasil_pyg.replay import LearnerReplayBuffer
 
 VARIANTS = ("lasil", "bc", "naive_vae")
 
@@ -139,7 +139,7 @@ class LASILModule(pl.LightningModule):
             projection, LQR smoothing, sampling (else the mean) of the policy's future.
         projection: ``'route'`` (the vehicle's own route corridor, default) or ``'road'``
             (nearest point of any road), see :mod:`lasil_pyg.sim.postprocess`.
-        sim_kwargs: further :class:`~lasil_pyg.sim.SimConfig` fields.
+        sim_kwargs: further :class:`~lasil_pyg.sim_config.SimConfig` fields.
         buffer_capacity: learner scenes kept in :attr:`learner_buffer`.
         learner_batch_size: learner scenes per VAE learner term.
         save_buffer: store the learner buffer in checkpoints (exact resume). Under DDP the
@@ -206,7 +206,7 @@ class LASILModule(pl.LightningModule):
         self.save_hyperparameters()
         from lasil_pyg.models.policy import GaussianPolicy
         from lasil_pyg.scene import SceneConfig
-        from lasil_pyg.sim.simulator import SimConfig
+        from lasil_pyg.sim_config import SimConfig
 
         self.variant = variant
         # The simulator builds its scenes with `scene_cfg`, origin noise included: the policy

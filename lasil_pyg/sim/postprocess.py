@@ -26,7 +26,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-PROJECTIONS = ("route", "road")
+from lasil_pyg.sim_config import PROJECTIONS  # noqa: F401  (re-exported)
 
 _INSET_M = 1e-3  # stay this far inside the corridor boundary (float32 rounding)
 

@@ -48,77 +48,11 @@ from lasil_pyg.roads.surface import RoadSurface
 from lasil_pyg.sim.lqr import LQRSmoother
 from lasil_pyg.sim.policies import Observation, Policy
 from lasil_pyg.sim.postprocess import initial_velocity
+from lasil_pyg.sim_config import SimConfig
 
 REASONS = ("not_removed", "goal", "end_of_route", "end_of_log")
 """Removal reason codes: ``Rollout.removal_code`` indexes this tuple."""
 STAGES = ("scene", "neighbours", "policy", "projection", "lqr", "bookkeeping")
-
-
-@dataclass
-class SimConfig:
-    """Simulator options (the post-processing switches are the paper's ablations).
-
-    Attributes:
-        project: project planned positions onto the road (the "w/o On-road Projection"
-            ablation switches it off).
-        projection: ``'route'`` (the vehicle's own route corridor, default) or ``'road'``
-            (nearest point of any lane or junction; needs a surface), see
-            :mod:`lasil_pyg.sim.postprocess`.
-        corridor_ahead_m / corridor_back_m: extent of the route corridor ahead of / behind
-            the vehicle's route progress (m); planned points beyond it are clamped to its ends.
-        corridor_spacing_m: spacing of the corridor's centre-line points (m).
-        lqr: smooth plans with the LQR (see :mod:`lasil_pyg.sim.lqr`).
-        sample: sample one future per vehicle (False: take the policy's mean).
-        goal_threshold: exit distance to the final recorded position (m).
-        lqr_eta: LQR control weight ``eta_a``.
-        lqr_discretisation: ``'paper'`` (default, see :mod:`lasil_pyg.sim.lqr`) or ``'exact'``.
-        n_plan: planned steps used by the LQR (the policy's future length).
-        stuck_speed: a vehicle slower than this (m/s) ...
-        stuck_after_s: ... for this long is reported stuck.
-        offroad_distance: a vehicle farther than this from the road (m) is off-road.
-        seed: seed of the simulator's random generator.
-        device: torch device of the state and the observation.
-        record_scenes: keep a CPU copy of every step's scene (LASIL learner states).
-        progress_window: at most this many route points ahead of the last progress are
-            searched per step (see :meth:`Simulator._update_progress`).
-        waypoint_spacing: metres between waypoints; None takes the scene config's
-            ``waypoint_spacing`` (or 1 m when it has none).
-        memory_every: sample the process memory every this many steps (0: never).
-    """
-
-    project: bool = True
-    projection: str = "route"
-    corridor_ahead_m: float = 100.0
-    corridor_back_m: float = 10.0
-    corridor_spacing_m: float = 2.0
-    lqr: bool = True
-    sample: bool = True
-    goal_threshold: float = 10.0
-    lqr_eta: float = 1.0
-    lqr_discretisation: str = "paper"
-    n_plan: int = 10
-    stuck_speed: float = 0.1
-    stuck_after_s: float = 60.0
-    offroad_distance: float = 1.5
-    seed: int = 0
-    device: str = "cpu"
-    record_scenes: bool = False
-    progress_window: int = 20
-    waypoint_spacing: float | None = None
-    memory_every: int = 50
-
-    def __post_init__(self) -> None:
-        from lasil_pyg.sim.postprocess import PROJECTIONS
-
-        if self.projection not in PROJECTIONS:
-            raise ValueError(f"SimConfig.projection must be one of {PROJECTIONS}, got "
-                             f"{self.projection!r}")
-        for name in ("corridor_ahead_m", "corridor_spacing_m"):
-            if not float(getattr(self, name)) > 0:
-                raise ValueError(f"SimConfig.{name} must be > 0, got {getattr(self, name)}")
-        if not float(self.corridor_back_m) >= 0:
-            raise ValueError(f"SimConfig.corridor_back_m must be >= 0, got "
-                             f"{self.corridor_back_m}")
 
 
 @dataclass
