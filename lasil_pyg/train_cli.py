@@ -4,6 +4,7 @@ Examples::
 
     lasil-pyg fit --config configs/demo_lasil.yaml --data.cache_dir data/town_cache
     lasil-pyg fit --config configs/lasil.yaml --trainer.max_steps 2000 --logger csv
+    lasil-pyg fit --config configs/lasil.yaml --config configs/no_lqr.yaml  # ablation overlay
     lasil-pyg fit --config configs/demo_lasil.yaml --ckpt_path last        # resume a killed run
     lasil-pyg fit --config configs/demo_bc.yaml --trainer.strategy ddp --trainer.devices 2 \\
         --trainer.accelerator cpu
@@ -16,7 +17,9 @@ Every value of the YAML is overridable on the command line (``--model.hidden 256
 - ``--logger {wandb,csv,tensorboard,none}`` (default ``wandb``, offline unless ``WANDB_MODE``
   says otherwise; ``wandb sync runs/<name>/wandb/offline-run-*`` later). Ignored when
   ``--trainer.logger`` is given explicitly.
-- ``--run_name`` (default: the stem of the first ``--config`` file) and ``--run_root``
+- ``--run_name`` (default: the stem of the last ``--config`` file, so an ablation overlay
+  stacked on its base, ``--config configs/lasil.yaml --config configs/no_lqr.yaml``, runs in
+  ``runs/no_lqr/``) and ``--run_root``
   (default ``runs``): everything of a run goes to ``<run_root>/<run_name>/``: the logger's
   files, ``config.yaml`` (the full resolved config), ``checkpoints/`` (``last.ckpt`` and the
   best one), ``figures/``. Because the checkpoint folder does not depend on a logger
@@ -138,7 +141,7 @@ class LASILCLI(LightningCLI):
         parser.add_argument("--logger", type=str, default="wandb", choices=list(LOGGERS),
                             help="logger when --trainer.logger is not set")
         parser.add_argument("--run_name", type=str | None, default=None,
-                            help="run folder name (default: stem of the first --config)")
+                            help="run folder name (default: stem of the last --config)")
         parser.add_argument("--run_root", type=str, default="runs",
                             help="parent folder of all runs")
         parser.add_argument("--wandb_project", type=str, default="lasil-pyg")
@@ -184,7 +187,7 @@ class LASILCLI(LightningCLI):
         name = cfg.get("run_name")
         if not name:
             configs = cfg.get("config") or []
-            name = Path(str(configs[0])).stem if configs else cfg.model.variant
+            name = Path(str(configs[-1])).stem if configs else cfg.model.variant
         return Path(cfg.get("run_root") or "runs") / name, name
 
     def instantiate_trainer(self, **kwargs):

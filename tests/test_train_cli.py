@@ -14,11 +14,21 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
 from lasil_pyg.datamodules.pneuma import make_toy_cache
 from lasil_pyg.train_cli import main
 
 CONFIGS = sorted((Path(__file__).parents[1] / "configs").glob("*.yaml"))
+OVERLAYS = {"no_lqr.yaml": ("lasil.yaml", "lqr"), "no_projection.yaml": ("lasil.yaml", "project")}
+"""Ablation overlays: name -> (the base config they are stacked on, the model key they switch)."""
+
+
+def config_args(name: str) -> list[str]:
+    """``--config`` arguments of a config, an overlay stacked on its base."""
+    folder = CONFIGS[0].parent
+    base = [str(folder / OVERLAYS[name][0])] if name in OVERLAYS else []
+    return [a for path in [*base, str(folder / name)] for a in ("--config", path)]
 SMALL = ["--data.crop_radius", "30", "--data.max_agents", "8", "--data.batch_size", "2",
          "--model.hidden", "32", "--trainer.enable_progress_bar", "false",
          "--trainer.limit_val_batches", "1"]
@@ -38,14 +48,14 @@ def test_all_configs_present():
 
 @pytest.mark.parametrize("cfg", CONFIGS, ids=lambda p: p.stem)
 def test_print_config(cfg, capsys):
-    assert main(["fit", "--config", str(cfg), "--model.lr", "0.001", "--print_config"]) == 0
+    assert main(["fit", *config_args(cfg.name), "--model.lr", "0.001", "--print_config"]) == 0
     out = capsys.readouterr().out
     assert "variant:" in out and "lr: 0.001" in out and "cache_dir:" in out
 
 
 def test_ablation_switches_in_configs(capsys):
     def printed(name):
-        main(["fit", "--config", str(CONFIGS[0].parent / name), "--print_config"])
+        main(["fit", *config_args(name), "--print_config"])
         return capsys.readouterr().out
 
     assert "project: false" in printed("no_projection.yaml")
@@ -53,6 +63,34 @@ def test_ablation_switches_in_configs(capsys):
     assert "variant: naive_vae" in printed("no_context.yaml")
     assert "variant: bc" in printed("bc.yaml")
     assert "hidden: 512" in printed("lasil.yaml")
+
+
+@pytest.mark.parametrize("overlay", sorted(OVERLAYS))
+def test_ablation_overlay_changes_one_key_of_its_base(overlay, capsys):
+    # `--config lasil.yaml --config no_lqr.yaml` resolves to lasil.yaml with model.lqr false
+    base_name, key = OVERLAYS[overlay]
+    folder = CONFIGS[0].parent
+
+    def resolved(*args):
+        assert main(["fit", *args, "--print_config"]) == 0
+        return yaml.safe_load(capsys.readouterr().out)
+
+    assert yaml.safe_load((folder / overlay).read_text()) == {"model": {key: False}}
+    base = resolved("--config", str(folder / base_name))
+    stacked = resolved(*config_args(overlay))
+    assert base["model"][key] is True and stacked["model"][key] is False
+    assert stacked == {**base, "model": {**base["model"], key: False}}
+    assert stacked == resolved("--config", str(folder / base_name), f"--model.{key}", "false")
+
+
+def test_stacked_configs_run_in_the_folder_of_the_last(tmp_path):
+    from lasil_pyg.train_cli import LASILCLI
+
+    cli = LASILCLI.__new__(LASILCLI)
+    cli.subcommand = None
+    cli.config = {"config": [Path("configs/lasil.yaml"), Path("configs/no_lqr.yaml")],
+                  "run_root": str(tmp_path)}
+    assert cli._run_dir() == (tmp_path / "no_lqr", "no_lqr")
 
 
 def test_bad_arguments_and_inputs(cache_dir, tmp_path, capsys):
