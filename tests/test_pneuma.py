@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from lasil_pyg.data.pneuma import (
     HEADER,
@@ -19,6 +21,11 @@ from lasil_pyg.data.pneuma import (
 )
 
 HEAD = "; ".join(HEADER) + "\n"
+
+
+def _read_numbers(path, strict=True):
+    """Parser tests with arbitrary numbers: no range checks, no splits at time gaps."""
+    return read_pneuma_csv(path, strict=strict, max_gap=None, check_ranges=False)
 
 
 def _random_tracks(n=7, seed=0) -> PneumaTracks:
@@ -265,7 +272,7 @@ def test_fast_path_bit_identical_to_exact_parser(tmp_path, monkeypatch):
         f = tmp_path / f"fast{len(eol)}.csv"
         f.write_bytes((HEAD.rstrip("\n") + eol + eol.join(body) + eol).encode())
         slow.clear()
-        tr = read_pneuma_csv(f)
+        tr = _read_numbers(f)
         assert 0 < len(slow) < 39  # both paths used (lines with 1e3 or 17 digits: exact)
         assert len(tr) == 39 and tr.errors == []
         _assert_bits_equal(tr, _exact_frames(f))
@@ -396,11 +403,11 @@ def test_canonical_odd_field_same_as_exact(tmp_path, monkeypatch, field):
         expect = None
     if expect is None:
         with pytest.raises(ValueError, match=r"o\.csv:3: "):
-            read_pneuma_csv(f)
-        assert list(read_pneuma_csv(f, strict=False).track_id) == [1, 2]
+            _read_numbers(f)
+        assert list(_read_numbers(f, strict=False).track_id) == [1, 2]
         assert seen["taken"] <= 2 * 2  # the odd line was never taken
         return
-    tr = read_pneuma_csv(f)
+    tr = _read_numbers(f)
     _assert_bits_equal(tr, _exact_frames(f))
     canonical = field in ("-0.0000", "007.50", "9.")
     assert seen["left"] == (0 if canonical else 1)
@@ -421,7 +428,7 @@ def test_canonical_dots_close_together_and_long_lines(tmp_path, monkeypatch):
     text = "\n".join(body[:2] + [short + "; "] + body[2:] + [short.replace("7; Taxi", "8; Bus")
                                                              + ";"]) + "\n"
     f.write_text(text)
-    tr = read_pneuma_csv(f)
+    tr = _read_numbers(f)
     assert list(tr.track_id) == [3, 7, 6, 9, 8]
     _assert_bits_equal(tr, _exact_frames(f))
     assert seen == {"taken": 5, "left": 0}
@@ -479,3 +486,296 @@ def test_group_dots_near_end_same_as_padded():
     assert np.array_equal(got[0], ref[0] - 8)
     assert np.array_equal(got[1].view(np.int64), ref[1].view(np.int64))
     assert np.array_equal(got[2], ref[2]) and got[2].sum() == 80  # last field: no ';' after
+
+
+# ------------------------------------------------------------ value ranges, gaps, decoding
+
+PERIOD_NAME = "20181024_d1_0830_0900.csv"  # 1800 s (+ PERIOD_SLACK_S)
+
+
+def _set(frames, frame, col, value):
+    out = list(frames)
+    out[6 * frame + col] = value
+    return out
+
+
+RANGE_LINES = {  # reason: (bad line 3 of a file named PERIOD_NAME, field named)
+    "lat_range": (_line(9, "Car", _set(_frames(3), 1, 0, 95.5)), r"field 11 \(lat \(frame 2\)\)"),
+    "lon_range": (_line(9, "Car", _set(_frames(3), 2, 1, -180.25)),
+                  r"field 18 \(lon \(frame 3\)\): longitude"),
+    "speed_range": (_line(9, "Car", _set(_frames(3), 0, 2, 250.0)),
+                    r"field 7 \(speed \(frame 1\)\): speed 250.0 km/h outside 0..200"),
+    "speed_range ": (_line(9, "Car", _set(_frames(3), 2, 2, -0.5)), r"field 19 \(speed"),
+    "time_range": (_line(9, "Car", _frames(3, t0=-0.08)),
+                   r"field 10 \(time \(frame 1\)\): negative time -0.08"),
+    "time_range ": (_line(9, "Car", _frames(3, t0=1802.0)),
+                    r"field 16 \(time \(frame 2\)\): time 1802.04 s after 1802 s .*1800 s period"),
+    "avg_speed_range": ("9; Car; 12.5; 300.5; " + "; ".join(map(str, _frames(2))) + "\n",
+                        r"field 4 \(avg_speed\)"),
+    "traveled_d_range": ("9; Car; -1.5; 30.1; " + "; ".join(map(str, _frames(2))) + "\n",
+                         r"field 3 \(traveled_d\): negative distance"),
+    "track_id_range": (_line(2**63, "Car", _frames(2)), r"field 1 \(track_id\): track id 9223"),
+    "track_id_range ": (_line(-3, "Car", _frames(2)), r"field 1 \(track_id\): track id -3"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(RANGE_LINES))
+@pytest.mark.parametrize("sep", ["; ", ";"])  # canonical decoder / the other tiers
+def test_range_errors_named_strict_and_counted(tmp_path, case, sep):
+    bad, needle = RANGE_LINES[case]
+    f = tmp_path / PERIOD_NAME
+    text = HEAD + _line(1, "Car", _frames(3)) + bad + _line(2, "Bus", _frames(2, t0=1799.0))
+    f.write_text(text.replace("; ", sep))
+    with pytest.raises(ValueError, match=rf"{PERIOD_NAME}:3: {needle}"):
+        read_pneuma_csv(f)
+    tr = read_pneuma_csv(f, strict=False)
+    assert list(tr.track_id) == [1, 2]
+    assert tr.skipped == {case.strip(): 1} and len(tr.errors) == 1
+    assert tr.errors[0].startswith(f"{f}:3: field ")
+
+
+def test_time_bound_from_file_name(tmp_path):
+    ok = HEAD + _line(1, "Car", _frames(2, t0=1801.9))
+    late = HEAD + _line(1, "Car", _frames(2, t0=1802.0))
+    (tmp_path / PERIOD_NAME).write_text(ok)
+    assert read_pneuma_csv(tmp_path / PERIOD_NAME).time.max() == 1801.94
+    (tmp_path / PERIOD_NAME).write_text(late)
+    with pytest.raises(ValueError, match="after 1802 s"):
+        read_pneuma_csv(tmp_path / PERIOD_NAME)
+    short = tmp_path / "20181024_d1_0830_0845.csv"  # 900 s
+    short.write_text(HEAD + _line(1, "Car", _frames(2, t0=950.0)))
+    with pytest.raises(ValueError, match="after 902 s .*900 s period"):
+        read_pneuma_csv(short)
+    other = tmp_path / "any_name.csv"  # no period: only the one-day bound
+    other.write_text(late)
+    assert len(read_pneuma_csv(other)) == 1
+    other.write_text(HEAD + _line(1, "Car", ["37.9", "23.7", "1.0", "0", "0", "1e300"]))
+    with pytest.raises(ValueError, match=r"any_name\.csv:2: .*time 1e\+300 s after 86400"):
+        read_pneuma_csv(other)
+
+
+def test_range_checks_off(tmp_path):
+    f = tmp_path / PERIOD_NAME
+    f.write_text(HEAD + RANGE_LINES["speed_range"][0] + RANGE_LINES["time_range "][0]
+                 .replace("9;", "8;", 1))
+    tr = read_pneuma_csv(f, check_ranges=False)
+    assert len(tr) == 2 and tr.speed.max() == 250.0
+    with pytest.raises(ValueError, match="track id"):  # ids must fit int64 anyway
+        (tmp_path / "i.csv").write_text(HEAD + RANGE_LINES["track_id_range"][0])
+        read_pneuma_csv(tmp_path / "i.csv", check_ranges=False)
+
+
+def test_strict_raises_first_bad_line_in_file_order(tmp_path):
+    f = tmp_path / PERIOD_NAME
+    rng_bad, syn_bad = RANGE_LINES["lat_range"][0], BAD_LINES["non_numeric"][0]
+    f.write_text(HEAD + _line(1, "Car", _frames(2)) + rng_bad + syn_bad.replace("9;", "8;"))
+    with pytest.raises(ValueError, match=":3: .*lat"):
+        read_pneuma_csv(f)
+    f.write_text(HEAD + _line(1, "Car", _frames(2)) + syn_bad + rng_bad.replace("9;", "8;"))
+    with pytest.raises(ValueError, match=":3: .*speed"):
+        read_pneuma_csv(f)
+    tr = read_pneuma_csv(f, strict=False)
+    assert tr.skipped == {"non_numeric": 1, "lat_range": 1} and list(tr.track_id) == [1]
+
+
+def test_range_error_in_large_canonical_file_same_as_exact(tmp_path, monkeypatch):
+    """The vectorised column check flags the same line and message as the exact parser."""
+    import lasil_pyg.data.pneuma as pn
+
+    monkeypatch.setattr(pn, "_CHUNK_BYTES", 900)  # many line groups
+    tr = _random_tracks(40, seed=11)
+    tr.speed[int(tr.offsets[17]) + 2] = 201.0
+    tr.lat[int(tr.offsets[30])] = -91.0
+    f = write_pneuma_csv(tmp_path / PERIOD_NAME, tr)
+    g = tmp_path / "exact" / PERIOD_NAME
+    g.parent.mkdir()
+    g.write_text(f.read_text().replace("; ", ";"))  # no canonical line
+    for path in (f, g):
+        with pytest.raises(ValueError, match=r":19: field \d+ \(speed \(frame 3\)\): speed 201"):
+            read_pneuma_csv(path)
+        got = read_pneuma_csv(path, strict=False)
+        assert got.skipped == {"speed_range": 1, "lat_range": 1}
+        assert [e.split(": ", 1)[1] for e in got.errors] == [
+            "field 19 (speed (frame 3)): speed 201.0 km/h outside 0..200 km/h",
+            "field 5 (lat (frame 1)): latitude -91.0 outside -90..90 degrees"]
+        assert got.equals(PneumaTracks(**_rounded(tr, 17, 30)))
+
+
+def _rounded(tr, *drop):
+    """What the reader gives for ``tr`` written with the default decimals, minus ``drop``."""
+    keep = np.isin(np.arange(len(tr)), drop, invert=True)
+    sub = tr.select(keep)
+    d = {"lat": 6, "lon": 6, "speed": 4, "lon_acc": 4, "lat_acc": 4, "time": 2}
+    out = {n: getattr(sub, n) for n in ("track_id", "vtype", "offsets")}
+    out["traveled_d"] = np.array([float(f"{v:.2f}") for v in sub.traveled_d])
+    out["avg_speed"] = np.array([float(f"{v:.6f}") for v in sub.avg_speed])
+    for n, k in d.items():
+        out[n] = np.array([float(f"{v:.{k}f}") for v in getattr(sub, n)])
+    return out
+
+
+def test_time_gap_splits_track(tmp_path):
+    f = tmp_path / PERIOD_NAME
+    gap = _frames(3, t0=10.0) + _frames(2, t0=11.2) + _frames(4, t0=20.0)  # 1.12 s, 8.8 s
+    f.write_text(HEAD + _line(5, "Car", _frames(3)) + _line(7, "Taxi", gap)
+                 + _line(3, "Bus", _frames(26, t0=30.0)))  # steps of exactly 1 s are no gap
+    tr = read_pneuma_csv(f)
+    assert list(tr.track_id) == [5, 7, 8, 9, 3] and list(tr.raw_id) == [5, 7, 7, 7, 3]
+    assert list(tr.lengths) == [3, 3, 2, 4, 26] and tr.gap_splits == 2
+    assert list(tr.vtype) == [0, 1, 1, 1, 3] and tr.skipped == {}
+    assert tr.time[6:8].tolist() == [11.2, 11.24]
+    # no grid point is interpolated inside a gap
+    _, steps, _ = resample_tracks(tr.offsets, tr.time, tr.lat, dt=0.4)
+    t = steps * 0.4
+    assert not ((t > 10.09) & (t < 11.19)).any() and not ((t > 11.25) & (t < 19.99)).any()
+    # one line per piece when written: reading it back splits nothing and changes nothing
+    (tmp_path / "w").mkdir()
+    g = write_pneuma_csv(tmp_path / "w" / PERIOD_NAME, tr)
+    back = read_pneuma_csv(g)
+    assert back.equals(tr) and back.gap_splits == 0 and list(back.raw_id) == list(back.track_id)
+    one = read_pneuma_csv(f, max_gap=None)
+    assert list(one.track_id) == [5, 7, 3] and one.gap_splits == 0
+    assert read_pneuma_csv(f, max_gap=10.0).gap_splits == 0
+    sub = tr.select([1, 2])
+    assert list(sub.raw_id) == [7, 7] and list(sub.track_id) == [7, 8]
+
+
+def test_resampling_refuses_huge_grids():
+    with pytest.raises(ValueError, match="grid points"):
+        resample_tracks(np.array([0, 2]), np.array([0.0, 1e9]), np.zeros(2))
+    with pytest.raises(ValueError, match="grid points"):
+        resample_track(np.array([0.0, 1e9]), np.zeros(2), np.zeros(2))
+    with pytest.raises(ValueError, match="finite"):
+        resample_tracks(np.array([0, 1]), np.array([1e300]), np.zeros(1))
+    with pytest.raises(ValueError, match="finite"):
+        resample_tracks(np.array([0, 2]), np.array([0.0, np.nan]), np.zeros(2))
+
+
+def test_decode_errors_name_file_and_line(tmp_path):
+    f = tmp_path / PERIOD_NAME
+    body = (HEAD + _line(1, "Car", _frames(2))).encode() + b"2; Car\xff\xfe; 1; 2; " \
+        + "; ".join(map(str, _frames(1))).encode() + b"\n" + _line(3, "Bus", _frames(2)).encode()
+    f.write_bytes(body)
+    with pytest.raises(ValueError, match=rf"{PERIOD_NAME}:3: not UTF-8 text: byte 0xff at "
+                                         "character 7"):
+        read_pneuma_csv(f)
+    tr = read_pneuma_csv(f, strict=False)
+    assert list(tr.track_id) == [1, 3] and tr.skipped == {"not_utf8": 1}
+    assert tr.errors[0].startswith(f"{f}:3: not UTF-8")
+    # line numbers as str.splitlines counts them, also after form feeds and '\r' breaks
+    f.write_bytes(HEAD.encode() + b"\x0c\r" + _line(1, "Car", _frames(2)).encode() + b"\x80\n")
+    assert (HEAD + "\x0c\r" + _line(1, "Car", _frames(2)) + "X\n").splitlines()[4] == "X"
+    with pytest.raises(ValueError, match=rf"{PERIOD_NAME}:5: not UTF-8"):
+        read_pneuma_csv(f)
+    # a binary file: its first line is no header, named as such in both modes
+    g = tmp_path / "blob.csv"
+    g.write_bytes(bytes(range(256)) * 40)
+    for strict in (True, False):
+        with pytest.raises(ValueError, match=r"blob\.csv:1: "):
+            read_pneuma_csv(g, strict=strict)
+
+
+# bounds as the README states them (lat, lon, speed km/h; time of a 1800 s period + 2 s)
+_BAD_VALUES = {0: [-90.5, 90.000001, 123.5], 1: [-180.5, 180.25, 999.0],
+               2: [-0.0001, 200.0001, 5000.0]}
+_RANGE_REASON = {0: "lat_range", 1: "lon_range", 2: "speed_range", 5: "time_range"}
+
+
+@st.composite
+def _raw_files(draw):
+    """Tracks in hundredths of a second (exact), some values out of range, some time gaps."""
+    n = draw(st.integers(1, 7))
+    lines = []
+    for i in range(n):
+        k = draw(st.integers(1, 10))
+        start = draw(st.sampled_from([0, 4, 100, 179800, 179900, -8]))
+        steps = draw(st.lists(st.sampled_from([4, 4, 4, 100, 101, 250]), min_size=k - 1,
+                              max_size=k - 1))
+        h = np.concatenate([[start], start + np.cumsum(steps, dtype=np.int64)]).astype(int)
+        rows = [[37.98 + 0.000001 * j, 23.73, 10.5, 0.1, -0.2, hj / 100]
+                for j, hj in enumerate(h.tolist())]
+        for _ in range(draw(st.integers(0, 2)) if draw(st.booleans()) else 0):
+            f, c = draw(st.integers(0, k - 1)), draw(st.sampled_from([0, 1, 2]))
+            rows[f][c] = draw(st.sampled_from(_BAD_VALUES[c]))
+        lines.append((10 + 3 * i, rows, h))
+    return lines
+
+
+def _expected(lines, period_hi=180200):
+    """Reference model: (reason or None per line, pieces [(raw id, [row indices])])."""
+    reasons, pieces = [], []
+    for tid, rows, h in lines:
+        reason = None
+        for j, r in enumerate(rows):
+            for c in range(6):
+                if c == 5:
+                    bad = not 0 <= h[j] <= period_hi
+                elif c in _BAD_VALUES:
+                    bad = not {0: -90 <= r[0] <= 90, 1: -180 <= r[1] <= 180,
+                               2: 0 <= r[2] <= 200}[c]
+                else:
+                    bad = False
+                if bad and reason is None:
+                    reason = _RANGE_REASON[c]
+        reasons.append(reason)
+        if reason is None:
+            cuts = [0] + [j for j in range(1, len(h)) if h[j] - h[j - 1] > 100] + [len(h)]
+            pieces += [(tid, list(range(a, b))) for a, b in zip(cuts[:-1], cuts[1:])]
+    return reasons, pieces
+
+
+@settings(max_examples=60, deadline=None)
+@given(lines=_raw_files(), canonical=st.booleans())
+def test_ranges_and_gaps_property(tmp_path_factory, lines, canonical):
+    d = tmp_path_factory.mktemp("prop")
+    f = d / PERIOD_NAME
+    sep = "; " if canonical else ";"
+    body = "".join(sep.join([str(tid), "Car", "1.5", "20.0"]
+                            + [f"{v:.6f}" if c < 3 else f"{v:.2f}" if c == 5 else f"{v:.4f}"
+                               for r in rows for c, v in enumerate(r)]) + sep + "\n"
+                   for tid, rows, _ in lines)
+    f.write_text(HEAD + body)
+    reasons, pieces = _expected(lines)
+    first_bad = next((i for i, r in enumerate(reasons) if r), None)
+    if first_bad is not None:
+        with pytest.raises(ValueError, match=rf"{PERIOD_NAME}:{first_bad + 2}: field \d+ \("):
+            read_pneuma_csv(f)
+    tr = read_pneuma_csv(f, strict=False)
+    counts: dict = {}
+    for r in reasons:
+        if r:
+            counts[r] = counts.get(r, 0) + 1
+    assert tr.skipped == counts and len(tr.errors) == sum(counts.values())
+    assert list(tr.raw_id) == [tid for tid, _ in pieces]
+    assert len(set(tr.track_id.tolist())) == len(tr)  # split pieces get distinct ids
+    assert tr.gap_splits == len(pieces) - len({tid for tid, _ in pieces})
+    rows_of = {tid: (rows, h) for tid, rows, h in lines}
+    for i, (tid, idx) in enumerate(pieces):
+        rows, h = rows_of[tid]
+        got = tr.track(i)
+        assert got["time"].tolist() == [h[j] / 100 for j in idx]
+        assert got["speed"].tolist() == [float(f"{rows[j][2]:.6f}") for j in idx]
+        if len(idx) > 1:
+            assert np.diff(got["time"]).max() <= 1.0 + 1e-9
+    # resampling the pieces never spans a gap: grid counts bounded by the points
+    g_off, _, _ = resample_tracks(tr.offsets, tr.time, tr.lat, dt=0.4)
+    assert (np.diff(g_off) <= tr.lengths * 3 + 1).all()
+
+
+@settings(max_examples=40, deadline=None)
+@given(blob=st.binary(max_size=400), where=st.integers(0, 3))
+def test_garbage_bytes_only_value_errors(tmp_path_factory, blob, where):
+    """Arbitrary bytes anywhere: a named ValueError or a clean read, never anything else."""
+    d = tmp_path_factory.mktemp("junk")
+    f = d / PERIOD_NAME
+    good = (HEAD + _line(1, "Car", _frames(3)) + _line(2, "Bus", _frames(2))).encode()
+    cut = [0, len(HEAD), len(HEAD) + 20, len(good)][where]
+    f.write_bytes(good[:cut] + blob + good[cut:])
+    for strict in (True, False):
+        try:
+            tr = read_pneuma_csv(f, strict=strict)
+        except ValueError as err:
+            assert str(err).startswith(f"{f}:"), err
+        else:
+            assert len(tr.errors) == sum(v for k, v in tr.skipped.items()
+                                         if k not in ("pedestrian", "bicycle"))

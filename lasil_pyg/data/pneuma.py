@@ -25,6 +25,20 @@ Reading rules (:func:`read_pneuma_csv`):
   track id. With ``strict=False`` such a line is skipped instead, counted in
   ``skipped[reason]`` and its message kept in ``errors``; a wrong header always raises.
   Blank lines carry no data and are ignored.
+- Values must lie in the ranges the format implies (reasons ``<field>_range``, same
+  strict/non-strict handling and ``FILE:LINE: field F (name): ...`` messages): lat in
+  -90..90, lon in -180..180, speed and avg_speed in 0..:data:`MAX_SPEED_KMH` (200 km/h),
+  traveled_d >= 0, track id in 0..2**63-1 (int64); times >= 0 and at most the period the
+  file name gives plus :data:`PERIOD_SLACK_S` (``20181024_d1_0830_0900.csv``: 1800 + 2 s),
+  or :data:`MAX_TIME_S` (a day) for a file not named like a recording. Accelerations must
+  only be finite. ``check_ranges=False`` turns this off (track ids must fit int64 anyway).
+- A time step of more than ``max_gap`` (:data:`MAX_GAP_S`, 1 s) inside a line means the
+  vehicle was not tracked in between: the track is split there (:func:`split_time_gaps`),
+  so resampling never interpolates across the gap. The first piece keeps the track id, later
+  pieces get ``max(track ids of the file) + 1, + 2, ...`` in file order; ``raw_id`` keeps the
+  line's id and ``gap_splits`` counts the splits.
+- Bytes that are not UTF-8 raise ``FILE:LINE: not UTF-8 text: byte 0x.. at character C``
+  (reason ``not_utf8`` when not strict; on the first line, always raised).
 - Numbers are parsed exactly (correctly rounded to float64, no truncation of times).
 
 Speed: a plain-ASCII file is read through a memory map by vectorised decoders, a
@@ -103,6 +117,11 @@ class PneumaTracks:
     (degrees), ``speed`` (km/h), ``lon_acc``, ``lat_acc`` (m/s^2), ``time`` (s since the file
     start). ``skipped``: reason -> number of lines skipped; ``errors``: ``"file:line: message"``
     of every line skipped for being malformed (non-strict reading); ``source``: file read.
+    ``raw_id`` [V] int64: the track id on the raw line each track comes from (equal to
+    ``track_id`` except for the later pieces of a track split at a time gap, see
+    :func:`split_time_gaps`; default ``track_id``); ``gap_splits``: number of such splits.
+    ``raw_id``, ``gap_splits``, ``skipped``, ``errors`` and ``source`` are provenance, not
+    compared by :meth:`equals`.
     """
 
     track_id: np.ndarray
@@ -119,9 +138,13 @@ class PneumaTracks:
     skipped: dict[str, int] = field(default_factory=dict)
     errors: list[str] = field(default_factory=list)
     source: str = ""
+    raw_id: np.ndarray | None = None
+    gap_splits: int = 0
 
     def __post_init__(self) -> None:
         self.track_id = np.asarray(self.track_id, dtype=np.int64)
+        self.raw_id = self.track_id.copy() if self.raw_id is None else \
+            np.asarray(self.raw_id, dtype=np.int64)
         self.vtype = np.asarray(self.vtype, dtype=np.int8)
         self.traveled_d = np.asarray(self.traveled_d, dtype=np.float64)
         self.avg_speed = np.asarray(self.avg_speed, dtype=np.float64)
@@ -131,7 +154,7 @@ class PneumaTracks:
         v, p = len(self.track_id), len(self.time)
         if len(self.offsets) != v + 1 or self.offsets[0] != 0 or self.offsets[-1] != p:
             raise ValueError(f"PneumaTracks: offsets must have {v + 1} entries from 0 to {p}")
-        for name in ("vtype", "traveled_d", "avg_speed"):
+        for name in ("vtype", "traveled_d", "avg_speed", "raw_id"):
             if len(getattr(self, name)) != v:
                 raise ValueError(f"PneumaTracks: {name} must have {v} entries")
         for name in POINT_FIELDS:
@@ -179,6 +202,7 @@ class PneumaTracks:
             traveled_d=self.traveled_d[idx], avg_speed=self.avg_speed[idx], offsets=offsets,
             **{name: getattr(self, name)[pidx] for name in POINT_FIELDS},
             skipped=dict(self.skipped), errors=list(self.errors), source=self.source,
+            raw_id=self.raw_id[idx], gap_splits=self.gap_splits,
         )
 
     def equals(self, other: PneumaTracks) -> bool:
@@ -315,6 +339,173 @@ def _check_header(line: str, where: str) -> None:
                                  f" (a raw pNEUMA header is '{'; '.join(HEADER)}')")
         raise ValueError(f"{where}:1: header has {len(cols)} columns, expected {len(HEADER)}: "
                          f"'{'; '.join(HEADER)}'")
+
+
+# ------------------------------------------------------------------- value ranges
+#
+# What the format implies about the values of a line that parsed (checked in both modes,
+# after the syntax): frame fields lat in -90..90, lon in -180..180 (WGS84 degrees), speed in
+# 0..MAX_SPEED_KMH; time >= 0 and at most the recording period the file name gives (plus
+# PERIOD_SLACK_S), or MAX_TIME_S for a file not named like a recording; accelerations only
+# finite. Fixed fields: track id in 0..MAX_TRACK_ID (it must fit the int64 column),
+# traveled_d >= 0, avg_speed in 0..MAX_SPEED_KMH. The canonical decoder's output columns are
+# checked at once with min/max reductions (the common case: nothing out of range, a few
+# passes over memory); only when something is out of range is the mask computed, and the
+# lines it hits are named by the exact per-line check (:func:`_range_error`), the same
+# predicate that checks lines decoded by the other tiers.
+
+MAX_SPEED_KMH = 200.0
+"""Highest plausible speed (km/h) of a frame (``speed``) or a track (``avg_speed``)."""
+
+MAX_TRACK_ID = 2**63 - 1
+"""Largest track id (ids are non-negative and must fit int64)."""
+
+PERIOD_SLACK_S = 2.0
+"""Times may exceed the period of the file name (e.g. 1800 s for ``..._0830_0900``) by this."""
+
+MAX_TIME_S = 86400.0
+"""Upper bound of times in a file not named like a recording (no recording is a day long)."""
+
+MAX_GAP_S = 1.0
+"""A time step above this between consecutive frames of a line splits the track there."""
+
+_GAP_EPS = 1e-6  # s: a step of exactly max_gap in decimals (e.g. 12.34 - 11.34) is no gap
+
+_RANGE_ROWS = (0, 1, 2, 5)  # lat, lon, speed, time (accelerations: finite only)
+
+
+def period_seconds(path: str | Path) -> float | None:
+    """Length (s) of the recording period a pNEUMA file name gives, ``None`` if not named so.
+
+    ``20181024_d1_0830_0900.csv`` -> 1800.0.
+    """
+    try:
+        name = parse_pneuma_filename(path)
+    except ValueError:
+        return None
+    minutes = [int(t[:2]) * 60 + int(t[2:]) for t in (name.start, name.end)]
+    return 60.0 * (minutes[1] - minutes[0])
+
+
+class _Limits:
+    """Bounds of the frame fields for one file (see the comment above)."""
+
+    def __init__(self, path: Path):
+        period = period_seconds(path)
+        if period is None:
+            self.t_hi = MAX_TIME_S
+            self.t_note = f"the {MAX_TIME_S:g} s bound of a file not named like a recording"
+        else:
+            self.t_hi = period + PERIOD_SLACK_S
+            self.t_note = (f"the {period:g} s period of the file name + {PERIOD_SLACK_S:g} s")
+        self.lo = np.array([-90.0, -180.0, 0.0, -np.inf, -np.inf, 0.0])
+        self.hi = np.array([90.0, 180.0, MAX_SPEED_KMH, np.inf, np.inf, self.t_hi])
+
+    def bad_frames(self, cols: np.ndarray) -> np.ndarray:
+        """[6, n] frame columns -> indices of the frames with a value out of range."""
+        n = cols.shape[1]
+        lo, hi = self.lo, self.hi
+        if n == 0 or all(bool(cols[r].min() >= lo[r]) and bool(cols[r].max() <= hi[r])
+                         for r in _RANGE_ROWS):
+            return np.empty(0, dtype=np.int64)
+        bad = np.zeros(n, dtype=np.bool_)
+        for r in _RANGE_ROWS:
+            x = cols[r]
+            bad |= ~((x >= lo[r]) & (x <= hi[r]))
+        return np.flatnonzero(bad)
+
+    def line_error(self, frames: np.ndarray) -> _LineError | None:
+        """[F, 6] frames of one line -> the error of its first value out of range, or None."""
+        ok = (frames >= self.lo) & (frames <= self.hi)
+        if ok.all():
+            return None
+        g, c = divmod(int(np.argmin(ok.ravel())), 6)
+        k = 4 + 6 * g + c
+        v = float(frames[g, c])
+        name = POINT_FIELDS[c]
+        if c == 5:
+            what = f"negative time {v!r} s" if not v >= 0 else \
+                f"time {v!r} s after {self.t_hi:g} s ({self.t_note})"
+        elif c == 2:
+            what = f"speed {v!r} km/h outside 0..{MAX_SPEED_KMH:g} km/h"
+        else:
+            what = (f"{'latitude' if c == 0 else 'longitude'} {v!r} outside "
+                    f"{self.lo[c]:g}..{self.hi[c]:g} degrees")
+        return _LineError(f"{name}_range", f"field {k + 1} ({_column_name(k)}): {what}")
+
+
+def _fixed_range_error(tid: int, dist: float, avg: float,
+                       plausible: bool = True) -> _LineError | None:
+    """Range error of the fixed fields 1, 3, 4 (see the comment above), or None.
+
+    The track id is always checked (it must fit the int64 column); the others only if
+    ``plausible``.
+    """
+    if not 0 <= tid <= MAX_TRACK_ID:
+        return _LineError("track_id_range", f"field 1 (track_id): track id {tid} outside "
+                          f"0..{MAX_TRACK_ID} (int64)")
+    if not plausible:
+        return None
+    if not dist >= 0:
+        return _LineError("traveled_d_range",
+                          f"field 3 (traveled_d): negative distance {dist!r} m")
+    if not 0 <= avg <= MAX_SPEED_KMH:
+        return _LineError("avg_speed_range", f"field 4 (avg_speed): {avg!r} km/h outside "
+                          f"0..{MAX_SPEED_KMH:g} km/h")
+    return None
+
+
+def _flag_blocks(store: _FrameStore, entries: list, limits: _Limits) -> set[int]:
+    """Starts of the canonical blocks in ``store`` with a frame out of range (vectorised)."""
+    bad = limits.bad_frames(store.out[:, :store.at])
+    if len(bad) == 0:
+        return set()
+    starts = np.array([e[1][4].start for e in entries
+                       if e[1] is not None and isinstance(e[1][4], _Block)], dtype=np.int64)
+    hit = np.unique(np.searchsorted(starts, bad, side="right") - 1)
+    return set(starts[hit].tolist())
+
+
+def split_time_gaps(tracks: PneumaTracks, max_gap: float = MAX_GAP_S) -> PneumaTracks:
+    """Split every track where consecutive frames are more than ``max_gap`` s apart (+ 1 us).
+
+    A gap means the vehicle was not tracked in between; the pieces become separate tracks,
+    so no resampling interpolates across the gap. The first piece keeps the track id; the
+    later pieces get new ids above every id of the file, ``max(track_id) + 1, + 2, ...`` in
+    file order, and ``raw_id`` keeps the id of the raw line. ``gap_splits`` counts the
+    splits; the pieces keep the line's type, ``traveled_d`` and ``avg_speed`` (those of the
+    whole track). Returns ``tracks`` itself when there is no gap. Vectorised (a few passes over the
+    time column); the point arrays are shared, only the per-track arrays are rebuilt.
+    """
+    off, t = tracks.offsets, tracks.time
+    if len(t) < 2:
+        return tracks
+    d = np.diff(t)
+    inner = off[1:-1]
+    d[inner[(inner > 0) & (inner < len(t))] - 1] = 0.0  # steps between two tracks: no gaps
+    limit = max_gap + _GAP_EPS
+    if not bool(d.max() > limit):  # also False for a NaN (no gap can be told there)
+        return tracks
+    cut = np.flatnonzero(d > limit) + 1  # first point of each later piece
+    n_cut = np.bincount(np.searchsorted(off, cut, side="right") - 1, minlength=len(tracks))
+    new_off = np.sort(np.concatenate([off, cut]))  # cuts are inside tracks: no ties with off
+    owner = np.repeat(np.arange(len(tracks)), 1 + n_cut)
+    first = np.ones(len(owner), dtype=np.bool_)
+    first[1:] = owner[1:] != owner[:-1]
+    n_new = len(cut)
+    top = int(tracks.track_id.max())
+    if top + n_new > MAX_TRACK_ID:
+        raise ValueError(f"{tracks.source}: {n_new} pieces of tracks split at time gaps need "
+                         f"new ids above {top}, past int64")
+    ids = tracks.track_id[owner]
+    ids[~first] = top + 1 + np.arange(n_new, dtype=np.int64)
+    return PneumaTracks(
+        track_id=ids, vtype=tracks.vtype[owner], traveled_d=tracks.traveled_d[owner],
+        avg_speed=tracks.avg_speed[owner], offsets=new_off,
+        **{name: getattr(tracks, name) for name in POINT_FIELDS},
+        skipped=tracks.skipped, errors=tracks.errors, source=tracks.source,
+        raw_id=tracks.raw_id[owner], gap_splits=tracks.gap_splits + n_new,
+    )
 
 
 # ------------------------------------------------------------- fast numeric decoding
@@ -823,6 +1014,42 @@ def _byte_entries(data, buf: np.ndarray, start: int, end: int, where: str,
     return entries
 
 
+_SURROGATE = re.compile("[\udc80-\udcff]")  # bytes that were not UTF-8 (surrogateescape)
+
+
+def _text_lines(path: Path) -> tuple[list[str], bool]:
+    """Lines of a file as ``str.splitlines`` gives them, and whether some were not UTF-8.
+
+    Invalid UTF-8 is decoded with ``surrogateescape`` (each bad byte one lone surrogate, so
+    the line is named by :func:`_not_utf8`), line by line: only the lines with such bytes
+    take the wider string form, never the whole file.
+    """
+    with open(path, "rb") as fh:
+        raw = fh.read()
+    try:
+        return raw.decode("utf-8").splitlines(), False
+    except UnicodeDecodeError:
+        pass
+    # '\n' always ends a line and splitlines is local, so splitting the bytes on it first and
+    # each piece (with its '\n') after gives the lines of the whole text.
+    pieces = raw.split(b"\n")
+    del raw
+    lines: list[str] = []
+    last = len(pieces) - 1
+    for i, piece in enumerate(pieces):
+        text = piece.decode("utf-8", errors="surrogateescape")
+        lines.extend((text if i == last else text + "\n").splitlines())
+    return lines, True
+
+
+def _not_utf8(line: str) -> str:
+    m = _SURROGATE.search(line)
+    col = m.start() + 1 if m else 0
+    byte = ord(m.group()) - 0xDC00 if m else 0
+    return (f"not UTF-8 text: byte 0x{byte:02x} at character {col} (a raw pNEUMA file is "
+            "plain text; binary or otherwise encoded?)")
+
+
 def _close(data: object) -> None:
     """Close a memory map now if nothing views it any more (else it closes when collected)."""
     close = getattr(data, "close", None)
@@ -885,7 +1112,8 @@ class _FrameStore:
         return out
 
 
-def read_pneuma_csv(path: str | Path, strict: bool = True) -> PneumaTracks:
+def read_pneuma_csv(path: str | Path, strict: bool = True, max_gap: float | None = MAX_GAP_S,
+                    check_ranges: bool = True) -> PneumaTracks:
     """Read one raw pNEUMA file (see the module docstring for the rules).
 
     Plain-ASCII files go through vectorised decoders: canonical lines (``"; "`` separators,
@@ -897,6 +1125,11 @@ def read_pneuma_csv(path: str | Path, strict: bool = True) -> PneumaTracks:
     Args:
         path: the raw CSV file.
         strict: raise on the first malformed line (default); else skip it and record it.
+        max_gap: split tracks at time steps above this (s, :func:`split_time_gaps`);
+            ``None`` keeps every line one track.
+        check_ranges: check the value ranges the format implies (default); ``False`` only
+            for files that are not recordings (e.g. parser tests with arbitrary numbers);
+            track ids must fit int64 either way.
 
     Returns:
         the file's :class:`PneumaTracks` (tracks in file order).
@@ -917,18 +1150,21 @@ def read_pneuma_csv(path: str | Path, strict: bool = True) -> PneumaTracks:
             del buf
         if entries is None:
             _close(data)
+    undecodable = False
     if entries is None:
         store = _FrameStore(0)
         data = b""  # not needed by the text path
-        with open(path, encoding="utf-8", newline="") as fh:
-            text = fh.read()
-        lines = text.splitlines()
+        lines, undecodable = _text_lines(path)
         if not lines:
             raise ValueError(f"{where}:1: empty file (expected the header line)")
+        if undecodable and _SURROGATE.search(lines[0]) is not None:
+            raise ValueError(f"{where}:1: {_not_utf8(lines[0])}")
         _check_header(lines[0], where)
         entries = [[lineno, None, line] for lineno, line in enumerate(lines[1:], start=2)
                    if line.strip()]
-        del text, lines
+        del lines
+    limits = _Limits(path)
+    flagged = _flag_blocks(store, entries, limits) if check_ranges else set()
     skipped: dict[str, int] = {}
     errors: list[str] = []
     tids: list[int] = []
@@ -942,6 +1178,8 @@ def read_pneuma_csv(path: str | Path, strict: bool = True) -> PneumaTracks:
             if parsed is None:
                 if isinstance(line, tuple):  # span of an ASCII line of data
                     line = data[line[0]:line[1]].decode("ascii")
+                elif undecodable and _SURROGATE.search(line) is not None:
+                    raise _LineError("not_utf8", _not_utf8(line))
                 parsed = _parse_line(line)
             tid, type_s, dist, avg, frames = parsed
             key = _norm_type(type_s)
@@ -952,6 +1190,16 @@ def read_pneuma_csv(path: str | Path, strict: bool = True) -> PneumaTracks:
             if key not in _TYPE_CODES:
                 raise _LineError("unknown_type", f"field 2 (type): unknown vehicle type "
                                  f"{type_s!r} (known: {', '.join(PNEUMA_TYPE_NAMES)})")
+            err = _fixed_range_error(tid, dist, avg, check_ranges)
+            if err is None and check_ranges:
+                if isinstance(frames, _Block):
+                    if frames.start in flagged:
+                        err = limits.line_error(
+                            store.out[:, frames.start:frames.start + frames.n].T)
+                else:
+                    err = limits.line_error(frames)
+            if err is not None:
+                raise err
             if tid in seen:
                 raise _LineError("duplicate_track_id", f"field 1 (track_id): track id {tid} "
                                  f"already used on line {seen[tid]}")
@@ -976,12 +1224,13 @@ def read_pneuma_csv(path: str | Path, strict: bool = True) -> PneumaTracks:
     np.cumsum(lens, out=offsets[1:])
     cols = store.columns(chunks)
     del chunks, store
-    return PneumaTracks(
+    tracks = PneumaTracks(
         track_id=np.array(tids, dtype=np.int64), vtype=np.array(codes, dtype=np.int8),
         traveled_d=np.array(dists), avg_speed=np.array(avgs), offsets=offsets,
         **{name: cols[c] for c, name in enumerate(POINT_FIELDS)},
         skipped=skipped, errors=errors, source=where,
     )
+    return tracks if max_gap is None else split_time_gaps(tracks, max_gap)
 
 
 def write_pneuma_csv(path: str | Path, tracks: PneumaTracks,
@@ -1019,6 +1268,8 @@ def write_pneuma_csv(path: str | Path, tracks: PneumaTracks,
 # --------------------------------------------------------------------------- resampling
 
 _GRID_EPS = 1e-9  # relative slack so that times like 3*0.4 = 1.2000000000000002 hit the grid
+_MAX_GRID = 2.0**52  # grid indices stay exact and far from int64 overflow
+_MAX_UPSAMPLE = 64  # grid points per input point (plus 2**20) before resampling refuses
 
 
 def _grid_range(t0: np.ndarray, t1: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -1026,6 +1277,20 @@ def _grid_range(t0: np.ndarray, t1: np.ndarray, dt: float) -> tuple[np.ndarray, 
     k0 = np.ceil(np.asarray(t0) / dt - _GRID_EPS).astype(np.int64)
     k1 = np.floor(np.asarray(t1) / dt + _GRID_EPS).astype(np.int64)
     return k0, k1
+
+
+def _check_grid(t0: np.ndarray, t1: np.ndarray, dt: float) -> None:
+    if not (np.abs(t0) <= _MAX_GRID * dt).all() or not (np.abs(t1) <= _MAX_GRID * dt).all():
+        raise ValueError(f"resampling: track times must be finite and within "
+                         f"+-{_MAX_GRID * dt:g} s")
+
+
+def _check_count(total: int, n: int) -> None:
+    """One bad time value must not size an array: refuse > 64 grid points per point."""
+    if total > _MAX_UPSAMPLE * n + (1 << 20):
+        raise ValueError(f"resampling: {total} grid points for {n} points (more than "
+                         f"{_MAX_UPSAMPLE} per point): a time gap or a bad time value? "
+                         "(read_pneuma_csv splits tracks at gaps)")
 
 
 def resample_track(time: np.ndarray, x: np.ndarray, y: np.ndarray,
@@ -1044,7 +1309,9 @@ def resample_track(time: np.ndarray, x: np.ndarray, y: np.ndarray,
     time = np.asarray(time, dtype=np.float64)
     if len(time) == 0:
         return np.empty(0, np.int64), np.empty(0), np.empty(0)
+    _check_grid(time[:1], time[-1:], dt)
     k0, k1 = _grid_range(time[0], time[-1], dt)
+    _check_count(max(int(k1) - int(k0) + 1, 0), len(time))
     steps = np.arange(int(k0), int(k1) + 1, dtype=np.int64)
     tg = np.clip(steps * dt, time[0], time[-1])
     return steps, np.interp(tg, time, x), np.interp(tg, time, y)
@@ -1063,6 +1330,11 @@ def resample_tracks(offsets: np.ndarray, time: np.ndarray, values: np.ndarray,
     Returns:
         ``(out_offsets [V+1], steps [K] int64, values [K] or [K, D])``: the grid points of
         track ``v`` are ``out_offsets[v]:out_offsets[v+1]``.
+
+    Interpolates across every step of a track, however long: a track with a gap (the vehicle
+    not tracked) must be split first (:func:`split_time_gaps`; :func:`read_pneuma_csv` does).
+    Refuses (``ValueError``) more than 64 grid points per input point (plus 2**20) and times
+    beyond 2**52 steps, so one bad time value cannot size an array.
     """
     offsets = np.asarray(offsets, dtype=np.int64)
     time = np.asarray(time, dtype=np.float64)
@@ -1079,8 +1351,10 @@ def resample_tracks(offsets: np.ndarray, time: np.ndarray, values: np.ndarray,
     has = lens > 0
     t0 = np.where(has, time[np.minimum(offsets[:-1], len(time) - 1)], 0.0)
     t1 = np.where(has, time[np.maximum(offsets[1:] - 1, 0)], -1.0)
+    _check_grid(t0[has], t1[has], dt)
     k0, k1 = _grid_range(t0, t1, dt)
     cnt = np.where(has, np.maximum(k1 - k0 + 1, 0), 0)
+    _check_count(int(cnt.sum()), len(time))
     np.cumsum(cnt, out=out_off[1:])
     track = np.repeat(np.arange(n), cnt)
     steps = np.repeat(k0, cnt) + (np.arange(out_off[-1]) - np.repeat(out_off[:-1], cnt))
