@@ -1027,9 +1027,12 @@ def _text_lines(path: Path) -> tuple[list[str], bool]:
     with open(path, "rb") as fh:
         raw = fh.read()
     try:
-        return raw.decode("utf-8").splitlines(), False
+        text = raw.decode("utf-8")
     except UnicodeDecodeError:
-        pass
+        text = None
+    if text is not None:
+        del raw  # only the decoded text from here on
+        return text.splitlines(), False
     # '\n' always ends a line and splitlines is local, so splitting the bytes on it first and
     # each piece (with its '\n') after gives the lines of the whole text.
     pieces = raw.split(b"\n")
