@@ -43,6 +43,24 @@ def _report(out: Path, seconds: float, label: str) -> None:
     if veh:
         print(f"  teleports {100 * tot['teleports'] / veh:.2f} %, collisions "
               f"{100 * tot['collisions'] / veh:.2f} %, pending {100 * pend / veh:.2f} %")
+    moved = [p["sumo"].get("moved_back", 0) for p in man["periods"]]
+    if man.get("routes"):  # given demand: how far upstream / how late vehicles really entered
+        import numpy as np
+
+        seen: dict[str, tuple[float, float]] = {}
+        for p in man["periods"]:
+            gt = json.loads((out / "ground_truth" / (p["file"][:-4] + ".routes.json"))
+                            .read_text())
+            for g in gt["tracks"].values():
+                if "depart_delay_s" in g:
+                    seen[g["sumo_id"]] = (g["depart_delay_s"], g["moved_back_m"])
+        if seen:
+            d, m = np.array(list(seen.values())).T
+            mm = m[m > 0] if (m > 0).any() else np.zeros(1)
+            print(f"  re-inserted upstream of the recorded entry: {sum(moved)} vehicles; of "
+                  f"{len(seen)} tracked: moved {int((m > 0).sum())} (median "
+                  f"{np.median(mm):.1f} m, max {mm.max():.1f} m); depart delay p50 "
+                  f"{np.median(d):.1f} / p90 {np.quantile(d, 0.9):.1f} / max {d.max():.1f} s")
     counts = man["population"].get("model_counts")
     if counts:
         print("  population: " + "; ".join(

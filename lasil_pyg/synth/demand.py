@@ -131,3 +131,28 @@ def prepare_routes(src: Path, dst: Path) -> dict:
     ET.ElementTree(root).write(dst, encoding="utf-8", xml_declaration=True)
     return {"routes_file": Path(src).name, "n_vehicles": n, "depart_lane_set_best": lanes,
             "depart_speed_set_max": speeds}
+
+
+def read_departures(path: Path) -> dict[str, tuple[float, float, str, str]]:
+    """``{vehicle id: (depart s, departPos m, departSpeed, arrivalPos)}`` of the vehicles of
+    a route file whose ``depart`` and ``departPos`` are plain numbers (the recorded entry of
+    given demand; ``departSpeed`` / ``arrivalPos`` as written, ``""`` when absent).
+
+    The generator uses it to re-insert a vehicle that cannot enter at its recorded entry
+    further upstream on its first edge (:func:`lasil_pyg.synth.generator._run_day`) and to
+    record by how much it was moved and delayed. Trips with a symbolic ``departPos``
+    (``base``, ``random_free``, ...) or flows are not listed.
+    """
+    import xml.etree.ElementTree as ET
+
+    out: dict[str, tuple[float, float]] = {}
+    for _, el in ET.iterparse(str(path), events=("end",)):
+        if el.tag in ("vehicle", "trip"):
+            try:
+                out[el.get("id")] = (float(el.get("depart", "")),
+                                     float(el.get("departPos", "")),
+                                     el.get("departSpeed", ""), el.get("arrivalPos", ""))
+            except ValueError:
+                pass
+            el.clear()
+    return out

@@ -5,7 +5,10 @@ Output layout (``OUT``)::
     raw/<date>_d1_<start>_<end>.csv      one raw pNEUMA file per (day, period)
     network.net.xml                      the net used (with its <location> geo-reference)
     ground_truth/<stem>.routes.json      per track: SUMO id, type, pool vType, its
-                                         car-following model, edges driven
+                                         car-following model, edges driven; with
+                                         --routes also depart_delay_s and moved_back_m
+                                         (how late / how far upstream of its recorded
+                                         entry the vehicle entered, see _retry_insertions)
     sumo/vtypes.add.xml, sumo/trips_day<d>.rou.xml   the SUMO inputs (reproducibility;
                                          with --routes: sumo/routes.rou.xml, the given
                                          demand with departLane="best", departSpeed="max")
@@ -39,7 +42,7 @@ import numpy as np
 from lasil_pyg.data.pneuma import PneumaTracks, pneuma_filename, write_pneuma_csv
 from lasil_pyg.features import VEHICLE_TYPES
 from lasil_pyg.synth import drivers
-from lasil_pyg.synth.demand import prepare_routes, write_trips
+from lasil_pyg.synth.demand import prepare_routes, read_departures, write_trips
 from lasil_pyg.synth.netgen import build_grid_town, install_net
 from lasil_pyg.synth.presets import PRESETS
 
@@ -218,15 +221,18 @@ def run_synth(cfg: SynthConfig) -> Path:
             routes = out / "sumo" / "routes.rou.xml"
             if day == 1:  # the same demand every day (each day has its own SUMO seed)
                 demand = prepare_routes(cfg.routes, routes)
+                departures = read_departures(routes)
         else:
             routes = out / "sumo" / f"trips_day{day}.rou.xml"
             demand = write_trips(routes, net_file, np.random.default_rng([cfg.seed, 2, day]),
                                  total_s, float(r["veh_per_hour"]), r["type_mix"],
                                  float(r["fringe_share"]))
+            departures = None
         windows = [(warm + p * period_s, warm + (p + 1) * period_s) for p in range(n_per)]
         td0 = _time.perf_counter()
         rec = _run_day(net_file, routes, vtypes, step, total_s, windows,
-                       float(r["lateral_resolution"]), sumo_seed=cfg.seed * 1000 + day)
+                       float(r["lateral_resolution"]), sumo_seed=cfg.seed * 1000 + day,
+                       departures=departures)
         _log(cfg, f"day {day}: SUMO {total_s:.0f} s simulated in "
                   f"{_time.perf_counter() - td0:.1f} s, {len(rec['names'])} vehicles inserted")
         for p, (ws, we) in enumerate(windows):
@@ -285,10 +291,52 @@ def run_synth(cfg: SynthConfig) -> Path:
     return out
 
 
+RETRY_AFTER_S = 1.0
+"""A vehicle of given demand still waiting this long at its recorded entry is moved back."""
+RETRY_BACK_M = 10.0
+"""First move back along the first edge; every further retry doubles it (down to 0 m)."""
+
+
+def _retry_insertions(ls, now: float, departures: dict, retry: dict) -> None:
+    """Move vehicles that cannot enter at their recorded ``departPos`` further upstream.
+
+    A vehicle waiting for insertion (SUMO's pending list) for :data:`RETRY_AFTER_S` is taken
+    out of the insertion queue and added again, same id, drawn vType, route, lane choice and
+    arrival, at ``departPos - RETRY_BACK_M * 2^(n-1)`` on its first edge (n-th retry, at
+    least 0 m): behind the queue that occupies its recorded entry point. At 0 m it waits
+    (the insertion is only delayed). ``retry``: id -> [retries, last try time, departPos].
+    """
+    for vid in ls.simulation.getPendingVehicles():
+        st = retry.get(vid)
+        if st is None:
+            if vid in departures:
+                retry[vid] = [0, now, departures[vid][1]]
+            continue
+        if now - st[1] < RETRY_AFTER_S - 1e-9 or st[2] <= 0.0:
+            continue
+        st[0] += 1
+        st[1] = now
+        st[2] = max(0.0, departures[vid][1] - RETRY_BACK_M * 2.0 ** (st[0] - 1))
+        _, _, dspeed, apos = departures[vid]
+        rid = f"__lasil_retry__{vid}__{st[0]}"
+        ls.route.add(rid, ls.vehicle.getRoute(vid))
+        vtype = ls.vehicle.getTypeID(vid)
+        ls.vehicle.remove(vid)
+        ls.vehicle.add(vid, rid, typeID=vtype, depart="now", departLane="best",
+                       departPos=f"{st[2]:.2f}", departSpeed=dspeed or "max",
+                       arrivalPos=apos or "max")
+
+
 def _run_day(net: Path, routes: Path, vtypes: Path, step: float, total_s: float,
              windows: list[tuple[float, float]], lateral_resolution: float,
-             sumo_seed: int) -> dict:
-    """One SUMO run; per-step samples of every vehicle during the windows + counts."""
+             sumo_seed: int, departures: dict | None = None) -> dict:
+    """One SUMO run; per-step samples of every vehicle during the windows + counts.
+
+    ``departures`` (:func:`lasil_pyg.synth.demand.read_departures` of ``routes``) turns on
+    the re-insertion of blocked vehicles (:func:`_retry_insertions`); the returned
+    ``depart_delay`` / ``moved_back_m`` (per inserted vehicle, NaN when not listed) say
+    how late and how far upstream of its recorded entry each one entered.
+    """
     import libsumo as ls
     import sumolib
 
@@ -319,6 +367,10 @@ def _run_day(net: Path, routes: Path, vtypes: Path, step: float, total_s: float,
     coll_vehicles: set[str] = set()
     snap = None
     present = []
+    retry: dict[str, list] = {}
+    delay: list[float] = []
+    moved: list[float] = []
+    cum["moved_back"] = 0
     try:
         variables = (_POS, _ANGLE, _SPEED, _ACC, _ROAD, _DIST)
         for k in range(1, n_steps + 1):
@@ -328,6 +380,17 @@ def _run_day(net: Path, routes: Path, vtypes: Path, step: float, total_s: float,
                 names.append(vid)
                 types.append(ls.vehicle.getTypeID(vid))
                 ls.vehicle.subscribe(vid, variables)
+                rec_entry = departures.get(vid) if departures else None
+                if rec_entry is None:
+                    delay.append(np.nan)
+                    moved.append(np.nan)
+                else:
+                    delay.append(ls.vehicle.getDeparture(vid) - rec_entry[0])
+                    st = retry.pop(vid, None)
+                    moved.append(rec_entry[1] - st[2] if st is not None else 0.0)
+                    cum["moved_back"] += moved[-1] > 0
+            if departures:
+                _retry_insertions(ls, k * step, departures, retry)
             cum["inserted"] += ls.simulation.getDepartedNumber()
             cum["arrived"] += ls.simulation.getArrivedNumber()
             cum["teleports"] += ls.simulation.getStartingTeleportNumber()
@@ -356,6 +419,7 @@ def _run_day(net: Path, routes: Path, vtypes: Path, step: float, total_s: float,
                         "inserted": cum["inserted"] - c0["inserted"],
                         "arrived": cum["arrived"] - c0["arrived"],
                         "teleports": cum["teleports"] - c0["teleports"],
+                        "moved_back": cum["moved_back"] - c0["moved_back"],
                         "collisions": len(coll_pairs) - cp0,
                         "vehicles_in_collisions": len(coll_vehicles) - cv0,
                         "pending_at_end": len(ls.simulation.getPendingVehicles()),
@@ -385,7 +449,8 @@ def _run_day(net: Path, routes: Path, vtypes: Path, step: float, total_s: float,
     return {"names": names, "types": types, "type_class": type_class, "veh": veh, "k": ks,
             "pos": pos, "angle": ang, "speed": spd, "acc": acc, "road": road, "dist": dist,
             "road_names": road_names, "internal": internal, "windows_k": wk,
-            "counts": counts}
+            "counts": counts, "depart_delay": np.array(delay, np.float64),
+            "moved_back_m": np.array(moved, np.float64)}
 
 
 def _ar1_noise(rng: np.random.Generator, track: np.ndarray, first: np.ndarray,
@@ -547,6 +612,10 @@ def _period_tracks(rec: dict, p: int, ws: float, we: float, step: float, frame_d
         edges = [rn[c] for c in road[take_idx[bounds[s]:bounds[s + 1]]]]
         gt[str(tid)] = {"sumo_id": names[v], "type": VEHICLE_TYPES[int(rec["type_class"][v])],
                         "sumo_type": types[v], "edges": edges}
+        dl = rec["depart_delay"][v] if len(rec.get("depart_delay", ())) else np.nan
+        if np.isfinite(dl):  # given demand: how late / how far upstream it really entered
+            gt[str(tid)]["depart_delay_s"] = round(float(dl), 2)
+            gt[str(tid)]["moved_back_m"] = round(float(rec["moved_back_m"][v]), 2)
     return tracks, gt, dropped
 
 
