@@ -92,14 +92,25 @@ def _train_one(kind: str, seed: int, cache: Path, runs: Path, steps: int, batch:
     last = _newest_last(runs / name / "checkpoints")
     if code or last is None:
         raise RuntimeError(f"training {name} failed (exit {code}); see {runs / name}.log")
-    import torch
 
-    reached = int(torch.load(last, map_location="cpu", weights_only=True)["global_step"])
-    if reached < steps:
+    reached = checkpoint_step(last)
+    if reached < steps - val_every:
         raise RuntimeError(f"training {name}: its last checkpoint {last} is at step {reached}, "
                            f"not {steps}")
+    if reached < steps:
+        # Checkpoints are written at validations; after a resume the validation points are
+        # counted from the resumed batch, so the last one can fall up to `val_every` steps
+        # before the end. The step evaluated is recorded in bench_meta.json.
+        print(f"[bench] {name}: last checkpoint at step {reached} (budget {steps})", flush=True)
     done.write_text(f"{steps} steps\n")
     return last
+
+
+def checkpoint_step(path: Path) -> int:
+    """The optimiser step a checkpoint was written at (loaded with ``weights_only``)."""
+    import torch
+
+    return int(torch.load(path, map_location="cpu", weights_only=True)["global_step"])
 
 
 def _newest_last(ckdir: Path) -> Path | None:
@@ -258,6 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t0
     (out / "results" / "bench_meta.json").write_text(json.dumps(
         {**{k: v for k, v in vars(args).items()}, "trainings": kinds,
+         "checkpoint_steps": {f"{k}_seed{s}": checkpoint_step(p) for (k, s), p in ckpts.items()},
          "train_wall_s": t_train, "wall_s": wall, "machine": "2-core CPU, one thread per job"},
         indent=1))
     print(table)
