@@ -135,3 +135,50 @@ def test_write_tllogic(grid_path, tmp_path):
     for lg in logics:
         total = sum(float(p.get("duration")) for p in lg.findall("phase"))
         assert total == pytest.approx(90.0, abs=0.05)
+
+
+def test_green_duration_from_passes(grid_path):
+    """Stop-line crossings spread over green + yellow give the green's end."""
+    net = RoadNetwork.load(grid_path, use_cache=False)
+    truth = L.schedule_from_network(net, time_shift=11.0)
+    lit = np.flatnonzero(truth.has_light)
+    rng = np.random.default_rng(2)
+    ev = _events_from_truth(truth, lit, 900.0, rng)
+    ee, tt = [ev.edge], [ev.time]
+    for e in lit:  # crossings: 2 s headways through each green (+ up to 2 s of yellow)
+        c, g, gd = truth.cycle[e], truth.green_start[e], truth.green_duration[e]
+        for k in range(int(900 / c) + 1):
+            t = g + k * c + 1.0 + np.arange(0.0, gd + 1.0, 2.0) + rng.normal(0, 0.2)
+            ee.append(np.full(len(t), e))
+            tt.append(t)
+    kinds = np.concatenate([ev.kind, np.full(sum(len(t) for t in tt[1:]), L.PASS)])
+    ev2 = L.LightEvents(np.concatenate(ee).astype(np.int32), np.concatenate(tt),
+                        kinds.astype(np.int8))
+    est = L.estimate_from_events(net, ev2)
+    assert np.abs(est.green_duration[lit] - truth.green_duration[lit]).max() < 3.0
+    assert L.schedule_accuracy(est, truth, None, 0.0, 900.0) >= 0.95
+
+
+def test_junction_without_events_is_unknown(grid_path, tmp_path):
+    """No estimate for a junction: its approaches are marked unknown, not silently unlit."""
+    from lasil_pyg.roads.schedule import LightSchedule
+
+    net = RoadNetwork.load(grid_path, use_cache=False)
+    truth = L.schedule_from_network(net)
+    tls = L.signalised_edges(net)
+    first = next(iter(tls))
+    keep = np.array([e for e in tls[first] if truth.has_light[e]])
+    ev = _events_from_truth(truth, keep, 900.0, np.random.default_rng(0))
+    est = L.estimate_from_events(net, ev)
+    assert est.has_light[keep].all() and not est.unknown[keep].any()
+    others = [e for tl, es in tls.items() if tl != first for e in es if truth.has_light[e]]
+    assert len(others) and est.unknown[others].all() and not est.has_light[others].any()
+    est.save(tmp_path / "l.npz")
+    back = LightSchedule.load(tmp_path / "l.npz")
+    assert (back.unknown == est.unknown).all()
+    # an old file without the mask loads with nothing unknown
+    LightSchedule(truth.cycle, truth.green_start, truth.green_duration).save(tmp_path / "o.npz")
+    assert not LightSchedule.load(tmp_path / "o.npz").unknown.any()
+    with pytest.raises(ValueError):
+        LightSchedule(truth.cycle, truth.green_start, truth.green_duration,
+                      unknown=truth.has_light)

@@ -25,14 +25,19 @@ first phase at simulation time ``offset``, so the cycle position at SUMO time ``
    first green time on a ``grid`` (0.01 s) grid, maximising
    ``sum_observed max(0, 1 - |d| / tol) - miss_weight * #predicted onsets without an observed
    one within tol`` over the time span with observations.
-4. Red onset of a light: the earliest green onset of another light of the junction that is
-   not (nearly) simultaneous with its own (``min_green`` s or more later), minus the
-   ``clearance`` time (yellow, 4 s: netgenerate programs use 3 s, the Athens nets 5 s);
-   a junction with one estimated light fits its red onsets like
-   the green ones. Without any, green lasts half the cycle minus the clearance.
+4. Red onset of a light, from its stop-line crossings (*pass* events: the last point of a
+   track on the edge before it moves on) when it has ``min_passes`` of them: crossings
+   fill the green and yellow of the cycle and leave the red empty, so the largest circular
+   gap of their cycle positions, when it ends near the green onset, is the red; the green
+   ends ``pass_lag`` s before the crossing that opens it. Otherwise: the earliest green onset
+   of another light of the junction that is not (nearly) simultaneous with its own
+   (``min_green`` s or more later), minus the ``clearance`` time (yellow, 4 s: netgenerate
+   programs use 3 s, the Athens nets 5 s); a junction with one estimated light fits its red
+   onsets like the green ones. Without any, green lasts half the cycle minus the clearance.
 5. A light with fewer than ``min_onsets`` green onsets takes the window of the estimated
    light of its junction whose approach is most nearly parallel (the same window when within
-   45 degrees, the complementary one otherwise); junctions without any estimate get none.
+   45 degrees, the complementary one otherwise). Signalised approaches of junctions without
+   any estimate are marked ``unknown`` in the schedule (never a silent "no light").
 """
 
 from __future__ import annotations
@@ -45,7 +50,7 @@ import numpy as np
 from lasil_pyg.features import LIGHT_NONE
 from lasil_pyg.roads.schedule import LightSchedule
 
-START, STOP = 0, 1
+START, STOP, PASS = 0, 1, 2
 
 
 # ----------------------------------------------------------------------- ground truth
@@ -187,8 +192,17 @@ def detect_events(network, t: np.ndarray, pos: np.ndarray, speed: np.ndarray,
     near = (edge >= 0) & lit[e] & (np.hypot(*(np.asarray(pos, np.float64) - ends[e]).T)
                                    <= near_stop_line)
     sel = (start_ev | stop_ev) & near
-    return LightEvents(edge[sel].astype(np.int32), t[sel],
-                       np.where(start_ev[sel], START, STOP).astype(np.int8))
+    # passes: the last point of a track on a signalised edge before it moves to another edge
+    # (it crossed the stop line, i.e. during green or yellow)
+    nxt = np.concatenate([edge[1:], [-1]])
+    same_next = np.concatenate([same[1:], [False]])
+    passing = (edge >= 0) & lit[e] & same_next & (nxt >= 0) & (nxt != edge)
+    ev_e = np.concatenate([edge[sel], edge[passing]]).astype(np.int32)
+    ev_t = np.concatenate([t[sel], t[passing]])
+    ev_k = np.concatenate([np.where(start_ev[sel], START, STOP),
+                           np.full(int(passing.sum()), PASS)]).astype(np.int8)
+    order = np.argsort(ev_t, kind="stable")
+    return LightEvents(ev_e[order], ev_t[order], ev_k[order])
 
 
 def onsets(times: np.ndarray, gap: float = 7.0) -> np.ndarray:
@@ -234,8 +248,9 @@ def estimate_from_events(network, events: LightEvents, cycles: tuple[float, ...]
                          gap: float = 7.0, grid: float = 0.01, tol: float = 2.0,
                          miss_weight: float = 0.5, min_onsets: int = 1,
                          min_green: float = 5.0, clearance: float = 4.0,
-                         start_delay: float = 1.0, n_edges: int | None = None
-                         ) -> LightSchedule:
+                         start_delay: float = 1.0, n_edges: int | None = None,
+                         min_passes: int = 6, pass_lag: float = 1.0,
+                         pass_near: float = 0.25) -> LightSchedule:
     """Fit a schedule from start/stop events (steps 2-4 of the module docstring).
 
     ``start_delay`` is subtracted from green onsets (reaction time of the first vehicle).
@@ -254,6 +269,10 @@ def estimate_from_events(network, events: LightEvents, cycles: tuple[float, ...]
         for part_e, part_t in zip(np.split(ev_e, bounds), np.split(ev_t, bounds)):
             if len(part_e):
                 store[int(part_e[0])] = onsets(part_t, gap)
+    by_edge_pass: dict[int, np.ndarray] = {}
+    m = events.kind == PASS
+    for e_ in np.unique(events.edge[m]):
+        by_edge_pass[int(e_)] = np.sort(events.time[m & (events.edge == e_)])
     span_all = (float(events.time.min()), float(events.time.max())) if len(events.time) else \
         (0.0, 0.0)
     for _tl, edges in signalised_edges(network).items():
@@ -283,12 +302,43 @@ def estimate_from_events(network, events: LightEvents, cycles: tuple[float, ...]
                     green_dur = float(np.mod(r0 - phase, cycle))
                 else:
                     green_dur = cycle / 2 - clearance
+            from_passes = _green_from_passes(by_edge_pass.get(e), phase, cycle, min_passes,
+                                             pass_lag, pass_near)
+            if from_passes is not None:
+                green_dur = from_passes
             green_dur = float(np.clip(green_dur, 1.0, cycle - 1.0))
             sched.cycle[e] = cycle
             sched.green_start[e] = phase
             sched.green_duration[e] = green_dur
         _fill_from_siblings(network, sched, [e for e in edges if e < n], clearance)
+    # signalised approaches of junctions without any estimate: explicitly unknown, never a
+    # silent "no light"
+    for edges in signalised_edges(network).values():
+        for e in edges:
+            if e < n and sched.cycle[e] <= 0:
+                sched.unknown[e] = True
     return sched
+
+
+def _green_from_passes(passes: np.ndarray | None, phase: float, cycle: float,
+                       min_passes: int, lag: float, near: float) -> float | None:
+    """Green duration from stop-line crossings, or ``None`` when they do not tell.
+
+    Crossings happen in green (and yellow), so in cycle position ``(t - phase) mod cycle``
+    they fill ``[0, green + yellow)`` and leave the red empty: the largest circular gap
+    between crossing positions is the red when it ends within ``near * cycle`` of the
+    green onset; the green ends ``lag`` s before the crossing that opens that gap.
+    """
+    if passes is None or len(passes) < min_passes:
+        return None
+    ph = np.sort(np.mod(passes - phase, cycle))
+    ext = np.concatenate([ph, [ph[0] + cycle]])
+    gaps = np.diff(ext)
+    j = int(np.argmax(gaps))
+    gap_end = float(np.mod(ext[j + 1], cycle))
+    if min(gap_end, cycle - gap_end) > near * cycle:
+        return None
+    return float(ph[j]) - lag
 
 
 def _approach_dir(network, e: int, back: float = 20.0) -> np.ndarray:

@@ -34,11 +34,16 @@ class LightSchedule:
         cycle: [E] float32, cycle length in s; 0 means the edge has no light.
         green_start: [E] float32, a period time (s) at which a green window starts.
         green_duration: [E] float32, length of the green window in s (< cycle).
+        unknown: [E] bool, the edge is signalised but its schedule could not be estimated
+            (``cycle`` is 0 there). :meth:`state` still reports such an edge as
+            ``LIGHT_NONE`` (the context block has no "unknown" code yet); consumers that
+            must not treat it as "no light" read this mask.
     """
 
     cycle: np.ndarray
     green_start: np.ndarray
     green_duration: np.ndarray
+    unknown: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.cycle = np.asarray(self.cycle, dtype=np.float32)
@@ -47,6 +52,12 @@ class LightSchedule:
         n = len(self.cycle)
         if len(self.green_start) != n or len(self.green_duration) != n:
             raise ValueError("LightSchedule: cycle, green_start, green_duration differ in length")
+        self.unknown = np.zeros(n, dtype=bool) if self.unknown is None else \
+            np.asarray(self.unknown, dtype=bool)
+        if len(self.unknown) != n:
+            raise ValueError("LightSchedule: unknown differs in length from cycle")
+        if (self.unknown & (self.cycle > 0)).any():
+            raise ValueError("LightSchedule: an edge is both unknown and scheduled")
         for name in ("cycle", "green_start", "green_duration"):
             if not np.isfinite(getattr(self, name)).all():
                 raise ValueError(f"LightSchedule: non-finite values in {name}")
@@ -95,14 +106,16 @@ class LightSchedule:
         return out
 
     def save(self, path: str | Path) -> None:
+        extra = {"unknown": self.unknown} if self.unknown.any() else {}
         np.savez(path, cycle=self.cycle, green_start=self.green_start,
-                 green_duration=self.green_duration)
+                 green_duration=self.green_duration, **extra)
 
     @classmethod
     def load(cls, path: str | Path) -> LightSchedule:
         try:
             with np.load(path) as f:
-                return cls(f["cycle"], f["green_start"], f["green_duration"])
+                return cls(f["cycle"], f["green_start"], f["green_duration"],
+                           f["unknown"] if "unknown" in f.files else None)
         except (OSError, KeyError, ValueError) as err:
             raise ValueError(f"{path}: not a valid light schedule ({err})") from err
 
