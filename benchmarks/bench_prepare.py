@@ -79,6 +79,15 @@ def main(argv=None) -> int:
         print(f"matching vs ground truth: {m.extra['matching']}")
     if "lights_accuracy" in m.extra:
         print(f"light state accuracy: {m.extra['lights_accuracy']:.3f}")
+        from lasil_pyg.roads.schedule import LightSchedule
+
+        for pid in sorted(m.extra["seconds_per_period"]):
+            d = args.out / "periods" / pid
+            acc = json.loads((d / "summary.json").read_text()).get("lights_accuracy")
+            lights = LightSchedule.load(d / "lights.npz")
+            print(f"  {pid}: light state accuracy {acc:.3f}, {int(lights.has_light.sum())} "
+                  f"approaches estimated, {int(lights.unknown.sum())} unknown (no estimate "
+                  "at their junction)")
     print(f"projection to pNEUMA ({PNEUMA_TRACKS} tracks in {PNEUMA_PERIODS} periods, parse "
           f"x{scale:.0f} for 25 Hz rows): {projected_cpu / 60:.1f} CPU-min, "
           f"{projected_wall / 60:.1f} min on {args.workers} cores "

@@ -41,8 +41,10 @@ def _report(out: Path, seconds: float, label: str) -> None:
           f"{seconds:.1f} s wall; vehicles seen {veh} (mean at once "
           f"{sum(mean) / len(mean):.0f}); {tot}; max pending at a period end {pend}")
     if veh:
+        # never inserted: of the vehicles due by the end (inserted or still waiting)
         print(f"  teleports {100 * tot['teleports'] / veh:.2f} %, collisions "
-              f"{100 * tot['collisions'] / veh:.2f} %, pending {100 * pend / veh:.2f} %")
+              f"{100 * tot['collisions'] / veh:.2f} % of {veh} vehicles; never inserted "
+              f"{pend} = {100 * pend / (veh + pend):.2f} % of {veh + pend} due")
     moved = [p["sumo"].get("moved_back", 0) for p in man["periods"]]
     if man.get("routes"):  # given demand: how far upstream / how late vehicles really entered
         import numpy as np

@@ -297,6 +297,15 @@ RETRY_BACK_M = 10.0
 """First move back along the first edge; every further retry doubles it (down to 0 m)."""
 
 
+GIVEN_DEMAND_OPTIONS = ["--ignore-junction-blocker", "10", "--time-to-impatience", "30",
+                        "--lanechange.overtake-right", "true"]
+"""Extra SUMO options of runs on given (recorded) demand: real downtown demand is denser than
+SUMO's junctions pass with the defaults, and the backlog of vehicles waiting to enter grows
+(Athens routes15, 5 min: never inserted 10.8 % -> 8.6 % of the vehicles due, no teleports).
+A vehicle blocking a junction for 10 s is ignored by the others, waiting drivers accept
+smaller gaps after 30 s (not 180 s), and passing on the right is allowed (as in Athens)."""
+
+
 def _retry_insertions(ls, now: float, departures: dict, retry: dict) -> None:
     """Move vehicles that cannot enter at their recorded ``departPos`` further upstream.
 
@@ -355,6 +364,8 @@ def _run_day(net: Path, routes: Path, vtypes: Path, step: float, total_s: float,
            "--time-to-teleport", "300", "--ignore-route-errors", "true",
            "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
            "--xml-validation", "never", "--device.rerouting.probability", "0"]
+    if departures:
+        cmd += GIVEN_DEMAND_OPTIONS
     ls.start(cmd)
     names: list[str] = []
     types: list[str] = []
