@@ -204,3 +204,38 @@ def test_population_in_manifest_and_ground_truth(tiny_synth):
             assert g["car_follow_model"] == model_of[g["sumo_type"]]
             seen.add(g["car_follow_model"])
     assert len(seen) >= 3
+
+
+def test_blocked_entries_move_upstream(tiny_synth, tmp_path):
+    """Given demand whose recorded entries overlap: every vehicle still enters, upstream of
+    its recorded position when that was occupied, and the ground truth says by how much."""
+    import sumolib
+
+    from lasil_pyg.synth import generate
+
+    net = sumolib.net.readNet(str(tiny_synth / "network.net.xml"))
+    edge = max((e for e in net.getEdges() if e.getFunction() != "internal"
+                and e.allows("passenger") and e.getOutgoing()), key=lambda e: e.getLength())
+    nxt = next(iter(edge.getOutgoing())).getID()
+    pos = edge.getLength() - 10.0
+    lines = ["<routes>"]
+    for i in range(6):  # six cars recorded at the same place at the same time
+        lines.append(f'  <vehicle id="q{i}" type="car" depart="{12.0 + 0.1 * i:.1f}" '
+                     f'departPos="{pos:.1f}" departLane="free" arrivalPos="5">'
+                     f'<route edges="{edge.getID()} {nxt}"/></vehicle>')
+    lines.append("</routes>")
+    routes = tmp_path / "q.rou.xml"
+    routes.write_text("\n".join(lines) + "\n")
+    out = generate(preset="tiny", out=tmp_path / "q", seed=1, net=tiny_synth / "network.net.xml",
+                   routes=routes, days=1, test_days=0, periods_per_day=1, period_minutes=1,
+                   warmup_s=10.0, quiet=True)
+    man = json.loads((out / "manifest.json").read_text())
+    sumo = man["periods"][0]["sumo"]
+    assert sumo["pending_at_end"] == 0 and sumo["moved_back"] >= 1
+    gt = json.loads((out / "ground_truth" / (man["periods"][0]["file"][:-4] + ".routes.json"))
+                    .read_text())
+    seen = {g["sumo_id"]: g for g in gt["tracks"].values()}
+    assert set(seen) == {f"q{i}" for i in range(6)}
+    moved = [g["moved_back_m"] for g in seen.values()]
+    assert min(moved) == 0.0 and 0.0 < max(moved) <= pos
+    assert all(g["depart_delay_s"] >= 0.0 for g in seen.values())
