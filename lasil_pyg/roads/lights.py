@@ -18,7 +18,7 @@ first phase at simulation time ``offset``, so the cycle position at SUMO time ``
    *start* event when a stopped vehicle (stopped at least ``min_stop`` s) exceeds
    ``v_start``; kept only on signalised incoming edges within ``near_stop_line`` m of the edge
    end (the stop line), clustered by incoming edge (one light per edge).
-2. Green onsets: start events preceded by a gap of more than ``gap`` (7 s) without any start
+2. Green onsets: start events preceded by a gap of more than ``gap`` (5 s) without any start
    event on that edge, moved back by ``start_delay`` (1 s, the first vehicle's reaction);
    red onsets likewise from stop events.
 3. Per junction (traffic-light id) one cycle in ``cycles`` (45 or 90 s) and per light the
@@ -31,13 +31,19 @@ first phase at simulation time ``offset``, so the cycle position at SUMO time ``
    gap of their cycle positions, when it ends near the green onset, is the red; the green
    ends ``pass_lag`` s before the crossing that opens it. Otherwise: the earliest green onset
    of another light of the junction that is not (nearly) simultaneous with its own
-   (``min_green`` s or more later), minus the ``clearance`` time (yellow, 4 s: netgenerate
+   (``min_green`` s or more later), minus the ``clearance`` time (yellow, 5 s: netgenerate
    programs use 3 s, the Athens nets 5 s); a junction with one estimated light fits its red
    onsets like the green ones. Without any, green lasts half the cycle minus the clearance.
 5. A light with fewer than ``min_onsets`` green onsets takes the window of the estimated
    light of its junction whose approach is most nearly parallel (the same window when within
    45 degrees, the complementary one otherwise). Signalised approaches of junctions without
    any estimate are marked ``unknown`` in the schedule (never a silent "no light").
+
+Defaults (``v_stop`` 1 m/s, ``min_stop`` 3 s, ``gap`` 5 s, ``tol`` 1 s, ``miss_weight`` 0.25,
+``clearance`` 5 s, ``min_passes`` 10, ``pass_near`` 0.15, ``pass_weight`` 3: the cycle of a
+junction is chosen by its onset fit plus ``pass_weight`` times the red-gap share of its
+crossings) were tuned on synthetic Athens periods 15 and 16 (seeds 0 and 1) and are
+reported on periods 18 and 19 (seeds 7 and 5): ``benchmarks/bench_prepare.py``.
 """
 
 from __future__ import annotations
@@ -148,8 +154,8 @@ class LightEvents:
 
 
 def detect_events(network, t: np.ndarray, pos: np.ndarray, speed: np.ndarray,
-                  edge: np.ndarray, offsets: np.ndarray, v_stop: float = 0.5,
-                  v_start: float = 1.5, min_stop: float = 2.0,
+                  edge: np.ndarray, offsets: np.ndarray, v_stop: float = 1.0,
+                  v_start: float = 1.5, min_stop: float = 3.0,
                   near_stop_line: float = 40.0) -> LightEvents:
     """Start and stop events of all tracks on signalised edges near their stop line.
 
@@ -245,12 +251,13 @@ def fit_phase(obs: np.ndarray, cycle: float, grid: float = 0.01, tol: float = 2.
 
 
 def estimate_from_events(network, events: LightEvents, cycles: tuple[float, ...] = (45.0, 90.0),
-                         gap: float = 7.0, grid: float = 0.01, tol: float = 2.0,
-                         miss_weight: float = 0.5, min_onsets: int = 1,
-                         min_green: float = 5.0, clearance: float = 4.0,
+                         gap: float = 5.0, grid: float = 0.01, tol: float = 1.0,
+                         miss_weight: float = 0.25, min_onsets: int = 1,
+                         min_green: float = 5.0, clearance: float = 5.0,
                          start_delay: float = 1.0, n_edges: int | None = None,
-                         min_passes: int = 6, pass_lag: float = 1.0,
-                         pass_near: float = 0.25) -> LightSchedule:
+                         min_passes: int = 10, pass_lag: float = 1.0,
+                         pass_near: float = 0.15, pass_weight: float = 3.0
+                         ) -> LightSchedule:
     """Fit a schedule from start/stop events (steps 2-4 of the module docstring).
 
     ``start_delay`` is subtracted from green onsets (reaction time of the first vehicle).
@@ -285,6 +292,9 @@ def estimate_from_events(network, events: LightEvents, cycles: tuple[float, ...]
         for c in cycles:
             fits = {e: fit_phase(o, c, grid, tol, miss_weight) for e, o in green_obs.items()}
             total = sum(s for _, s in fits.values())
+            if pass_weight > 0:  # the true cycle leaves the red empty of crossings
+                total += pass_weight * sum(_red_gap_share(by_edge_pass.get(e), c, min_passes)
+                                           for e in edges if e < n)
             if best is None or total > best[0]:
                 best = (total, c, fits)
         _, cycle, fits = best
@@ -318,6 +328,14 @@ def estimate_from_events(network, events: LightEvents, cycles: tuple[float, ...]
             if e < n and sched.cycle[e] <= 0:
                 sched.unknown[e] = True
     return sched
+
+
+def _red_gap_share(passes: np.ndarray | None, cycle: float, min_passes: int) -> float:
+    """Largest circular gap of the crossings folded onto ``cycle``, as a share of it."""
+    if passes is None or len(passes) < min_passes:
+        return 0.0
+    ph = np.sort(np.mod(passes, cycle))
+    return float(np.diff(np.concatenate([ph, [ph[0] + cycle]])).max() / cycle)
 
 
 def _green_from_passes(passes: np.ndarray | None, phase: float, cycle: float,
