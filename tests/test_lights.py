@@ -182,3 +182,25 @@ def test_junction_without_events_is_unknown(grid_path, tmp_path):
     with pytest.raises(ValueError):
         LightSchedule(truth.cycle, truth.green_start, truth.green_duration,
                       unknown=truth.has_light)
+
+
+def test_junction_with_crossings_only(grid_path):
+    """Vehicles that never stop still show the red as a gap in their stop-line crossings."""
+    net = RoadNetwork.load(grid_path, use_cache=False)
+    truth = L.schedule_from_network(net, time_shift=23.0)
+    lit = np.flatnonzero(truth.has_light)
+    rng = np.random.default_rng(4)
+    ee, tt = [], []
+    for e in lit:
+        c, g, gd = truth.cycle[e], truth.green_start[e], truth.green_duration[e]
+        for k in range(-1, int(900 / c) + 1):
+            t = g + k * c + 1.0 + np.sort(rng.uniform(0.0, gd, 6))
+            ee.append(np.full(len(t), e))
+            tt.append(t)
+    t = np.concatenate(tt)
+    ev = L.LightEvents(np.concatenate(ee).astype(np.int32), t,
+                       np.full(len(t), L.PASS, np.int8))
+    est = L.estimate_from_events(net, ev)
+    assert est.has_light[lit].all() and not est.unknown.any()
+    assert np.allclose(est.cycle[lit], truth.cycle[lit])
+    assert L.schedule_accuracy(est, truth, None, 0.0, 900.0) >= 0.9

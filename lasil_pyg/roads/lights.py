@@ -36,8 +36,10 @@ first phase at simulation time ``offset``, so the cycle position at SUMO time ``
    onsets like the green ones. Without any, green lasts half the cycle minus the clearance.
 5. A light with fewer than ``min_onsets`` green onsets takes the window of the estimated
    light of its junction whose approach is most nearly parallel (the same window when within
-   45 degrees, the complementary one otherwise). Signalised approaches of junctions without
-   any estimate are marked ``unknown`` in the schedule (never a silent "no light").
+   45 degrees, the complementary one otherwise). A junction without any start event but
+   with ``min_passes`` crossings on an approach is estimated from the crossings alone
+   (:func:`_from_passes_only`). Signalised approaches of junctions without any estimate are
+   marked ``unknown`` in the schedule (never a silent "no light").
 
 Defaults (``v_stop`` 1 m/s, ``min_stop`` 3 s, ``gap`` 5 s, ``tol`` 1 s, ``miss_weight`` 0.25,
 ``clearance`` 5 s, ``min_passes`` 10, ``pass_near`` 0.15, ``pass_weight`` 3: the cycle of a
@@ -256,8 +258,8 @@ def estimate_from_events(network, events: LightEvents, cycles: tuple[float, ...]
                          min_green: float = 5.0, clearance: float = 5.0,
                          start_delay: float = 1.0, n_edges: int | None = None,
                          min_passes: int = 10, pass_lag: float = 1.0,
-                         pass_near: float = 0.15, pass_weight: float = 3.0
-                         ) -> LightSchedule:
+                         pass_near: float = 0.15, pass_weight: float = 3.0,
+                         min_red_share: float = 0.2) -> LightSchedule:
     """Fit a schedule from start/stop events (steps 2-4 of the module docstring).
 
     ``start_delay`` is subtracted from green onsets (reaction time of the first vehicle).
@@ -286,6 +288,9 @@ def estimate_from_events(network, events: LightEvents, cycles: tuple[float, ...]
         green_obs = {e: by_edge_start[e] - start_delay for e in edges
                      if e < n and len(by_edge_start.get(e, ())) >= min_onsets}
         if not green_obs:
+            if _from_passes_only(sched, edges, n, by_edge_pass, cycles, min_passes, pass_lag,
+                                 start_delay, min_red_share):
+                _fill_from_siblings(network, sched, [e for e in edges if e < n], clearance)
             continue
         # one cycle for the junction: the best total score
         best = None
@@ -336,6 +341,39 @@ def _red_gap_share(passes: np.ndarray | None, cycle: float, min_passes: int) -> 
         return 0.0
     ph = np.sort(np.mod(passes, cycle))
     return float(np.diff(np.concatenate([ph, [ph[0] + cycle]])).max() / cycle)
+
+
+def _from_passes_only(sched: LightSchedule, edges: list[int], n: int, by_edge_pass: dict,
+                      cycles: tuple[float, ...], min_passes: int, lag: float,
+                      start_delay: float, min_red_share: float) -> bool:
+    """Windows of a junction whose vehicles cross without stopping (no start events).
+
+    The cycle is the candidate whose folded crossings leave the largest red gaps; a light's
+    green starts ``start_delay`` s before the first crossing after its gap and ends ``lag``
+    s before the last one before it. Gaps under ``min_red_share`` of the cycle tell nothing
+    (no light is set). Returns whether any light of the junction was set.
+    """
+    obs = {e: by_edge_pass[e] for e in edges
+           if e < n and len(by_edge_pass.get(e, ())) >= min_passes}
+    if not obs:
+        return False
+    cycle = max(cycles, key=lambda c: sum(_red_gap_share(p, c, min_passes)
+                                          for p in obs.values()))
+    done = False
+    for e, p in obs.items():
+        ph = np.sort(np.mod(p, cycle))
+        ext = np.concatenate([ph, [ph[0] + cycle]])
+        gaps = np.diff(ext)
+        j = int(np.argmax(gaps))
+        if gaps[j] < min_red_share * cycle:
+            continue
+        start = float(np.mod(ext[j + 1] - start_delay, cycle))
+        dur = float(np.mod(ph[j] - lag - start, cycle))
+        sched.cycle[e] = cycle
+        sched.green_start[e] = start
+        sched.green_duration[e] = float(np.clip(dur, 1.0, cycle - 1.0))
+        done = True
+    return done
 
 
 def _green_from_passes(passes: np.ndarray | None, phase: float, cycle: float,
