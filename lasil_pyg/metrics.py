@@ -520,6 +520,23 @@ ON_EDGE_TOLERANCE_M = 0.5
 lane polygons span the road width; the tolerance absorbs tracking noise at the kerb)."""
 
 
+def _nearest_edges(pos: np.ndarray, edge_fn) -> tuple[np.ndarray, np.ndarray]:
+    """[T, A] nearest edge (-1 where absent) and [T, A] its distance (0 when ``edge_fn``
+    returns no distances, inf where absent) of every agent-step."""
+    m = present(pos)
+    edge = np.full(m.shape, -1, dtype=np.int64)
+    dist = np.full(m.shape, np.inf)
+    if m.any():
+        res = edge_fn(pos[m])
+        if isinstance(res, tuple):
+            edge[m] = np.asarray(res[0], dtype=np.int64)
+            dist[m] = np.asarray(res[1], dtype=np.float64)
+        else:
+            edge[m] = np.asarray(res, dtype=np.int64)
+            dist[m] = 0.0
+    return edge, dist
+
+
 def assign_edges(pos: np.ndarray, edge_fn, max_dist: float | None = None) -> np.ndarray:
     """[T, A, 2] positions -> [T, A] int edge per present agent-step (-1 elsewhere).
 
@@ -528,19 +545,10 @@ def assign_edges(pos: np.ndarray, edge_fn, max_dist: float | None = None) -> np.
     ``max_dist`` (and distances), points farther than that from their nearest edge get -1:
     they lie within no edge's road width.
     """
-    m = present(pos)
-    out = np.full(m.shape, -1, dtype=np.int64)
-    if m.any():
-        res = edge_fn(pos[m])
-        if isinstance(res, tuple):
-            edge, dist = (np.asarray(r) for r in res[:2])
-            edge = edge.astype(np.int64)
-            if max_dist is not None:
-                edge = np.where(dist <= max_dist, edge, -1)
-        else:
-            edge = np.asarray(res, dtype=np.int64)
-        out[m] = edge
-    return out
+    edge, dist = _nearest_edges(pos, edge_fn)
+    if max_dist is None:
+        return edge
+    return np.where(dist <= max_dist, edge, -1)
 
 
 def short_term_scores(sims: np.ndarray, rec: np.ndarray, surface,
@@ -579,8 +587,11 @@ def long_term_scores(sim: np.ndarray, rec: np.ndarray, surface, edge_fn,
     """
     E = len(lane_length_m)
     area = np.ones(E, dtype=bool) if area is None else np.asarray(area, dtype=bool)
-    near_s = assign_edges(sim, edge_fn)  # nearest edge, however far
-    es, er = (assign_edges(x, edge_fn, ON_EDGE_TOLERANCE_M) for x in (sim, rec))
+    # one nearest-edge query per position set: the nearest edge (for the off-road area test)
+    # and, from its distance, the on-road assignment (for density and speed)
+    near_s, dist_s = _nearest_edges(sim, edge_fn)
+    es = np.where(dist_s <= ON_EDGE_TOLERANCE_M, near_s, -1)
+    er = assign_edges(rec, edge_fn, ON_EDGE_TOLERANCE_M)
     in_s = (es >= 0) & area[np.maximum(es, 0)]
     in_r = (er >= 0) & area[np.maximum(er, 0)]
     ds, dr = edge_density(es, lane_length_m, in_s), edge_density(er, lane_length_m, in_r)

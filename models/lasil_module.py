@@ -325,10 +325,8 @@ class LASILModule(pl.LightningModule):
             if augment:
                 aug_past = mean
                 if bool(self.hparams.get("augment_sample", True)):
-                    std = terms["past_log_std"][:n_e].detach().exp()
-                    eps = torch.randn(mean.shape, generator=generator, device=mean.device,
-                                      dtype=mean.dtype)
-                    aug_past = mean + std * eps
+                    aug_past = self.vae.sample_past(mean, terms["past_log_std"][:n_e].detach(),
+                                                    generator)
                 aug_past = aug_past * mask
             if diagnostics:
                 out.update(self._vae_diagnostics(framed, mean, aug_past))

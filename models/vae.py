@@ -114,6 +114,13 @@ class _PastVAE(torch.nn.Module):
                            log_std_m - math.log(POS_SCALE_M))
         return (nll.sum(-1) * mask.to(nll.dtype)).sum(-1)
 
+    @staticmethod
+    def sample_past(mean: Tensor, log_std: Tensor,
+                    generator: torch.Generator | None = None) -> Tensor:
+        """A sample of the decoder's Gaussian ``mean + exp(log_std) * eps`` ([N, P, 2] m)."""
+        eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        return mean + log_std.exp() * eps
+
     @torch.no_grad()
     def augment(self, data, generator: torch.Generator | None = None,
                 sample_decoder: bool = True) -> Tensor:
@@ -127,9 +134,7 @@ class _PastVAE(torch.nn.Module):
         z = self.reparameterise(mu, logvar, generator)
         mean, log_std = self.decode(z, data)
         if sample_decoder:
-            eps = torch.randn(mean.shape, generator=generator, device=mean.device,
-                              dtype=mean.dtype)
-            mean = mean + log_std.exp() * eps
+            mean = self.sample_past(mean, log_std, generator)
         return (mean * data.past_mask.unsqueeze(-1).to(mean.dtype)).detach()
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 PNEUMA_TYPE_MIX: dict[str, float] = {
     "car": 0.52, "motorcycle": 0.28, "taxi": 0.13,
@@ -55,27 +55,23 @@ class Preset:
         return asdict(self)
 
 
+TOWN = Preset(
+    name="town",
+    grid=GridSpec(nx=7, ny=5, length=110.0, attach_length=80.0, tls_cycle=90,
+                  one_way_rows=(2,), one_way_cols=(3,)),
+    days=4, periods_per_day=2, period_minutes=5.0, warmup_s=120.0,
+    step_length=0.4, frame_dt=0.4, veh_per_hour=4200.0,
+)
+
 PRESETS: dict[str, Preset] = {
     # ~35 junctions, 15 signalised, mixed 1-2 lane streets, two one-way streets:
     # ~150-250 vehicles at once; 4 days x 2 periods x 5 min at 0.4 s frames (tens of MB);
     # SUMO steps of 0.4 s (reaction times 0.4-1.2 s) keep a run within a couple of minutes.
-    "town": Preset(
-        name="town",
-        grid=GridSpec(nx=7, ny=5, length=110.0, attach_length=80.0, tls_cycle=90,
-                      one_way_rows=(2,), one_way_cols=(3,)),
-        days=4, periods_per_day=2, period_minutes=5.0, warmup_s=120.0,
-        step_length=0.4, frame_dt=0.4, veh_per_hour=4200.0,
-    ),
+    "town": TOWN,
     # The results benchmark (issue 10): the town's network and demand with pNEUMA-length
     # 15-minute periods, so the 800 s long-term protocol is not clipped; 6 days x 2 periods:
     # 4 training days, one validation day (held out by the data module), one test day.
-    "bench": Preset(
-        name="bench",
-        grid=GridSpec(nx=7, ny=5, length=110.0, attach_length=80.0, tls_cycle=90,
-                      one_way_rows=(2,), one_way_cols=(3,)),
-        days=6, periods_per_day=2, period_minutes=15.0, warmup_s=120.0,
-        step_length=0.4, frame_dt=0.4, veh_per_hour=4200.0,
-    ),
+    "bench": replace(TOWN, name="bench", days=6, period_minutes=15.0),
     # 4 x 3 grid, 2 lights, tens of vehicles, 1-minute periods: seconds end to end (tests).
     "tiny": Preset(
         name="tiny",
