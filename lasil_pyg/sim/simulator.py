@@ -147,6 +147,9 @@ class SimState:
         entered: [V_w] bool, became active at this step.
         exited: [V_w] bool, removed at this step (``Rollout.removal_code`` says why).
         done: the episode's ``n_steps`` are simulated.
+        position: [V_w, 2] position of every window vehicle at this step (NaN for vehicles
+            not yet entered or already removed before this step; a vehicle removed at this
+            step keeps its last position).
         info: counts of this step (active, entered, exited).
     """
 
@@ -156,6 +159,7 @@ class SimState:
     entered: torch.Tensor
     exited: torch.Tensor
     done: bool
+    position: torch.Tensor | None = None
     info: dict = field(default_factory=dict)
 
 
@@ -536,9 +540,9 @@ class Simulator:
         over = k >= self._n_steps
         obs = self.observe(idx, s, self._gen) if (idx.numel() and not over) else None
         return SimState(step=int(s), slots=idx, obs=obs, entered=entering, exited=exited,
-                        done=bool(over), info={"active": int(idx.numel()),
-                                               "entered": n_enter,
-                                               "exited": int(exited.sum())})
+                        done=bool(over), position=self._pos_out[k],
+                        info={"active": int(idx.numel()), "entered": n_enter,
+                              "exited": int(exited.sum())})
 
     def observe(self, idx: torch.Tensor, s: int, gen: torch.Generator | None = None
                 ) -> Observation:
