@@ -45,38 +45,19 @@ if TYPE_CHECKING:  # torch is imported lazily: road/data tools must not pay for 
 
 FEATURE_LAYOUT_VERSION = 1
 
-STEP_DT = 0.4
-"""Simulation and cache time step in seconds (pNEUMA 0.04 s frames, every 10th)."""
-
-VEHICLE_TYPES: tuple[str, ...] = (
-    "car",
-    "taxi",
-    "motorcycle",
-    "bus",
-    "medium_vehicle",
-    "heavy_vehicle",
+from lasil_pyg.constants import (  # noqa: E402, F401  (re-exported)
+    LIGHT_GREEN,
+    LIGHT_NONE,
+    LIGHT_RED,
+    PNEUMA_TYPE_NAMES,
+    POS_SCALE_M,
+    STEP_DT,
+    TIME_SCALE_S,
+    VEHICLE_LENGTH_M,
+    VEHICLE_TYPES,
+    VEHICLE_WIDTH_M,
+    WIDTH_SCALE_M,
 )
-"""Normalised vehicle type names; the index is the ``vtype`` code everywhere."""
-
-PNEUMA_TYPE_NAMES: tuple[str, ...] = (
-    "Car",
-    "Taxi",
-    "Motorcycle",
-    "Bus",
-    "Medium Vehicle",
-    "Heavy Vehicle",
-)
-"""Spelling of the same types in raw pNEUMA files (same order as VEHICLE_TYPES)."""
-
-VEHICLE_LENGTH_M: tuple[float, ...] = (4.5, 4.5, 2.2, 12.0, 7.0, 10.0)
-VEHICLE_WIDTH_M: tuple[float, ...] = (1.8, 1.8, 0.8, 2.5, 2.2, 2.5)
-
-LIGHT_NONE, LIGHT_RED, LIGHT_GREEN = 0, 1, 2
-
-# Fixed normalisation applied by models (features stay in SI units in the scene).
-POS_SCALE_M = 20.0
-TIME_SCALE_S = 90.0
-WIDTH_SCALE_M = 10.0
 
 
 @dataclass(frozen=True)

@@ -55,7 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lasil_pyg.features import LIGHT_NONE
+from lasil_pyg.constants import LIGHT_NONE
 from lasil_pyg.roads.schedule import LightSchedule
 
 START, STOP, PASS = 0, 1, 2
