@@ -2,6 +2,7 @@
 
     python benchmarks/bench_synth.py                       # both
     python benchmarks/bench_synth.py --skip-town --athens-minutes 5
+    python benchmarks/bench_synth.py --skip-town --athens-routes 17 --seed 3
 
 The Athens part runs one shortened period of the real demand
 (``../shared/data/athens/all.net.xml.gz`` + ``routes15.rou.xml.gz``) with the generator's
@@ -55,14 +56,17 @@ def _report(out: Path, seconds: float, label: str) -> None:
                             .read_text())
             for g in gt["tracks"].values():
                 if "depart_delay_s" in g:
-                    seen[g["sumo_id"]] = (g["depart_delay_s"], g["moved_back_m"])
+                    seen[g["sumo_id"]] = (g["depart_delay_s"], g["moved_back_m"],
+                                          g.get("upstream_edges", 0))
         if seen:
-            d, m = np.array(list(seen.values())).T
+            d, m, u = np.array(list(seen.values())).T
             mm = m[m > 0] if (m > 0).any() else np.zeros(1)
             print(f"  re-inserted upstream of the recorded entry: {sum(moved)} vehicles; of "
                   f"{len(seen)} tracked: moved {int((m > 0).sum())} (median "
-                  f"{np.median(mm):.1f} m, max {mm.max():.1f} m); depart delay p50 "
-                  f"{np.median(d):.1f} / p90 {np.quantile(d, 0.9):.1f} / max {d.max():.1f} s")
+                  f"{np.median(mm):.1f} m, max {mm.max():.1f} m), {int((u > 0).sum())} of "
+                  f"them on edges prepended to their route (up to {int(u.max())}); depart "
+                  f"delay p50 {np.median(d):.1f} / p90 {np.quantile(d, 0.9):.1f} / max "
+                  f"{d.max():.1f} s")
     counts = man["population"].get("model_counts")
     if counts:
         print("  population: " + "; ".join(
@@ -81,6 +85,9 @@ def main() -> None:
     ap.add_argument("--skip-town", action="store_true")
     ap.add_argument("--skip-athens", action="store_true")
     ap.add_argument("--athens-minutes", type=int, default=5)
+    ap.add_argument("--athens-routes", type=int, default=15, choices=range(15, 20),
+                    help="which recorded period's demand (routes15 ... routes19)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the Athens run")
     ap.add_argument("--out", type=Path, default=None, help="keep outputs here")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
@@ -94,11 +101,13 @@ def main() -> None:
                 print(f"athens: {SHARED} not found, skipped")
                 return
             t = time.perf_counter()
-            out = generate("net", root / "athens", seed=0, net=SHARED / "all.net.xml.gz",
-                           routes=SHARED / "routes15.rou.xml.gz", days=1, periods_per_day=1,
+            out = generate("net", root / "athens", seed=args.seed, net=SHARED / "all.net.xml.gz",
+                           routes=SHARED / f"routes{args.athens_routes}.rou.xml.gz",
+                           days=1, periods_per_day=1,
                            period_minutes=args.athens_minutes, test_days=0, warmup_s=60.0,
                            step_length=0.4, frame_dt=0.4)
-            _report(out, time.perf_counter() - t, f"athens routes15, {args.athens_minutes} min")
+            _report(out, time.perf_counter() - t, f"athens routes{args.athens_routes} seed "
+                    f"{args.seed}, {args.athens_minutes} min")
 
 
 if __name__ == "__main__":

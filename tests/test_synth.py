@@ -206,36 +206,72 @@ def test_population_in_manifest_and_ground_truth(tiny_synth):
     assert len(seen) >= 3
 
 
+def _burst_run(tiny_synth, tmp_path, name: str, edge: str, nxt: str, n: int,
+               vehicle_attrs: str) -> tuple[dict, dict]:
+    """``n`` cars recorded entering ``edge`` (then ``nxt``) at once on the tiny town: one
+    minute of given demand -> (SUMO counts of the period, ground-truth tracks by SUMO id)."""
+    from lasil_pyg.synth import generate
+
+    lines = ["<routes>"]
+    for i in range(n):
+        lines.append(f'  <vehicle id="{name}{i}" type="car" depart="{12.0 + 0.1 * i:.1f}" '
+                     f'{vehicle_attrs} arrivalPos="5"><route edges="{edge} {nxt}"/></vehicle>')
+    lines.append("</routes>")
+    routes = tmp_path / f"{name}.rou.xml"
+    routes.write_text("\n".join(lines) + "\n")
+    out = generate(preset="tiny", out=tmp_path / name, seed=1,
+                   net=tiny_synth / "network.net.xml", routes=routes, days=1, test_days=0,
+                   periods_per_day=1, period_minutes=1, warmup_s=10.0, quiet=True)
+    man = json.loads((out / "manifest.json").read_text())
+    gt = json.loads((out / "ground_truth" / (man["periods"][0]["file"][:-4] + ".routes.json"))
+                    .read_text())
+    return man["periods"][0]["sumo"], {g["sumo_id"]: g for g in gt["tracks"].values()}
+
+
 def test_blocked_entries_move_upstream(tiny_synth, tmp_path):
     """Given demand whose recorded entries overlap: every vehicle still enters, upstream of
     its recorded position when that was occupied, and the ground truth says by how much."""
     import sumolib
-
-    from lasil_pyg.synth import generate
 
     net = sumolib.net.readNet(str(tiny_synth / "network.net.xml"))
     edge = max((e for e in net.getEdges() if e.getFunction() != "internal"
                 and e.allows("passenger") and e.getOutgoing()), key=lambda e: e.getLength())
     nxt = next(iter(edge.getOutgoing())).getID()
     pos = edge.getLength() - 10.0
-    lines = ["<routes>"]
-    for i in range(6):  # six cars recorded at the same place at the same time
-        lines.append(f'  <vehicle id="q{i}" type="car" depart="{12.0 + 0.1 * i:.1f}" '
-                     f'departPos="{pos:.1f}" departLane="free" arrivalPos="5">'
-                     f'<route edges="{edge.getID()} {nxt}"/></vehicle>')
-    lines.append("</routes>")
-    routes = tmp_path / "q.rou.xml"
-    routes.write_text("\n".join(lines) + "\n")
-    out = generate(preset="tiny", out=tmp_path / "q", seed=1, net=tiny_synth / "network.net.xml",
-                   routes=routes, days=1, test_days=0, periods_per_day=1, period_minutes=1,
-                   warmup_s=10.0, quiet=True)
-    man = json.loads((out / "manifest.json").read_text())
-    sumo = man["periods"][0]["sumo"]
+    # six cars recorded at the same place at the same time
+    sumo, seen = _burst_run(tiny_synth, tmp_path, "q", edge.getID(), nxt, 6,
+                            f'departPos="{pos:.1f}" departLane="free"')
     assert sumo["pending_at_end"] == 0 and sumo["moved_back"] >= 1
-    gt = json.loads((out / "ground_truth" / (man["periods"][0]["file"][:-4] + ".routes.json"))
-                    .read_text())
-    seen = {g["sumo_id"]: g for g in gt["tracks"].values()}
     assert set(seen) == {f"q{i}" for i in range(6)}
     moved = [g["moved_back_m"] for g in seen.values()]
     assert min(moved) == 0.0 and 0.0 < max(moved) <= pos
     assert all(g["depart_delay_s"] >= 0.0 for g in seen.values())
+
+
+def test_blocked_entries_spread_to_feeder_edges(tiny_synth, tmp_path):
+    """Recorded entries at the start of an edge that a burst of vehicles keeps occupied:
+    the vehicles that cannot enter there are re-inserted on edges leading into it (prepended
+    to their routes), every one still enters, and the ground truth names how far upstream
+    and over how many prepended edges."""
+    import sumolib
+
+    from lasil_pyg.synth.generator import UPSTREAM_MAX_M
+
+    net = sumolib.net.readNet(str(tiny_synth / "network.net.xml"))
+    edge = next(e for e in sorted(net.getEdges(), key=lambda e: e.getID())
+                if e.getFunction() != "internal" and e.allows("passenger")
+                and e.getOutgoing() and e.getIncoming() and e.getLength() > 30.0)
+    nxt = sorted(o.getID() for o in edge.getOutgoing())[0]
+    feeders = {i.getID() for i in edge.getIncoming()}
+    # twelve cars recorded entering at the start of the edge at once, from standstill
+    sumo, seen = _burst_run(tiny_synth, tmp_path, "b", edge.getID(), nxt, 12,
+                            'departPos="0" departSpeed="0" departLane="best"')
+    assert sumo["pending_at_end"] == 0
+    assert set(seen) == {f"b{i}" for i in range(12)}
+    up = [g for g in seen.values() if g["upstream_edges"] > 0]
+    assert up, "no vehicle was moved onto a feeder edge"
+    for g in up:
+        assert g["edges"][0] in feeders or g["upstream_edges"] > 1
+        assert 0.0 < g["moved_back_m"] <= UPSTREAM_MAX_M + net.getEdge(g["edges"][0]).getLength()
+        assert edge.getID() in g["edges"]
+    assert all(g["upstream_edges"] == 0 for g in seen.values() if g["moved_back_m"] == 0.0)

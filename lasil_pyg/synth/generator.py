@@ -6,9 +6,10 @@ Output layout (``OUT``)::
     network.net.xml                      the net used (with its <location> geo-reference)
     ground_truth/<stem>.routes.json      per track: SUMO id, type, pool vType, its
                                          car-following model, edges driven; with
-                                         --routes also depart_delay_s and moved_back_m
-                                         (how late / how far upstream of its recorded
-                                         entry the vehicle entered, see _retry_insertions)
+                                         --routes also depart_delay_s, moved_back_m and
+                                         upstream_edges (how late / how far upstream of its
+                                         recorded entry the vehicle entered, over how many
+                                         edges prepended to its route; _retry_insertions)
     sumo/vtypes.add.xml, sumo/trips_day<d>.rou.xml   the SUMO inputs (reproducibility;
                                          with --routes: sumo/routes.rou.xml, the given
                                          demand with departLane="best", departSpeed="max")
@@ -294,7 +295,10 @@ def run_synth(cfg: SynthConfig) -> Path:
 RETRY_AFTER_S = 1.0
 """A vehicle of given demand still waiting this long at its recorded entry is moved back."""
 RETRY_BACK_M = 10.0
-"""First move back along the first edge; every further retry doubles it (down to 0 m)."""
+"""First move back along an edge; every further retry on that edge doubles it (down to 0 m)."""
+UPSTREAM_MAX_M = 400.0
+"""How far upstream of its recorded entry (along edges prepended to its route) a blocked
+vehicle may be re-inserted at most; beyond that it waits at the start of the farthest one."""
 
 
 GIVEN_DEMAND_OPTIONS = ["--ignore-junction-blocker", "10", "--time-to-impatience", "30",
@@ -306,29 +310,104 @@ A vehicle blocking a junction for 10 s is ignored by the others, waiting drivers
 smaller gaps after 30 s (not 180 s), and passing on the right is allowed (as in Athens)."""
 
 
-def _retry_insertions(ls, now: float, departures: dict, retry: dict) -> None:
-    """Move vehicles that cannot enter at their recorded ``departPos`` further upstream.
+class _Upstream:
+    """Edges leading into an edge (for a vehicle class), from libsumo's lane links; cached.
+
+    ``feeders(edge, vclass)`` lists the non-internal edges with a lane whose link reaches a
+    lane of ``edge`` that ``vclass`` may use, each as ``(edge id, length m)``.
+    """
+
+    def __init__(self, ls):
+        self.ls = ls
+        self._into: dict[str, list[tuple[str, str, str]]] | None = None
+        self._cache: dict[tuple[str, str], list[tuple[str, float]]] = {}
+
+    def _allows(self, lane: str, vclass: str) -> bool:
+        ls = self.ls
+        allowed = ls.lane.getAllowed(lane)
+        return (not allowed or vclass in allowed) and vclass not in ls.lane.getDisallowed(lane)
+
+    def feeders(self, edge: str, vclass: str) -> list[tuple[str, float]]:
+        key = (edge, vclass)
+        if key not in self._cache:
+            ls = self.ls
+            if self._into is None:  # one pass over all lanes: target edge -> (from lane, to lane)
+                self._into = {}
+                for lane in ls.lane.getIDList():
+                    src = ls.lane.getEdgeID(lane)
+                    if src.startswith(":"):
+                        continue
+                    for link in ls.lane.getLinks(lane):
+                        dst = link[0]
+                        self._into.setdefault(ls.lane.getEdgeID(dst), []).append(
+                            (src, lane, dst))
+            out: dict[str, float] = {}
+            for src, lane, dst in self._into.get(edge, ()):
+                if src != edge and self._allows(lane, vclass) and self._allows(dst, vclass):
+                    out[src] = ls.lane.getLength(lane)
+            self._cache[key] = sorted(out.items())
+        return self._cache[key]
+
+
+def _free_length(ls, edge: str) -> float:
+    """Lane metres of ``edge`` not occupied by vehicles (a crude measure of room to enter)."""
+    n = ls.edge.getLaneNumber(edge)
+    length = ls.lane.getLength(f"{edge}_0")
+    used = sum(ls.vehicle.getLength(v) + ls.vehicle.getMinGap(v)
+               for v in ls.edge.getLastStepVehicleIDs(edge))
+    return n * length - used
+
+
+def _retry_insertions(ls, now: float, departures: dict, retry: dict,
+                      upstream: _Upstream | None = None) -> None:
+    """Re-insert vehicles that cannot enter at their recorded ``departPos`` further upstream.
 
     A vehicle waiting for insertion (SUMO's pending list) for :data:`RETRY_AFTER_S` is taken
-    out of the insertion queue and added again, same id, drawn vType, route, lane choice and
-    arrival, at ``departPos - RETRY_BACK_M * 2^(n-1)`` on its first edge (n-th retry, at
-    least 0 m): behind the queue that occupies its recorded entry point. At 0 m it waits
-    (the insertion is only delayed). ``retry``: id -> [retries, last try time, departPos].
+    out of the insertion queue and added again, same id, drawn vType, lane choice
+    (``best``), speed and arrival:
+
+    1. on its recorded first edge at ``departPos - RETRY_BACK_M * 2^(n-1)`` (n-th retry, at
+       least 0 m): behind the queue that occupies its recorded entry point;
+    2. once at 0 m (and ``upstream`` is given), on an edge leading into its current first
+       edge, prepended to its route: of the feeders its class may use, the one with the
+       most free lane length (so a blocked entry spreads over its neighbouring approaches),
+       :data:`RETRY_BACK_M` before that edge's end, then moving back along it as in 1; and
+       so on to the next edge upstream, until :data:`UPSTREAM_MAX_M` from the recorded
+       entry or an edge without feeders (the network's fringe), where it waits (insertion
+       only delayed).
+
+    ``retry``: id -> ``[retries on the current edge, last try time, departPos, metres of
+    prepended edges, prepended edges]``; the vehicle entered ``recorded departPos +
+    prepended metres - departPos`` upstream of its recorded entry.
     """
     for vid in ls.simulation.getPendingVehicles():
         st = retry.get(vid)
         if st is None:
             if vid in departures:
-                retry[vid] = [0, now, departures[vid][1]]
+                retry[vid] = [0, now, departures[vid][1], 0.0, 0]
             continue
-        if now - st[1] < RETRY_AFTER_S - 1e-9 or st[2] <= 0.0:
+        if now - st[1] < RETRY_AFTER_S - 1e-9:
             continue
-        st[0] += 1
+        route = list(ls.vehicle.getRoute(vid))
+        if st[2] > 0.0:
+            st[0] += 1
+            base = departures[vid][1] if st[4] == 0 else ls.lane.getLength(f"{route[0]}_0")
+            st[2] = max(0.0, base - RETRY_BACK_M * 2.0 ** (st[0] - 1))
+        else:
+            if upstream is None or st[3] + departures[vid][1] >= UPSTREAM_MAX_M:
+                continue
+            vclass = ls.vehicletype.getVehicleClass(ls.vehicle.getTypeID(vid))
+            cands = [c for c in upstream.feeders(route[0], vclass) if c[0] not in route]
+            if not cands:
+                continue
+            up, length = max(cands, key=lambda c: (_free_length(ls, c[0]), c[0]))
+            route.insert(0, up)
+            st[0], st[3], st[4] = 1, st[3] + length, st[4] + 1
+            st[2] = max(0.0, length - RETRY_BACK_M)  # behind the end of the feeder
         st[1] = now
-        st[2] = max(0.0, departures[vid][1] - RETRY_BACK_M * 2.0 ** (st[0] - 1))
         _, _, dspeed, apos = departures[vid]
-        rid = f"__lasil_retry__{vid}__{st[0]}"
-        ls.route.add(rid, ls.vehicle.getRoute(vid))
+        rid = f"__lasil_retry__{vid}__{st[4]}_{st[0]}"
+        ls.route.add(rid, route)
         vtype = ls.vehicle.getTypeID(vid)
         ls.vehicle.remove(vid)
         ls.vehicle.add(vid, rid, typeID=vtype, depart="now", departLane="best",
@@ -381,6 +460,8 @@ def _run_day(net: Path, routes: Path, vtypes: Path, step: float, total_s: float,
     retry: dict[str, list] = {}
     delay: list[float] = []
     moved: list[float] = []
+    upstream_edges: list[int] = []
+    upstream = _Upstream(ls)
     cum["moved_back"] = 0
     try:
         variables = (_POS, _ANGLE, _SPEED, _ACC, _ROAD, _DIST)
@@ -395,13 +476,15 @@ def _run_day(net: Path, routes: Path, vtypes: Path, step: float, total_s: float,
                 if rec_entry is None:
                     delay.append(np.nan)
                     moved.append(np.nan)
+                    upstream_edges.append(0)
                 else:
                     delay.append(ls.vehicle.getDeparture(vid) - rec_entry[0])
                     st = retry.pop(vid, None)
-                    moved.append(rec_entry[1] - st[2] if st is not None else 0.0)
+                    moved.append(rec_entry[1] + st[3] - st[2] if st is not None else 0.0)
+                    upstream_edges.append(st[4] if st is not None else 0)
                     cum["moved_back"] += moved[-1] > 0
             if departures:
-                _retry_insertions(ls, k * step, departures, retry)
+                _retry_insertions(ls, k * step, departures, retry, upstream)
             cum["inserted"] += ls.simulation.getDepartedNumber()
             cum["arrived"] += ls.simulation.getArrivedNumber()
             cum["teleports"] += ls.simulation.getStartingTeleportNumber()
@@ -461,7 +544,8 @@ def _run_day(net: Path, routes: Path, vtypes: Path, step: float, total_s: float,
             "pos": pos, "angle": ang, "speed": spd, "acc": acc, "road": road, "dist": dist,
             "road_names": road_names, "internal": internal, "windows_k": wk,
             "counts": counts, "depart_delay": np.array(delay, np.float64),
-            "moved_back_m": np.array(moved, np.float64)}
+            "moved_back_m": np.array(moved, np.float64),
+            "upstream_edges": np.array(upstream_edges, np.int32)}
 
 
 def _ar1_noise(rng: np.random.Generator, track: np.ndarray, first: np.ndarray,
@@ -627,6 +711,7 @@ def _period_tracks(rec: dict, p: int, ws: float, we: float, step: float, frame_d
         if np.isfinite(dl):  # given demand: how late / how far upstream it really entered
             gt[str(tid)]["depart_delay_s"] = round(float(dl), 2)
             gt[str(tid)]["moved_back_m"] = round(float(rec["moved_back_m"][v]), 2)
+            gt[str(tid)]["upstream_edges"] = int(rec["upstream_edges"][v])
     return tracks, gt, dropped
 
 
