@@ -57,6 +57,25 @@ def learner_rollout(pl_module, period, surface, start_step: int, n_steps: int, s
         pl_module.train(was_training)
 
 
+def pick_rollout_start(rng: np.random.Generator, periods, rollout_steps: int, n_past: int,
+                       min_start_step: int | None = None) -> tuple[object, int]:
+    """A random period (among those long enough for a full rollout) and start step.
+
+    The start leaves room for ``n_past - 1`` recorded steps before it (and at least
+    ``min_start_step``); when every period is shorter than a rollout, the longest one is
+    used and the rollout is truncated there.
+    """
+    lo = max(int(min_start_step or 0), n_past - 1)
+    lengths = np.array([p.n_total_steps for p in periods])
+    room = lengths - int(rollout_steps) - lo
+    ok = np.flatnonzero(room > 0)
+    if len(ok) == 0:
+        p = int(np.argmax(lengths))
+        return periods[p], min(lo, max(0, int(lengths[p]) - 2))
+    p = int(ok[rng.integers(len(ok))])
+    return periods[p], int(lo + rng.integers(int(room[p])))
+
+
 class LearnerRolloutCallback(Callback):
     """Empty and refill the learner replay buffer with closed-loop rollouts.
 
@@ -128,16 +147,7 @@ class LearnerRolloutCallback(Callback):
         return len(pl_module.learner_buffer) == 0 and not self._session_refilled
 
     def _pick_start(self, rng: np.random.Generator, periods, n_past: int) -> tuple[object, int]:
-        """A random period (among those long enough for a full rollout) and start step."""
-        lo = max(int(self.min_start_step or 0), n_past - 1)
-        lengths = np.array([p.n_total_steps for p in periods])
-        room = lengths - self.rollout_steps - lo
-        ok = np.flatnonzero(room > 0)
-        if len(ok) == 0:  # every period is shorter than a rollout: the longest, truncated
-            p = int(np.argmax(lengths))
-            return periods[p], min(lo, max(0, int(lengths[p]) - 2))
-        p = int(ok[rng.integers(len(ok))])
-        return periods[p], int(lo + rng.integers(int(room[p])))
+        return pick_rollout_start(rng, periods, self.rollout_steps, n_past, self.min_start_step)
 
     def refill(self, trainer: pl.Trainer, pl_module) -> int:
         """Empty the buffer and roll out; returns the number of learner scenes stored."""

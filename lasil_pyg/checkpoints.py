@@ -31,6 +31,7 @@ import torch
 
 if TYPE_CHECKING:  # pragma: no cover
     from lasil_pyg.models.lasil_module import LASILModule
+    from lasil_pyg.models.rl_module import RLModule
 
 SAFE_GLOBALS: tuple[type, ...] = (pathlib.PosixPath, pathlib.WindowsPath,
                                   pathlib.PurePosixPath, pathlib.PureWindowsPath)
@@ -108,3 +109,32 @@ def load_lasil_module(path: str | Path, map_location: Any = "cpu") -> LASILModul
     del ckpt
     return LASILModule.load_from_checkpoint(io.BytesIO(data), map_location=map_location,
                                             weights_only=True)
+
+
+def load_policy_module(path: str | Path, map_location: Any = "cpu") -> LASILModule | RLModule:
+    """The training module of any lasil-pyg checkpoint, loaded safely: an
+    :class:`~lasil_pyg.models.rl_module.RLModule` (RL baselines) or a
+    :class:`~lasil_pyg.models.lasil_module.LASILModule`, chosen by the checkpoint's own
+    ``lasil_pyg.module`` entry. Both expose ``policy``, ``scene_cfg`` and ``sim_cfg``, which is
+    all the simulator and the evaluation use.
+
+    Raises:
+        FileNotFoundError, CheckpointError: as :func:`load_lasil_module`.
+    """
+    from lasil_pyg.models.rl_module import RLModule
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint file")
+    data = path.read_bytes()
+    ckpt = _load_bytes(data, path, "cpu")
+    meta = ckpt.get("lasil_pyg")
+    if not isinstance(meta, dict) or "state_dict" not in ckpt:
+        raise CheckpointError(f"{path}: not a lasil-pyg checkpoint (no lasil_pyg / state_dict "
+                              "entry)")
+    if meta.get("module") != "rl":
+        del ckpt
+        return load_lasil_module(path, map_location)
+    del ckpt
+    return RLModule.load_from_checkpoint(io.BytesIO(data), map_location=map_location,
+                                         weights_only=True)

@@ -82,14 +82,19 @@ class MethodResult:
 
 # ---------------------------------------------------------------- methods
 def learned_method(ckpt: str | Path, net, device: str = "cpu", project: bool | None = None,
-                   lqr: bool | None = None) -> RolloutFn:
+                   lqr: bool | None = None, variant: str | None = None) -> RolloutFn:
     """Rollouts of a checkpoint's policy in :class:`~lasil_pyg.sim.Simulator` on ``net``;
-    ``project`` / ``lqr`` override the checkpoint's simulator switches (ablations)."""
-    from lasil_pyg.checkpoints import load_lasil_module
+    ``project`` / ``lqr`` override the checkpoint's simulator switches (ablations).
+    ``variant``: the training variant the checkpoint must have (a paper row's flag given
+    another method's checkpoint is an error, not a mislabelled row)."""
+    from lasil_pyg.checkpoints import load_policy_module
     from lasil_pyg.sim.policies import LearnedPolicy
     from lasil_pyg.sim.simulator import Simulator
 
-    module = load_lasil_module(ckpt, map_location=device)  # weights_only: no code runs
+    module = load_policy_module(ckpt, map_location=device)  # weights_only: no code runs
+    if variant is not None and getattr(module, "variant", None) != variant:
+        raise ValueError(f"{ckpt}: a {getattr(module, 'variant', '?')!r} checkpoint, expected "
+                         f"variant {variant!r}")
     module.eval()
     base = replace(module.sim_cfg, device=device)
     if project is not None:
@@ -105,27 +110,40 @@ def learned_method(ckpt: str | Path, net, device: str = "cpu", project: bool | N
     return rollout
 
 
-PAPER_ROWS = ("SUMO", "BC", "LASIL", "w/o Augmentation", "w/o Context-conditioned",
-              "w/o On-road Projection", "w/o LQR")
-"""The rows of the paper's results table (the RL baselines come in a later issue)."""
+PAPER_ROWS = ("SUMO", "BC", "MARL", "MARL+BC", "PS-GAIL", "RAIL", "LASIL", "w/o Augmentation",
+              "w/o Context-conditioned", "w/o On-road Projection", "w/o LQR")
+"""The rows of the paper's results table, in its order."""
+
+RL_ROWS = {"marl": "MARL", "marl_bc": "MARL+BC", "ps_gail": "PS-GAIL", "rail": "RAIL"}
+"""RL baseline variant (:data:`lasil_pyg.models.rl_module.RL_VARIANTS`) -> paper row."""
 
 
 def paper_methods(net, bc: str | Path | None = None, lasil: str | Path | None = None,
                   naive_vae: str | Path | None = None, device: str = "cpu",
-                  ablations: bool = True) -> dict[str, RolloutFn]:
+                  ablations: bool = True, rl: dict[str, str | Path] | None = None
+                  ) -> dict[str, RolloutFn]:
     """The learned rows of the paper's table, named as in the paper, from the checkpoints
-    of the three trainings (each optional):
+    of the trainings (each optional):
 
     - ``bc`` (variant ``bc``): **BC** = that policy without on-road projection and LQR
       ("we do not apply on-road projection and LQR for baselines"), and
       **w/o Augmentation** = the same policy with projection and LQR;
     - ``lasil``: **LASIL**, and with ``ablations`` **w/o On-road Projection** and
       **w/o LQR** (the simulator switches off);
-    - ``naive_vae``: **w/o Context-conditioned**.
+    - ``naive_vae``: **w/o Context-conditioned**;
+    - ``rl``: ``{variant: checkpoint}`` of the RL baselines (``marl``, ``marl_bc``,
+      ``ps_gail``, ``rail``): **MARL**, **MARL+BC**, **PS-GAIL**, **RAIL**, without on-road
+      projection and LQR like every baseline.
     """
     rows: dict[str, RolloutFn] = {}
     if bc is not None:
         rows["BC"] = learned_method(bc, net, device, project=False, lqr=False)
+    for variant, path in (rl or {}).items():
+        if variant not in RL_ROWS:
+            raise ValueError(f"paper_methods: unknown RL variant {variant!r} (one of "
+                             f"{tuple(RL_ROWS)})")
+        rows[RL_ROWS[variant]] = learned_method(path, net, device, project=False, lqr=False,
+                                                variant=variant)
     if lasil is not None:
         rows["LASIL"] = learned_method(lasil, net, device)
     if bc is not None:
@@ -484,6 +502,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "also w/o On-road Projection and w/o LQR)")
     parser.add_argument("--naive-vae", default=None,
                         help="a `naive_vae` checkpoint: the paper's row w/o Context-conditioned")
+    for variant, row in RL_ROWS.items():
+        parser.add_argument(f"--{variant.replace('_', '-')}", dest=variant, default=None,
+                            help=f"a `{variant}` RLModule checkpoint: the paper's row {row} "
+                                 "(no projection, no LQR)")
     parser.add_argument("--cache", required=True, help="prepared cache directory")
     parser.add_argument("--protocol", choices=("short", "long", "all"), default="all")
     parser.add_argument("--seeds", type=V.positive_int, default=1,
@@ -529,22 +551,25 @@ def run(args: argparse.Namespace) -> int:
     net = RoadNetwork.load(cache.network_path)
     cfg = EvalConfig(n_scenes=args.scenes, n_rollouts=args.rollouts,
                      long_s=args.long_seconds, area=load_area(net, args.area))
-    for flag in ("bc", "lasil", "naive_vae"):
-        path = getattr(args, flag)
+    flags = ("bc", "lasil", "naive_vae", *RL_ROWS)
+    for flag in flags:
+        path = getattr(args, flag, None)
         if path is not None and not Path(path).is_file():
             raise SystemExit(f"lasil-pyg evaluate: --{flag.replace('_', '-')} checkpoint not "
                              f"found: {path}")
-    if not (args.ckpt or args.bc or args.lasil or args.naive_vae):
+    if not (args.ckpt or any(getattr(args, f, None) for f in flags)):
         raise SystemExit("lasil-pyg evaluate: give checkpoints with --ckpt and/or the "
-                         "paper's rows with --bc / --lasil / --naive-vae")
+                         "paper's rows with --bc / --lasil / --naive-vae / --marl / --marl-bc "
+                         "/ --ps-gail / --rail")
     methods: dict[str, RolloutFn] = {}
     if args.sumo:
         from lasil_pyg.baselines.calibration import calibrate_cache
 
         cal = calibrate_cache(cache, Path(args.out))
         methods["SUMO"] = sumo_method(net, cache.network_path, cal)
+    rl = {v: getattr(args, v) for v in RL_ROWS if getattr(args, v, None)}
     methods.update(paper_methods(net, args.bc, args.lasil, args.naive_vae, args.device,
-                                 ablations=args.ablations))
+                                 ablations=args.ablations, rl=rl))
     for name, path in _named(args.ckpt).items():
         methods[name] = learned_method(path, net, args.device)
         if args.ablations:

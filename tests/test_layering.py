@@ -125,7 +125,8 @@ def _violations(layer: str, forbidden: tuple[str, ...]) -> list[str]:
 # docs/architecture.md, "Layers": a module imports only from its own layer or those above
 # (smaller numbers); `models` and `sim` share layer 4 but must not import each other.
 LAYERS = {
-    "lasil_pyg": 1, "constants": 1, "features": 1, "validation": 1, "sim_config": 1, "replay": 1, "configs": 1,
+    "lasil_pyg": 1, "constants": 1, "features": 1, "validation": 1, "sim_config": 1,
+    "replay": 1, "model_meta": 1, "configs": 1,
     "data": 2, "roads": 2, "synth": 2, "metrics": 2, "stats": 2, "figures": 2, "rl": 2,
     "scene": 3,
     "models": 4, "sim": 4,
