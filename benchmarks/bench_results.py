@@ -42,13 +42,24 @@ CLAIMS = [
     ("LASIL", "w/o Augmentation", "long", "offroad", "long-term off-road rate"),
     ("LASIL", "SUMO", "short", "pos_rmse", "short-term position RMSE"),
 ]
-TRAININGS = {"bc": "demo_bc.yaml", "lasil": "demo_lasil.yaml", "naive_vae": "demo_no_context.yaml"}
+TRAININGS = {"bc": ("demo_bc.yaml",), "lasil": ("demo_lasil.yaml",),
+             "naive_vae": ("demo_no_context.yaml",),
+             # the RL baselines: the paper-sized config + the CPU-sized overlay
+             "marl": ("marl.yaml", "demo_rl.yaml"), "marl_bc": ("marl_bc.yaml", "demo_rl.yaml"),
+             "ps_gail": ("ps_gail.yaml", "demo_rl.yaml"), "rail": ("rail.yaml", "demo_rl.yaml")}
+RL_KINDS = ("marl", "marl_bc", "ps_gail", "rail")
+RL_CLAIMS = [("LASIL", row, proto, key, label)
+             for row in ("MARL", "MARL+BC", "PS-GAIL", "RAIL")
+             for proto, key, label in (("short", "pos_rmse", "short-term position RMSE"),
+                                       ("long", "density_rmse", "long-term density RMSE"),
+                                       ("long", "offroad", "long-term off-road rate"))]
 
 
 def verdicts(results: dict) -> list[str]:
     """One line per claim: means, per-seed wins, PASS when the claim holds in a majority."""
     lines = []
-    for a, b, proto, key, label in CLAIMS:
+    claims = CLAIMS + [c for c in RL_CLAIMS if c[1] in results]
+    for a, b, proto, key, label in claims:
         va = np.asarray(results.get(a, {}).get(proto, {}).get(key, []), dtype=np.float64)
         vb = np.asarray(results.get(b, {}).get(proto, {}).get(key, []), dtype=np.float64)
         if va.size == 0 or vb.size == 0:
@@ -64,25 +75,31 @@ def verdicts(results: dict) -> list[str]:
 
 
 def _train_one(kind: str, seed: int, cache: Path, runs: Path, steps: int, batch: int,
-               val_every: int) -> Path:
+               val_every: int, budget_min: float | None = None) -> Path:
     """One training in a subprocess (one thread), through `lasil-pyg fit`; returns last.ckpt.
 
     A run that already reached ``steps`` is reused; a run that stopped earlier (killed, or
     finished with fewer ``--max-steps`` in an earlier call) is resumed from its last.ckpt to
     ``steps`` (same optimiser state, learner buffer and logs), which is how the learning
-    curves extend from one budget to a longer one."""
+    curves extend from one budget to a longer one. With ``budget_min`` every training gets
+    the same wall-clock budget (Lightning's ``max_time``; ``steps`` stays the cap) and the
+    step it reached is recorded."""
     name = f"{kind}_seed{seed}"
     done = runs / name / "DONE"
     last = _newest_last(runs / name / "checkpoints")
-    if last is not None and _done_steps(done) >= steps:
+    if last is not None and (_done_steps(done) >= steps or (budget_min and done.is_file())):
         return last
     from lasil_pyg.demo import _config
 
-    cmd = [sys.executable, "-m", "lasil_pyg.cli", "fit", "--config", str(_config(TRAININGS[kind])),
+    configs = [a for c in TRAININGS[kind] for a in ("--config", str(_config(c)))]
+    cmd = [sys.executable, "-m", "lasil_pyg.cli", "fit", *configs,
            "--data.cache_dir", str(cache), "--run_root", str(runs), "--run_name", name,
-           "--logger", "csv", "--seed_everything", str(seed), "--trainer.max_steps", str(steps),
+           "--trainer.logger", "CSVLogger", "--seed_everything", str(seed),
+           "--trainer.max_steps", str(steps),
            "--data.batch_size", str(batch), "--trainer.val_check_interval", str(val_every),
            "--trainer.enable_progress_bar", "false", "--overwrite_run", "true"]
+    if budget_min:
+        cmd += ["--trainer.max_time", _max_time(budget_min)]
     if last is not None:  # an interrupted or shorter run: resume it
         cmd = [c for c in cmd if c not in ("--overwrite_run", "true")] + ["--ckpt_path",
                                                                           str(last)]
@@ -94,6 +111,9 @@ def _train_one(kind: str, seed: int, cache: Path, runs: Path, steps: int, batch:
         raise RuntimeError(f"training {name} failed (exit {code}); see {runs / name}.log")
 
     reached = checkpoint_step(last)
+    if budget_min:
+        done.write_text(f"{reached} steps in a {budget_min:g}-minute budget\n")
+        return last
     if reached < steps - val_every:
         raise RuntimeError(f"training {name}: its last checkpoint {last} is at step {reached}, "
                            f"not {steps}")
@@ -104,6 +124,12 @@ def _train_one(kind: str, seed: int, cache: Path, runs: Path, steps: int, batch:
         print(f"[bench] {name}: last checkpoint at step {reached} (budget {steps})", flush=True)
     done.write_text(f"{steps} steps\n")
     return last
+
+
+def _max_time(minutes: float) -> str:
+    """Lightning's ``DD:HH:MM:SS`` for a budget in minutes (whole seconds)."""
+    s = int(round(minutes * 60))
+    return f"00:{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
 def checkpoint_step(path: Path) -> int:
@@ -181,6 +207,40 @@ def plot_curves(runs: Path, seeds: list[int], path: Path) -> dict:
     return data
 
 
+def plot_rl_curves(runs: Path, seeds: list[int], kinds: list[str], path: Path) -> dict:
+    """The RL baselines' training curves: episode return, off-road share and episode length
+    of the collections, and the validation NLL, against training steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [("rollout/return", "mean episode return per vehicle"),
+            ("rollout/offroad_share", "off-road share of transitions"),
+            ("rollout/episode_length", "acting steps per vehicle (of 50)"),
+            ("val/policy_nll", "validation NLL (expert)")]
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.4 * len(keys), 3.4))
+    data: dict = {}
+    for ax, (key, title) in zip(axes, keys):
+        for kind in kinds:
+            c = _curves(runs, kind, seeds, key)
+            if not c:
+                continue
+            steps = np.array(list(c))
+            mean = np.array([np.mean(v) for v in c.values()])
+            ax.plot(steps, mean, "-", lw=1.2, label=kind)
+            data[f"{kind}:{key}"] = {"steps": steps.tolist(), "mean": mean.tolist()}
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("training step")
+        ax.legend(fontsize=7)
+    fig.suptitle("RL baselines, SYNTHETIC bench preset; mean over seeds", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return data
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cache", required=True, help="prepared cache (e.g. of `synth --preset "
@@ -191,6 +251,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch-size", type=int, default=2, help="whole scenes per batch")
     ap.add_argument("--val-every", type=int, default=250, help="validation interval (steps)")
     ap.add_argument("--naive-vae", action="store_true", help="also train w/o Context-cond.")
+    ap.add_argument("--rl", action="store_true",
+                    help="also train the RL baselines (MARL, MARL+BC, PS-GAIL, RAIL)")
+    ap.add_argument("--budget-minutes", type=float, default=None,
+                    help="equal wall-clock budget per training (minutes, one thread); "
+                         "--max-steps stays the cap")
     ap.add_argument("--scenes", type=int, default=16)
     ap.add_argument("--rollouts", type=int, default=5)
     ap.add_argument("--long-seconds", type=float, default=800.0)
@@ -212,7 +277,8 @@ def main(argv: list[str] | None = None) -> int:
     runs = Path(args.runs) if args.runs else out / "runs"
     runs.mkdir(parents=True, exist_ok=True)
     seeds = list(range(args.seeds))
-    kinds = ["lasil", "bc"] + (["naive_vae"] if args.naive_vae else [])
+    kinds = (["lasil", "bc"] + (["naive_vae"] if args.naive_vae else [])
+             + (list(RL_KINDS) if args.rl else []))
     print("NOTE: SYNTHETIC data (SUMO-generated), not real pNEUMA recordings.", flush=True)
 
     # 1. trainings, `jobs` at a time
@@ -221,7 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     jobs = [(k, s) for s in seeds for k in kinds]
     with ThreadPoolExecutor(args.jobs) as pool:
         futs = {(k, s): pool.submit(_train_one, k, s, cache_dir, runs, args.max_steps,
-                                    args.batch_size, args.val_every) for k, s in jobs}
+                                    args.batch_size, args.val_every, args.budget_minutes)
+                for k, s in jobs}
         ckpts = {key: f.result() for key, f in futs.items()}
     t_train = time.perf_counter() - t0
     print(f"[bench {t_train:.0f}s] trainings done", flush=True)
@@ -260,11 +327,16 @@ def main(argv: list[str] | None = None) -> int:
     order = [r for r in PAPER_ROWS if r in results] + [r for r in results if r not in PAPER_ROWS]
     results = {r: results[r] for r in order}
     cfg = EvalConfig(n_scenes=args.scenes, n_rollouts=args.rollouts, long_s=args.long_seconds)
+    budget = (f"{args.budget_minutes:g} min per training (one thread)" if args.budget_minutes
+              else f"{args.max_steps} steps")
     table = write_results(results, out / "results", f"Benchmark: {args.seeds} seeds, "
-                          f"{args.max_steps} steps, bench preset (SYNTHETIC)", True, cfg)
+                          f"{budget}, bench preset (SYNTHETIC)", True, cfg)
     lines = verdicts(results)
     (out / "results" / "verdicts.txt").write_text("\n".join(lines) + "\n")
     curves = plot_curves(runs, seeds, out / "results" / "learning_curves.png")
+    if any(k in kinds for k in RL_KINDS):
+        curves.update(plot_rl_curves(runs, seeds, [k for k in kinds if k in RL_KINDS],
+                                     out / "results" / "rl_curves.png"))
     (out / "results" / "learning_curves.json").write_text(json.dumps(curves, indent=1))
     wall = time.perf_counter() - t0
     (out / "results" / "bench_meta.json").write_text(json.dumps(
@@ -317,8 +389,9 @@ def eval_seed(argv: list[str]) -> int:
     else:
         cal = calibrate_cache(cache, out)
         methods["SUMO"] = sumo_method(net, cache.network_path, cal)
+    rl = {k: getattr(a, f"{k}_ckpt") for k in RL_KINDS if getattr(a, f"{k}_ckpt")}
     methods.update(paper_methods(net, a.bc_ckpt, a.lasil_ckpt, a.naive_vae_ckpt,
-                                 ablations=not a.no_ablations))
+                                 ablations=not a.no_ablations, rl=rl))
     cfg = EvalConfig(n_scenes=a.scenes, n_rollouts=a.rollouts, long_s=a.long_seconds)
     results, _ = evaluate_methods(cache, methods, net, "all", [a.seed], cfg)
     results = {**reused, **results}

@@ -124,6 +124,11 @@ class RLModule(pl.LightningModule):
             collection simulator (projection and LQR are always off for the baselines).
         reward_weights: override the variant's :class:`RewardWeights` fields.
         bc_weight: override the variant's BC weight.
+        policy_head_gain: the policy's output layer is scaled by this at initialisation (the
+            usual PPO initialisation of the action head, e.g. Stable-Baselines3's gain 0.01):
+            first actions near the frame origin with ~1 m std. With PyTorch's default init
+            the means are random offsets of ~10 m and 79 % of the first episode's
+            transitions end off the road (measured on the bench town, hidden 128).
         seed: base seed of the minibatch sampling.
     """
 
@@ -154,6 +159,7 @@ class RLModule(pl.LightningModule):
         sim_kwargs: dict[str, Any] | None = None,
         reward_weights: dict[str, float] | None = None,
         bc_weight: float | None = None,
+        policy_head_gain: float = 0.01,
         seed: int = 0,
     ):
         super().__init__()
@@ -196,6 +202,10 @@ class RLModule(pl.LightningModule):
         lay = self.layout
         self.policy = GaussianPolicy(hidden, num_layers=num_layers, conv=conv,
                                      conv_kwargs=conv_kwargs, layout=lay, cv_residual=False)
+        with torch.no_grad():
+            last = [m for m in self.policy.net.head.modules() if isinstance(m, torch.nn.Linear)][-1]
+            last.weight.mul_(float(policy_head_gain))
+            last.bias.mul_(float(policy_head_gain))
         self.critic = EGAT(lay.past_dim + lay.ctx_dim, hidden, 1, lay.edge_dim,
                            num_layers=num_layers, conv=conv, conv_kwargs=conv_kwargs)
         self.discriminator = None
