@@ -5,6 +5,11 @@ builds :class:`ExpertSceneDataset` objects that turn an index into an expert sce
 (:func:`lasil_pyg.scene.scene_from_period`), optionally cropped to a spatial window around a
 random vehicle so graph size stays bounded, and serves them with PyG loaders.
 
+The data module owns the scene settings (``n_past`` ... ``edge_heading``, :data:`SCENE_KEYS`,
+the fields of :class:`~lasil_pyg.scene.SceneConfig` but the origin noise): ``lasil-pyg fit``
+links them to the model's arguments of the same names (:mod:`lasil_pyg.train_cli`), so they
+are configured once, as ``data.n_past`` etc.
+
 The road surface the simulator needs (rollout and closed-loop validation callbacks) is
 :attr:`PneumaDataModule.surface`: the cache's SUMO network loaded lazily with
 :meth:`lasil_pyg.roads.network.RoadNetwork.load`. It is a plain attribute, so tests and
@@ -14,6 +19,7 @@ toy set-ups inject any :class:`~lasil_pyg.roads.surface.RoadSurface` (e.g.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from pathlib import Path
 from typing import Any
@@ -27,6 +33,14 @@ from torch_geometric.loader import DataLoader
 
 from lasil_pyg.data.cache import Cache, CacheManifest, PeriodData, PeriodInfo
 from lasil_pyg.features import FeatureLayout
+from lasil_pyg.scene import SceneConfig
+
+SCENE_KEYS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(SceneConfig)
+                                    if f.name != "origin_noise_std")
+"""Scene settings owned by :class:`PneumaDataModule` and linked to the model by the CLI
+(``n_past``, ``n_future``, ``n_waypoints``, ``waypoint_spacing``, ``radius``,
+``max_neighbors``, ``self_loop``, ``edge_heading``). The origin noise is the model's: expert
+scenes are built in clean frames and the model perturbs them itself."""
 
 
 def active_counts(period: PeriodData) -> np.ndarray:
@@ -148,11 +162,15 @@ class PneumaDataModule(pl.LightningDataModule):
         surface_class, surface_kwargs: a dotted class path (and its keyword arguments) of the
             road surface used by rollouts instead of the cache's network (see
             :attr:`surface`).
+        n_past, n_future, n_waypoints, waypoint_spacing, radius, max_neighbors, self_loop,
+            edge_heading: the scene settings (:data:`SCENE_KEYS`, see
+            :class:`~lasil_pyg.scene.SceneConfig`); ``lasil-pyg fit`` links each to the
+            model's argument of the same name. The model's checkpoint stores them too, so it
+            alone rebuilds the layout for simulation.
 
-    Attribute ``scene_cfg`` (a :class:`lasil_pyg.scene.SceneConfig`, not a constructor
-    argument): ``None`` = take ``trainer.lightning_module.scene_cfg`` at setup (the model owns
-    the scene layout, so its checkpoint alone rebuilds it); assign it to use the data module
-    without a trainer.
+    Attribute :attr:`scene_cfg`: the :class:`~lasil_pyg.scene.SceneConfig` of the expert
+    scenes (these settings, no origin noise); assignable (e.g. ``dm.scene_cfg =
+    module.expert_scene_cfg``), which replaces the arguments.
     """
 
     def __init__(self, cache_dir: str, batch_size: int = 4, crop_radius: float | None = None,
@@ -161,18 +179,30 @@ class PneumaDataModule(pl.LightningDataModule):
                  val_periods: list[str] | None = None, test_split: str = "test",
                  num_workers: int = 0, pin_memory: bool | None = None,
                  min_agents: int = 2, surface_class: str | None = None,
-                 surface_kwargs: dict[str, Any] | None = None):
+                 surface_kwargs: dict[str, Any] | None = None,
+                 n_past: int = 10, n_future: int = 10, n_waypoints: int = 30,
+                 waypoint_spacing: float = 3.0, radius: float = 20.0, max_neighbors: int = 6,
+                 self_loop: bool = True, edge_heading: bool = False):
         super().__init__()
         from lasil_pyg.validation import require_float, require_int
 
         for name, value, lo in (("batch_size", batch_size, 1), ("train_stride", train_stride, 1),
                                 ("val_stride", val_stride, 1),
                                 ("val_max_scenes", val_max_scenes, 1),
-                                ("num_workers", num_workers, 0), ("min_agents", min_agents, 1)):
+                                ("num_workers", num_workers, 0), ("min_agents", min_agents, 1),
+                                ("n_past", n_past, 2), ("n_future", n_future, 1),
+                                ("n_waypoints", n_waypoints, 1),
+                                ("max_neighbors", max_neighbors, 0)):
             require_int(value, f"data.{name}", lo)
         require_int(max_agents, "data.max_agents", 1, optional=True)
         require_float(crop_radius, "data.crop_radius", 0.0, lo_open=True, optional=True)
+        require_float(radius, "data.radius", 0.0)
+        require_float(waypoint_spacing, "data.waypoint_spacing", 0.0, lo_open=True)
         self.save_hyperparameters()
+        self._scene_cfg = SceneConfig(n_past=n_past, n_future=n_future, n_waypoints=n_waypoints,
+                                      waypoint_spacing=waypoint_spacing, radius=radius,
+                                      max_neighbors=max_neighbors, self_loop=self_loop,
+                                      edge_heading=edge_heading)
         self.cache_dir = Path(cache_dir)
         self.batch_size = int(batch_size)
         self.crop_radius = crop_radius
@@ -188,8 +218,6 @@ class PneumaDataModule(pl.LightningDataModule):
         self.min_agents = int(min_agents)
         self.surface_class = surface_class
         self.surface_kwargs = dict(surface_kwargs or {})
-        # The model owns the scene layout; set this attribute to use the module standalone.
-        self.scene_cfg: Any = None
         self.cache: Cache | None = None
         self.train_periods: list[PeriodData] = []
         self.val_periods: list[PeriodData] = []
@@ -198,6 +226,16 @@ class PneumaDataModule(pl.LightningDataModule):
         self.val_dataset: ExpertSceneDataset | None = None
         self.test_dataset: ExpertSceneDataset | None = None
         self._surface = None
+
+    # ------------------------------------------------------------------ scene
+    @property
+    def scene_cfg(self) -> SceneConfig:
+        """The :class:`~lasil_pyg.scene.SceneConfig` expert scenes are built with."""
+        return self._scene_cfg
+
+    @scene_cfg.setter
+    def scene_cfg(self, value: SceneConfig) -> None:
+        self._scene_cfg = value
 
     # ------------------------------------------------------------------ surface
     @property
@@ -241,17 +279,6 @@ class PneumaDataModule(pl.LightningDataModule):
             raise FileNotFoundError(f"{self.cache_dir}/manifest.json: no prepared cache; run "
                                     "`lasil-pyg prepare` (or `lasil-pyg synth`) first")
 
-    def _resolve_scene_cfg(self):
-        if self.scene_cfg is None:
-            module = getattr(self.trainer, "lightning_module", None) if self.trainer else None
-            # expert scenes in clean frames: the module perturbs the origins itself
-            cfg = getattr(module, "expert_scene_cfg", None) or getattr(module, "scene_cfg", None)
-            if cfg is None:
-                raise RuntimeError("PneumaDataModule: no scene_cfg given and no LightningModule "
-                                   "with a `scene_cfg` attribute attached")
-            self.scene_cfg = cfg
-        return self.scene_cfg
-
     def check_layout(self, scene_cfg) -> None:
         """Raise when the cache's stored feature layout differs from the scene config's."""
         cache = self._cache()
@@ -269,7 +296,7 @@ class PneumaDataModule(pl.LightningDataModule):
 
     def setup(self, stage: str | None = None) -> None:
         cache = self._cache()
-        cfg = self._resolve_scene_cfg()
+        cfg = self.scene_cfg
         self.check_layout(cfg)
         known = cache.period_ids()
         train_ids = cache.period_ids("train")
@@ -315,8 +342,10 @@ class PneumaDataModule(pl.LightningDataModule):
     def _pin(self) -> bool:
         if self.pin_memory is not None:
             return bool(self.pin_memory)
+        from lightning.pytorch.accelerators import CUDAAccelerator
+
         acc = getattr(self.trainer, "accelerator", None) if self.trainer else None
-        return acc is not None and type(acc).__name__ == "CUDAAccelerator"
+        return isinstance(acc, CUDAAccelerator)
 
     def _loader(self, dataset, shuffle: bool, drop_last: bool) -> DataLoader:
         return DataLoader(dataset, batch_size=self.batch_size, shuffle=shuffle,

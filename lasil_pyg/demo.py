@@ -62,7 +62,7 @@ def train(config: str, cache_dir: Path, run_root: Path, name: str, max_steps: in
     from lasil_pyg.train_cli import main as fit_main
 
     argv = ["fit", "--config", str(_config(config)), "--data.cache_dir", str(cache_dir),
-            "--run_root", str(run_root), "--run_name", name, "--logger", "csv",
+            "--run_root", str(run_root), "--run_name", name, "--trainer.logger", "CSVLogger",
             "--overwrite_run", "true"]
     if max_steps is not None:
         argv += ["--trainer.max_steps", str(max_steps)]

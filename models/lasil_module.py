@@ -16,7 +16,8 @@ Per training step (``B`` expert scenes, ``N`` agents; ``sigma`` = ``origin_noise
    fresh noise (the vehicle is displaced, not only its history), and the policy's loss is
    the Gaussian NLL of the expert's recorded future from there.
 
-Variants (config, not code forks):
+Variants (:data:`VARIANTS`, a registry of :class:`Variant` objects; ``model.variant`` is the
+key, so adding a variant means registering one object with :func:`register_variant`):
 
 ============ ================================ =====================================
 variant      VAE                              policy input
@@ -43,23 +44,65 @@ learning rate (Adam's update is per parameter).
 from __future__ import annotations
 
 import math
-from dataclasses import replace
-from typing import Any, Literal
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
 
 import lightning.pytorch as pl
 import torch
 from torch_geometric.data import Batch
 
 from lasil_pyg.features import STEP_DT, FeatureLayout
+from lasil_pyg.models.policy import GaussianPolicy
+from lasil_pyg.models.vae import ContextConditionedVAE, NaiveVAE
 from lasil_pyg.replay import LearnerReplayBuffer
-
-VARIANTS = ("lasil", "bc", "naive_vae")
 
 # Hyper-parameters that fix the network shapes: a checkpoint must agree on them.
 MODEL_FORMAT = 2
 """Version of the networks' input/output definitions (2: the VAE decoder reads the past mask)."""
 _SHAPE_KEYS = ("variant", "hidden", "latent_dim", "num_layers", "conv", "n_past", "n_future",
                "n_waypoints", "edge_heading")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One training variant of :class:`LASILModule`.
+
+    Args:
+        vae: the scene VAE's class (called as ``vae(hidden, latent_dim=, num_layers=, conv=,
+            conv_kwargs=, layout=)``); ``None``: no VAE (behaviour cloning: no augmentation,
+            no learner term, no learner rollouts needed).
+        label: a human-readable name (figures, tables).
+    """
+
+    vae: Callable[..., torch.nn.Module] | None = None
+    label: str = ""
+
+    def build_vae(self, hidden: int, latent_dim: int, num_layers: int, conv: str,
+                  conv_kwargs: dict[str, Any] | None, layout: FeatureLayout
+                  ) -> torch.nn.Module | None:
+        if self.vae is None:
+            return None
+        return self.vae(hidden, latent_dim=latent_dim, num_layers=num_layers, conv=conv,
+                        conv_kwargs=conv_kwargs, layout=layout)
+
+
+VARIANTS: dict[str, Variant] = {
+    "lasil": Variant(ContextConditionedVAE, label="LASIL"),
+    "bc": Variant(None, label="BC"),
+    "naive_vae": Variant(NaiveVAE, label="w/o Context-conditioned"),
+}
+"""``model.variant`` -> :class:`Variant` (see the module docstring)."""
+
+
+def register_variant(name: str, variant: Variant) -> None:
+    """Add a variant under ``name`` (then ``model.variant: name`` builds it). Checkpoints
+    store the name; a checkpoint of one variant is refused by a config of another."""
+    if not isinstance(variant, Variant):
+        raise TypeError(f"register_variant: expected a Variant, got {type(variant).__name__}")
+    if name in VARIANTS and VARIANTS[name] != variant:
+        raise ValueError(f"variant {name!r} is already registered")
+    VARIANTS[name] = variant
 
 
 def _merge_scenes(expert: Batch, learner: Batch | None):
@@ -111,11 +154,30 @@ def clip_per_network(networks: dict[str, torch.nn.Module], max_norm: float | Non
     return out
 
 
+def check_scene_matches(data_cfg, model_cfg) -> None:
+    """Raise ``ValueError`` when the data module's scene config (``data_cfg``; ``None``: not
+    known, nothing to check) builds scenes other than the model's (``model_cfg``); the origin
+    noise is the model's own and not compared."""
+    if data_cfg is None:
+        return
+    from dataclasses import fields
+
+    diff = [f"{f.name}: data {getattr(data_cfg, f.name, None)!r} vs model "
+            f"{getattr(model_cfg, f.name)!r}" for f in fields(model_cfg)
+            if f.name != "origin_noise_std"
+            and getattr(data_cfg, f.name, None) != getattr(model_cfg, f.name)]
+    if diff:
+        raise ValueError("the data module's scene settings differ from the model's ("
+                         + ", ".join(diff) + "); set them once, under data. (lasil-pyg fit "
+                         "links them to the model), or pass the same values to both")
+
+
 class LASILModule(pl.LightningModule):
     """LASIL / BC / naive-VAE training of a traffic policy on scene graphs.
 
     Args:
-        variant: ``'lasil'``, ``'bc'`` or ``'naive_vae'`` (see module docstring).
+        variant: a key of :data:`VARIANTS`: ``'lasil'``, ``'bc'`` or ``'naive_vae'`` (see the
+            module docstring).
         hidden: hidden width of every EGAT stack.
         latent_dim: VAE latent size.
         num_layers: graph convolutions per network.
@@ -134,7 +196,9 @@ class LASILModule(pl.LightningModule):
             default: an error in the augmented last displacement is multiplied by the step
             index (10x at step 10); measured in README ("constant-velocity residual").
         n_past, n_future, n_waypoints, waypoint_spacing, radius, max_neighbors, self_loop,
-            edge_heading: the :class:`~lasil_pyg.scene.SceneConfig` (:attr:`scene_cfg`).
+            edge_heading: the :class:`~lasil_pyg.scene.SceneConfig` (:attr:`scene_cfg`). Under
+            ``lasil-pyg fit`` they are set under ``data.`` (the data module owns them) and
+            linked here; in Python pass the same values to both (:meth:`setup` checks).
         project, lqr, sample: simulator post-processing switches (:attr:`sim_cfg`): road
             projection, LQR smoothing, sampling (else the mean) of the policy's future.
         projection: ``'route'`` (the vehicle's own route corridor, default) or ``'road'``
@@ -150,7 +214,7 @@ class LASILModule(pl.LightningModule):
 
     def __init__(
         self,
-        variant: Literal["lasil", "bc", "naive_vae"] = "lasil",
+        variant: str = "lasil",
         hidden: int = 512,
         latent_dim: int = 8,
         num_layers: int = 1,
@@ -183,7 +247,7 @@ class LASILModule(pl.LightningModule):
     ):
         super().__init__()
         if variant not in VARIANTS:
-            raise ValueError(f"model.variant must be one of {VARIANTS}, got {variant!r}")
+            raise ValueError(f"model.variant must be one of {tuple(VARIANTS)}, got {variant!r}")
         from lasil_pyg.validation import require_float, require_int
 
         for name, value, lo in (("hidden", hidden, 1), ("latent_dim", latent_dim, 1),
@@ -204,11 +268,11 @@ class LASILModule(pl.LightningModule):
         if not 0.0 <= augment_prob <= 1.0:
             raise ValueError(f"model.augment_prob must be in [0, 1], got {augment_prob}")
         self.save_hyperparameters()
-        from lasil_pyg.models.policy import GaussianPolicy
         from lasil_pyg.scene import SceneConfig
         from lasil_pyg.sim_config import SimConfig
 
         self.variant = variant
+        self.variant_spec = VARIANTS[variant]
         # The simulator builds its scenes with `scene_cfg`, origin noise included: the policy
         # acts, and the learner states the VAE learns from are recorded, in the frames it was
         # trained on. Expert scenes are built without noise (`expert_scene_cfg`, what the data
@@ -226,14 +290,22 @@ class LASILModule(pl.LightningModule):
         self.policy = GaussianPolicy(hidden, num_layers=num_layers, conv=conv,
                                      conv_kwargs=conv_kwargs, layout=self.layout,
                                      cv_residual=cv_residual)
-        self.vae = None
-        if variant != "bc":
-            from lasil_pyg.models.vae import ContextConditionedVAE, NaiveVAE
-
-            cls = ContextConditionedVAE if variant == "lasil" else NaiveVAE
-            self.vae = cls(hidden, latent_dim=latent_dim, num_layers=num_layers, conv=conv,
-                           conv_kwargs=conv_kwargs, layout=self.layout)
+        self.vae = self.variant_spec.build_vae(hidden, latent_dim, num_layers, conv, conv_kwargs,
+                                               self.layout)
         self.learner_buffer = LearnerReplayBuffer(buffer_capacity)
+
+    SHAPE_KEYS = _SHAPE_KEYS
+    """Hyper-parameters a checkpoint must agree on with the config that loads it."""
+
+    # ------------------------------------------------------------------ setup
+    def setup(self, stage: str) -> None:
+        """Refuse a data module whose scenes are laid out differently from the networks'.
+
+        Under ``lasil-pyg fit`` the link ``data.* -> model.*`` makes them equal; in Python
+        the data module (its ``scene_cfg``) and this module are configured separately.
+        """
+        dm = getattr(self.trainer, "datamodule", None)
+        check_scene_matches(getattr(dm, "scene_cfg", None), self.expert_scene_cfg)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -446,6 +518,8 @@ class LASILModule(pl.LightningModule):
     # ------------------------------------------------------------------ checkpoints
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["lasil_pyg"] = {
+            "module": "lasil",
+            "class_path": f"{type(self).__module__}.{type(self).__qualname__}",
             "variant": self.variant,
             "model_format": MODEL_FORMAT,
             "feature_layout": self.layout.to_dict(),
@@ -454,25 +528,12 @@ class LASILModule(pl.LightningModule):
         }
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
-        meta = checkpoint.get("lasil_pyg")
-        if meta is None:
-            raise ValueError("checkpoint: not a lasil-pyg LASILModule checkpoint "
-                             "(no 'lasil_pyg' entry)")
-        if meta.get("model_format", 1) != MODEL_FORMAT:
-            raise ValueError(f"checkpoint: written by an older lasil-pyg (model format "
-                             f"{meta.get('model_format', 1)}, this version reads "
-                             f"{MODEL_FORMAT}: the VAE decoder's inputs changed); retrain it")
-        if meta.get("variant") != self.variant:
-            raise ValueError(f"checkpoint: trained as variant {meta.get('variant')!r}, but the "
-                             f"config builds variant {self.variant!r}; use the config of that "
-                             "run (or start a new run without --ckpt_path)")
-        self.layout.check_compatible(meta.get("feature_layout", {}), "checkpoint")
-        stored = checkpoint.get("hyper_parameters", {})
-        diff = {k: (stored.get(k), self.hparams.get(k)) for k in _SHAPE_KEYS
-                if k in stored and stored.get(k) != self.hparams.get(k)}
-        if diff:
-            lines = ", ".join(f"{k}: checkpoint {a!r} vs config {b!r}"
-                              for k, (a, b) in diff.items())
-            raise ValueError(f"checkpoint: model shape differs from the config ({lines})")
+        from lasil_pyg.model_meta import check_checkpoint_meta
+
+        # refuses another training module, an older model format (2: the VAE decoder reads
+        # the past mask), another variant, feature layout or network shape
+        meta = check_checkpoint_meta(checkpoint, module="lasil", variant=self.variant,
+                                     model_format=MODEL_FORMAT, layout=self.layout,
+                                     hparams=self.hparams, shape_keys=_SHAPE_KEYS)
         if meta.get("learner_buffer") is not None:
             self.learner_buffer.load_state_dict(meta["learner_buffer"])

@@ -174,7 +174,7 @@ def test_ddp_two_cpu_processes_fill_buffers(cache_dir, tmp_path):
            "--trainer.strategy", "ddp", "--trainer.devices", "2",
            "--trainer.accelerator", "cpu", "--trainer.enable_progress_bar", "false",
            "--trainer.callbacks+=test_callbacks.RankReport",
-           "--run_root", str(tmp_path / "runs"), "--logger", "csv"]
+           "--run_root", str(tmp_path / "runs"), "--trainer.logger", "CSVLogger"]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240,
                           cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -173,14 +173,37 @@ def test_bad_caches(cache_dir, tmp_path):
     with pytest.raises(ValueError, match="vehicle_types"):
         _dm(d).setup("fit")
 
-    dm = PneumaDataModule(str(cache_dir))
-    dm.scene_cfg = SceneConfig(n_past=8)
-    with pytest.raises(ValueError, match="n_past"):
-        dm.setup("fit")
+    from lasil_pyg.data.cache import Cache
+
+    stamped = "n_past" in Cache(cache_dir).manifest.feature_layout
+    for dm in (PneumaDataModule(str(cache_dir)), PneumaDataModule(str(cache_dir), n_past=8)):
+        if dm.hparams.n_past == 10:
+            dm.scene_cfg = SceneConfig(n_past=8)  # assigned or as the argument: same check
+        if stamped:  # a manifest that stamps the sizes refuses others
+            with pytest.raises(ValueError, match="n_past"):
+                dm.setup("fit")
+        else:  # the layout is the scene config's, whatever the cache
+            dm.setup("fit")
+            assert dm.train_dataset[0].past.shape[1] == 8
     with pytest.raises(ValueError, match="val_periods"):
         _dm(cache_dir, val_periods=["nope"]).setup("fit")
-    with pytest.raises(RuntimeError, match="scene_cfg"):
-        PneumaDataModule(str(cache_dir)).setup("fit")
+
+
+def test_datamodule_owns_the_scene_settings(cache_dir):
+    """The scene settings are the data module's arguments (no model needed to set up)."""
+    from lasil_pyg.datamodules.pneuma import SCENE_KEYS
+
+    assert SCENE_KEYS == ("n_past", "n_future", "n_waypoints", "waypoint_spacing", "radius",
+                          "max_neighbors", "self_loop", "edge_heading")
+    dm = PneumaDataModule(str(cache_dir), batch_size=2, radius=12.0, max_neighbors=3,
+                          edge_heading=True)
+    assert dm.scene_cfg == SceneConfig(radius=12.0, max_neighbors=3, edge_heading=True)
+    assert dm.scene_cfg.origin_noise_std == 0.0  # expert scenes: clean frames
+    dm.setup("fit")  # standalone: no trainer, no LightningModule
+    batch = next(iter(dm.train_dataloader()))
+    assert batch.edge_attr.shape[1] == SceneConfig(edge_heading=True).layout.edge_dim
+    with pytest.raises(ValueError, match="data.n_past"):
+        PneumaDataModule(str(cache_dir), n_past=1)
 
 
 def test_validation_holds_out_a_day_distinct_from_the_test_day(tmp_path):

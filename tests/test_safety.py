@@ -138,7 +138,7 @@ def trained(toy_cache, tmp_path_factory) -> Path:
 
     runs = tmp_path_factory.mktemp("runs")
     rc = main(["fit", "--config", str(CONFIGS / "demo_bc.yaml"), "--data.cache_dir",
-               str(toy_cache), "--run_root", str(runs), "--logger", "none",
+               str(toy_cache), "--run_root", str(runs), "--trainer.logger", "false",
                "--trainer.max_steps", "2", *SMALL])
     assert rc == 0
     return runs / "demo_bc"
@@ -148,7 +148,7 @@ def _fit(toy_cache, run_root, *extra):
     from lasil_pyg.train_cli import main
 
     return main(["fit", "--config", str(CONFIGS / "demo_bc.yaml"), "--data.cache_dir",
-                 str(toy_cache), "--run_root", str(run_root), "--logger", "none", *SMALL,
+                 str(toy_cache), "--run_root", str(run_root), "--trainer.logger", "false", *SMALL,
                  *extra])
 
 

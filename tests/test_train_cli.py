@@ -22,12 +22,14 @@ from lasil_pyg.train_cli import main
 CONFIGS = sorted((Path(__file__).parents[1] / "configs").glob("*.yaml"))
 OVERLAYS = {"no_lqr.yaml": ("lasil.yaml", "lqr"), "no_projection.yaml": ("lasil.yaml", "project")}
 """Ablation overlays: name -> (the base config they are stacked on, the model key they switch)."""
+BASES = {**{k: v[0] for k, v in OVERLAYS.items()}, "demo_rl.yaml": "marl.yaml"}
+"""Every overlay config -> the base it is stacked on."""
 
 
 def config_args(name: str) -> list[str]:
     """``--config`` arguments of a config, an overlay stacked on its base."""
     folder = CONFIGS[0].parent
-    base = [str(folder / OVERLAYS[name][0])] if name in OVERLAYS else []
+    base = [str(folder / BASES[name])] if name in BASES else []
     return [a for path in [*base, str(folder / name)] for a in ("--config", path)]
 SMALL = ["--data.crop_radius", "30", "--data.max_agents", "8", "--data.batch_size", "2",
          "--model.hidden", "32", "--trainer.enable_progress_bar", "false",
@@ -78,8 +80,9 @@ def test_ablation_overlay_changes_one_key_of_its_base(overlay, capsys):
     assert yaml.safe_load((folder / overlay).read_text()) == {"model": {key: False}}
     base = resolved("--config", str(folder / base_name))
     stacked = resolved(*config_args(overlay))
-    assert base["model"][key] is True and stacked["model"][key] is False
-    assert stacked == {**base, "model": {**base["model"], key: False}}
+    init = base["model"]["init_args"]  # model: {class_path, init_args} (subclass mode)
+    assert init[key] is True and stacked["model"]["init_args"][key] is False
+    assert stacked == {**base, "model": {**base["model"], "init_args": {**init, key: False}}}
     assert stacked == resolved("--config", str(folder / base_name), f"--model.{key}", "false")
 
 
@@ -95,19 +98,19 @@ def test_stacked_configs_run_in_the_folder_of_the_last(tmp_path):
 
 def test_bad_arguments_and_inputs(cache_dir, tmp_path, capsys):
     cfg = str(CONFIGS[0].parent / "demo_bc.yaml")
-    assert main(["fit", "--config", cfg, "--logger", "nope"]) != 0
+    assert main(["fit", "--config", cfg, "--trainer.logger", "NopeLogger"]) != 0
     assert main(["fit", "--config", cfg, "--model.variant", "gail"]) != 0
     bad = tmp_path / "bad"
     shutil.copytree(cache_dir, bad)
     m = json.loads((bad / "manifest.json").read_text())
     m["feature_layout"]["n_waypoints"] = 20
     (bad / "manifest.json").write_text(json.dumps(m))
-    rc = main(["fit", "--config", cfg, "--data.cache_dir", str(bad), "--logger", "none",
+    rc = main(["fit", "--config", cfg, "--data.cache_dir", str(bad), "--trainer.logger", "false",
                "--run_root", str(tmp_path / "runs"), *SMALL])
     assert rc == 2
     assert "n_waypoints" in capsys.readouterr().err
     rc = main(["fit", "--config", cfg, "--data.cache_dir", str(tmp_path / "missing"),
-               "--logger", "none", "--run_root", str(tmp_path / "runs")])
+               "--trainer.logger", "false", "--run_root", str(tmp_path / "runs")])
     assert rc == 2
 
 
@@ -126,8 +129,9 @@ def test_demo_configs_train_and_losses_go_down(cache_dir, tmp_path, name):
     cfg = str(CONFIGS[0].parent / f"{name}.yaml")
     runs = tmp_path / "runs"
     args = ["fit", "--config", cfg, "--data.cache_dir", str(cache_dir), "--run_root", str(runs),
-            "--logger", "csv", "--trainer.max_steps", "60", "--trainer.val_check_interval",
-            "30", "--trainer.log_every_n_steps", "2", "--model.lr", "0.002", *SMALL]
+            "--trainer.logger", "CSVLogger", "--trainer.max_steps", "60",
+            "--trainer.val_check_interval", "30", "--trainer.log_every_n_steps", "2",
+            "--model.lr", "0.002", *SMALL]
     assert main(args) == 0
     run = runs / name
     rows = _metrics(run)
@@ -141,13 +145,15 @@ def test_demo_configs_train_and_losses_go_down(cache_dir, tmp_path, name):
     assert list(run.glob("csv/version_*/config.yaml"))
     ckpt = str(run / "checkpoints" / "last.ckpt")
     assert main(["validate", "--config", cfg, "--data.cache_dir", str(cache_dir),
-                 "--run_root", str(runs), "--logger", "none", "--ckpt_path", ckpt, *SMALL]) == 0
+                 "--run_root", str(runs), "--trainer.logger", "false", "--ckpt_path", ckpt,
+                 *SMALL]) == 0
     assert main(["test", "--config", cfg, "--data.cache_dir", str(cache_dir),
-                 "--run_root", str(runs), "--logger", "none", "--ckpt_path", ckpt, *SMALL]) == 0
+                 "--run_root", str(runs), "--trainer.logger", "false", "--ckpt_path", ckpt,
+                 *SMALL]) == 0
     other = "demo_lasil" if name == "demo_bc" else "demo_bc"
     rc = main(["fit", "--config", str(CONFIGS[0].parent / f"{other}.yaml"),
                "--data.cache_dir", str(cache_dir), "--run_root", str(tmp_path / "r2"),
-               "--logger", "none", "--ckpt_path", ckpt, *SMALL])
+               "--trainer.logger", "false", "--ckpt_path", ckpt, *SMALL])
     assert rc == 2  # a checkpoint of another variant: clear error, no training
 
 
@@ -176,7 +182,7 @@ def test_resume_after_kill(cache_dir, tmp_path):
     runs = tmp_path / "runs"
     cfg = str(CONFIGS[0].parent / "demo_lasil.yaml")
     base = [sys.executable, "-m", "lasil_pyg", "fit", "--config", cfg, "--data.cache_dir",
-            str(cache_dir), "--run_root", str(runs), "--logger", "csv",
+            str(cache_dir), "--run_root", str(runs), "--trainer.logger", "CSVLogger",
             "--trainer.val_check_interval", "5", *SMALL]
     last = runs / "demo_lasil" / "checkpoints" / "last.ckpt"
     proc = subprocess.Popen(base + ["--trainer.max_steps", "100000"], cwd=tmp_path,

@@ -214,8 +214,8 @@ def test_fit_reports_a_degenerate_model_argument_in_one_line(tmp_path, capsys):
 
     config = Path(__file__).parents[1] / "configs" / "demo_bc.yaml"
     rc = fit_main(["fit", "--config", str(config), "--data.cache_dir", str(tmp_path / "c"),
-                   "--run_root", str(tmp_path / "runs"), "--run_name", "x", "--logger", "csv",
-                   "--model.latent_dim", "0"])
+                   "--run_root", str(tmp_path / "runs"), "--run_name", "x",
+                   "--trainer.logger", "CSVLogger", "--model.latent_dim", "0"])
     err = capsys.readouterr().err
     assert rc == 2 and "model.latent_dim must be an integer >= 1, got 0" in err
     assert "Traceback" not in err
