@@ -33,19 +33,21 @@ trainer:
         save_last: true
         filename: best-{step}
 model:
-  variant: bc
-  hidden: 512
-  latent_dim: 8
-  num_layers: 1
-  conv: egat
-  lr: 3.0e-4
-  vae_lambda: 1.0
-  origin_noise_std: 2.0
-  project: true
-  lqr: true
-  sample: true
-  buffer_capacity: 2000
-  learner_batch_size: 4
+  class_path: lasil_pyg.models.LASILModule
+  init_args:
+    variant: bc
+    hidden: 512
+    latent_dim: 8
+    num_layers: 1
+    conv: egat
+    lr: 3.0e-4
+    vae_lambda: 1.0
+    origin_noise_std: 2.0
+    project: true
+    lqr: true
+    sample: true
+    buffer_capacity: 2000
+    learner_batch_size: 4
 data:
   cache_dir: data/cache
   batch_size: 4

@@ -37,19 +37,21 @@ trainer:
         save_last: true
         filename: best-{step}
 model:
-  variant: naive_vae
-  hidden: 128
-  latent_dim: 8
-  num_layers: 1
-  conv: egat
-  lr: 3.0e-4
-  vae_lambda: 1.0
-  origin_noise_std: 2.0
-  project: true
-  lqr: true
-  sample: true
-  buffer_capacity: 500
-  learner_batch_size: 2
+  class_path: lasil_pyg.models.LASILModule
+  init_args:
+    variant: naive_vae
+    hidden: 128
+    latent_dim: 8
+    num_layers: 1
+    conv: egat
+    lr: 3.0e-4
+    vae_lambda: 1.0
+    origin_noise_std: 2.0
+    project: true
+    lqr: true
+    sample: true
+    buffer_capacity: 500
+    learner_batch_size: 2
 data:
   cache_dir: data/town_cache
   batch_size: 4

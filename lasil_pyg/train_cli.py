@@ -382,6 +382,9 @@ def build_cli(argv: list[str], run: bool = True) -> LASILCLI:
 
     from lasil_pyg.datamodules.pneuma import PneumaDataModule
 
+    # `lasil-pyg fit ...` passes its own argv on; sys.argv must stay intact (the DDP launcher
+    # re-executes it), so silence LightningCLI's warning about having both.
+    warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
     return LASILCLI(LightningModule, PneumaDataModule, subclass_mode_model=True,
                     save_config_callback=RunConfigCallback,
                     save_config_kwargs={"overwrite": True}, args=list(argv), run=run)
@@ -391,9 +394,6 @@ def main(argv: list[str] | None = None) -> int:
     """Run LightningCLI on ``argv`` (``[subcommand, ...]``); returns the exit status."""
     os.environ.setdefault("WANDB_MODE", "offline")  # no network here; `wandb sync` later
     argv = list(sys.argv[1:] if argv is None else argv)
-    # `lasil-pyg fit ...` passes its own argv on; sys.argv must stay intact (the DDP launcher
-    # re-executes it), so silence LightningCLI's warning about having both.
-    warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
     try:
         build_cli(argv)
     except SystemExit as err:  # jsonargparse exits on --help, --print_config, bad arguments

@@ -150,3 +150,44 @@ def test_augment_prob_zero_gives_recorded_past():
     assert not torch.allclose(full.policy_input(scene).past, scene.past)
     with pytest.raises(ValueError, match="augment_prob"):
         LASILModule(variant="lasil", hidden=16, augment_prob=1.5)
+
+
+def test_variants_are_a_registry():
+    from lasil_pyg.models.lasil_module import VARIANTS, Variant, register_variant
+    from lasil_pyg.models.vae import ContextConditionedVAE, NaiveVAE
+
+    assert VARIANTS["lasil"].vae is ContextConditionedVAE and VARIANTS["bc"].vae is None
+    assert VARIANTS["naive_vae"].vae is NaiveVAE
+    register_variant("lasil_copy", Variant(ContextConditionedVAE, label="copy"))
+    try:
+        m = LASILModule(variant="lasil_copy", hidden=16)
+        assert isinstance(m.vae, ContextConditionedVAE) and m.uses_learner
+        assert m.variant == "lasil_copy" and m.variant_spec.label == "copy"
+    finally:
+        VARIANTS.pop("lasil_copy")
+    with pytest.raises(ValueError, match="already registered"):
+        register_variant("bc", Variant(NaiveVAE))
+    with pytest.raises(ValueError, match="model.variant must be one of"):
+        LASILModule(variant="lasil_copy")
+
+
+def test_checkpoint_names_its_module_and_refuses_another(tmp_path):
+    m = LASILModule(variant="bc", **TINY)
+    ckpt = {"hyper_parameters": dict(m.hparams)}
+    m.on_save_checkpoint(ckpt)
+    meta = ckpt["lasil_pyg"]
+    assert meta["module"] == "lasil" and meta["variant"] == "bc"
+    assert meta["class_path"] == "lasil_pyg.models.lasil_module.LASILModule"
+    m.on_load_checkpoint(ckpt)
+    meta["module"] = "rl"
+    with pytest.raises(ValueError, match="another training module"):
+        m.on_load_checkpoint(ckpt)
+
+
+def test_fit_refuses_a_data_module_with_other_scene_settings(cache_dir):
+    m = LASILModule(variant="bc", n_past=8, **TINY)
+    dm = PneumaDataModule(str(cache_dir), batch_size=2, crop_radius=40.0, max_agents=10)
+    t = pl.Trainer(accelerator="cpu", logger=False, max_steps=1, enable_progress_bar=False,
+                   enable_model_summary=False, enable_checkpointing=False)
+    with pytest.raises(ValueError, match="n_past: data 10 vs model 8"):
+        t.fit(m, datamodule=dm)

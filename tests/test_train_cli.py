@@ -114,6 +114,129 @@ def test_bad_arguments_and_inputs(cache_dir, tmp_path, capsys):
     assert rc == 2
 
 
+def _base(tmp_path, name="demo_bc.yaml") -> list[str]:
+    return ["--config", str(CONFIGS[0].parent / name), "--data.cache_dir", str(tmp_path / "c"),
+            "--run_root", str(tmp_path / "runs")]
+
+
+def test_scene_settings_are_linked_from_data_to_the_model(tmp_path):
+    from lasil_pyg.models.lasil_module import LASILModule
+    from lasil_pyg.train_cli import build_cli
+
+    cli = build_cli([*_base(tmp_path), "--data.n_past", "8", "--data.edge_heading", "true",
+                     "--data.radius", "12.5", "--trainer.logger", "false"], run=False)
+    assert isinstance(cli.model, LASILModule) and cli.model.variant == "bc"
+    scene = cli.model.scene_cfg
+    assert (scene.n_past, scene.edge_heading, scene.radius) == (8, True, 12.5)
+    assert scene.origin_noise_std == 2.0  # the model's own setting
+    assert cli.datamodule.scene_cfg == cli.model.expert_scene_cfg
+    assert cli.model.layout.n_past == 8 and cli.model.hparams.n_past == 8
+
+
+def test_rl_module_runs_under_the_same_cli_with_the_scene_link(tmp_path):
+    from lasil_pyg.models.rl_module import RLModule
+    from lasil_pyg.train_cli import build_cli
+
+    folder = CONFIGS[0].parent
+    cli = build_cli(["--config", str(folder / "marl.yaml"), "--config",
+                     str(folder / "demo_rl.yaml"), "--data.cache_dir", str(tmp_path / "c"),
+                     "--run_root", str(tmp_path / "runs"), "--data.n_waypoints", "20",
+                     "--trainer.logger", "false"], run=False)
+    assert isinstance(cli.model, RLModule) and cli.model.variant == "marl"
+    assert cli.model.scene_cfg.n_waypoints == 20 == cli.datamodule.scene_cfg.n_waypoints
+
+
+def test_scene_keys_under_model_are_an_error_naming_the_data_key(tmp_path, capsys):
+    assert main(["fit", *_base(tmp_path), "--model.n_past", "8"]) == 2
+    err = capsys.readouterr().err
+    assert "--model.n_past" in err and "data.n_past" in err
+    old = tmp_path / "old.yaml"
+    old.write_text("model:\n  init_args:\n    radius: 10.0\n")
+    assert main(["fit", *_base(tmp_path), "--config", str(old)]) == 2
+    err = capsys.readouterr().err
+    assert "model.radius" in err and "data.radius" in err and str(old) in err
+
+
+def test_model_class_without_the_scene_arguments_is_refused(tmp_path, capsys):
+    cfg = tmp_path / "boring.yaml"
+    cfg.write_text("model:\n  class_path: lightning.pytorch.demos.boring_classes.BoringModel\n")
+    rc = main(["fit", "--config", str(cfg), "--data.cache_dir", str(tmp_path / "c"),
+               "--run_root", str(tmp_path / "runs"), "--trainer.logger", "false"])
+    assert rc == 2 and "does not accept the scene arguments" in capsys.readouterr().err
+
+
+def test_trainer_logger_defaults_to_offline_wandb_in_the_run_folder(tmp_path, capsys):
+    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger, WandbLogger
+
+    from lasil_pyg.train_cli import build_cli
+
+    assert main(["fit", *_base(tmp_path), "--print_config"]) == 0
+    logger = yaml.safe_load(capsys.readouterr().out)["trainer"]["logger"]
+    assert logger["class_path"] == "lightning.pytorch.loggers.WandbLogger"
+    assert logger["init_args"]["project"] == "lasil-pyg"
+    assert logger["init_args"]["log_model"] is False
+    run = tmp_path / "runs" / "demo_bc"
+    cli = build_cli(_base(tmp_path), run=False)
+    assert isinstance(cli.trainer.logger, WandbLogger)
+    assert cli.trainer.logger.save_dir == str(run)
+    assert cli.trainer.logger._wandb_init["name"] == "demo_bc"  # the wandb run's name
+    assert cli.trainer.default_root_dir == str(run)
+    ckpts = [cb for cb in cli.trainer.callbacks if type(cb).__name__ == "ModelCheckpoint"]
+    assert ckpts and all(Path(cb.dirpath) == (run / "checkpoints").resolve() for cb in ckpts)
+    cli = build_cli([*_base(tmp_path), "--trainer.logger", "CSVLogger"], run=False)
+    assert isinstance(cli.trainer.logger, CSVLogger)
+    assert Path(cli.trainer.logger.log_dir).parent == run / "csv"
+    cli = build_cli([*_base(tmp_path), "--trainer.logger", "TensorBoardLogger",
+                     "--trainer.logger.name", "tb", "--run_name", "x"], run=False)
+    assert isinstance(cli.trainer.logger, TensorBoardLogger)
+    assert Path(cli.trainer.logger.log_dir).parent == tmp_path / "runs" / "x" / "tb"
+    cli = build_cli([*_base(tmp_path), "--trainer.logger", "false"], run=False)
+    assert cli.trainer.logger is None
+
+
+def _lasil_checkpoint(path: Path, **kw) -> Path:
+    """A checkpoint file as LASILModule writes it (no training)."""
+    from lasil_pyg.models.lasil_module import LASILModule
+
+    m = LASILModule(**{"hidden": 16, "buffer_capacity": 5, **kw})
+    ckpt = {"hyper_parameters": dict(m.hparams), "state_dict": m.state_dict()}
+    m.on_save_checkpoint(ckpt)
+    torch.save(ckpt, path)
+    return path
+
+
+def test_checkpoint_of_another_module_class_is_refused(tmp_path, capsys):
+    from lasil_pyg.train_cli import check_checkpoint_matches
+
+    path = _lasil_checkpoint(tmp_path / "lasil.ckpt", variant="bc")
+    rl = {"class_path": "lasil_pyg.models.rl_module.RLModule", "init_args": {"hidden": 16}}
+    with pytest.raises(ValueError, match="LASILModule, but the config builds.*RLModule"):
+        check_checkpoint_matches(path, rl)
+    same = {"class_path": "lasil_pyg.models.LASILModule",  # a re-export of the same class
+            "init_args": {"variant": "bc", "hidden": 16, "n_past": 10}}
+    check_checkpoint_matches(path, same)
+    with pytest.raises(ValueError, match="model.hidden: checkpoint 16 vs config 32"):
+        check_checkpoint_matches(path, {**same, "init_args": {"hidden": 32}})
+    with pytest.raises(ValueError, match="data.n_past: checkpoint 10 vs config 8"):
+        check_checkpoint_matches(path, {**same, "init_args": {"n_past": 8}})
+    # an RL checkpoint (its module entry, LightningCLI's _class_path) given to a LASIL config
+    rl_ckpt = tmp_path / "rl.ckpt"
+    torch.save({"lasil_pyg": {"module": "rl", "variant": "marl", "model_format": 1},
+                "hyper_parameters": {"_class_path": "lasil_pyg.models.rl_module.RLModule",
+                                     "variant": "marl", "hidden": 16},
+                "state_dict": {}}, rl_ckpt)
+    rc = main(["fit", *_base(tmp_path), "--trainer.logger", "false", "--ckpt_path",
+               str(rl_ckpt)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "a checkpoint of lasil_pyg.models.rl_module.RLModule" in err
+    assert not (tmp_path / "runs").exists()  # refused before anything was set up
+
+
+def test_weights_only_false_is_refused(tmp_path, capsys):
+    rc = main(["fit", *_base(tmp_path), "--trainer.logger", "false", "--weights_only", "false"])
+    assert rc == 2 and "weights_only=True only" in capsys.readouterr().err
+
+
 def _metrics(run_dir: Path) -> list[dict]:
     path = next(run_dir.glob("csv/version_*/metrics.csv"))
     return list(csv.DictReader(path.open()))
