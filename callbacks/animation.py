@@ -131,7 +131,9 @@ class RolloutAnimationCallback(Callback):
         write_rollout_gif(sim, rec, path, _lane_lines(surface, box), self.fps,
                           f"{pl_module.variant}, step {trainer.global_step}")
         self.paths.append(path)
+        from lightning.pytorch.loggers import WandbLogger
+
         for logger in trainer.loggers:
-            if type(logger).__name__ == "WandbLogger":
+            if isinstance(logger, WandbLogger):
                 logger.log_video(key=self.key, videos=[str(path)], step=trainer.global_step,
                                  format=["gif"])
