@@ -6,10 +6,10 @@ validation scene, picks a few vehicles and draws, in network coordinates,
 - the recorded past (black) and recorded future (green, dashed),
 - ``n_augment`` VAE-augmented pasts (orange; not for ``bc``),
 - the policy's predicted future mean (blue) and a few samples (light blue),
-- the post-processed plan the simulator would follow (red): projection into the route
-  corridor (the scene's route waypoints; ``'road'`` mode: onto the surface) when
-  ``sim_cfg.project``, and LQR smoothing (``sim_cfg.lqr``), with the simulator's functions
-  (:mod:`lasil_pyg.sim.postprocess`).
+- the post-processed plan the simulator would follow (red): the simulator's own
+  :class:`~lasil_pyg.sim.postprocess.PlanPostprocessor` with the run's ``sim_cfg``
+  (projection into the route corridor, here the scene's route waypoints, or onto the
+  surface in ``'road'`` mode; then LQR smoothing) at the cache's step ``dt``.
 
 The PNG is written to ``<log_dir>/figures/trajectories_step<N>.png`` and logged to the active
 logger (``WandbLogger.log_image``, TensorBoard ``add_figure``; CSV keeps the file only).
@@ -26,7 +26,7 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_only
 
 from lasil_pyg.callbacks.validation import validation_due
-from lasil_pyg.features import STEP_DT
+from lasil_pyg.constants import STEP_DT
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
@@ -43,13 +43,14 @@ class TrajectoryFigureCallback(Callback):
         n_samples: sampled futures per vehicle.
         scene_index: index of the validation scene used.
         key: logger key / file prefix.
-        dt: step length (s) of the plans (the cache's step, 0.4 s).
+        dt: step length (s) of the plans; None (default) takes the data module's cache
+            ``dt`` (``constants.STEP_DT`` without one).
     """
 
     def __init__(self, every_n_validations: int = 5, n_vehicles: int = 4, n_augment: int = 3,
                  n_samples: int = 3, scene_index: int = 0, key: str = "figures/trajectories",
-                 dt: float = STEP_DT):
-        self.dt = float(dt)
+                 dt: float | None = None):
+        self.dt = None if dt is None else float(dt)
         self.every_n_validations = max(1, int(every_n_validations))
         self.n_vehicles = int(n_vehicles)
         self.n_augment = int(n_augment)
@@ -76,7 +77,7 @@ class TrajectoryFigureCallback(Callback):
         scene = ds[min(self.scene_index, len(ds) - 1)]
         surface = getattr(trainer.datamodule, "surface", None) if pl_module.sim_cfg.project \
             else None
-        fig = self.figure(pl_module, scene, surface)
+        fig = self.figure(pl_module, scene, surface, trainer.datamodule)
         out = self._out_dir(trainer)
         out.mkdir(parents=True, exist_ok=True)
         path = out / f"{self.key.replace('/', '_')}_step{trainer.global_step:07d}.png"
@@ -92,7 +93,15 @@ class TrajectoryFigureCallback(Callback):
 
         plt.close(fig)
 
-    def figure(self, pl_module, scene, surface=None):
+    def _dt(self, datamodule) -> float:
+        """The plans' step: ``dt`` as given, else the data module's cache's, else STEP_DT."""
+        if self.dt is not None:
+            return self.dt
+        cache = getattr(datamodule, "cache", None)
+        manifest = getattr(cache, "manifest", None)
+        return float(getattr(manifest, "dt", STEP_DT))
+
+    def figure(self, pl_module, scene, surface=None, datamodule=None):
         """Build the matplotlib figure for ``scene`` (a single expert ``Data``)."""
         import matplotlib
 
@@ -100,8 +109,7 @@ class TrajectoryFigureCallback(Callback):
         import matplotlib.pyplot as plt
 
         from lasil_pyg.scene import frame_to_world
-        from lasil_pyg.sim.lqr import LQRSmoother
-        from lasil_pyg.sim.postprocess import initial_velocity, project_to_corridor
+        from lasil_pyg.sim.postprocess import PlanPostprocessor
 
         was_training = pl_module.training
         pl_module.eval()
@@ -121,26 +129,15 @@ class TrajectoryFigureCallback(Callback):
             samples_w = [frame_to_world(s, o, h) for s in samples]
             past_w = frame_to_world(data.past, o, h)
             fut_w = frame_to_world(data.future, o, h)
-            plan = mean_w
-            sim_cfg = pl_module.sim_cfg
-            if sim_cfg.project and sim_cfg.projection == "route":
-                # the scene's route waypoints (from the current position) are the corridor
-                lay = pl_module.layout
-                wpf = data.ctx[:, lay.ctx_slices["waypoints"]].view(-1, lay.n_waypoints, 3)
-                centre = torch.cat([past_w[:, -1:], frame_to_world(wpf[..., :2], o, h)], 1)
-                width = torch.cat([wpf[:, :1, 2], wpf[..., 2]], 1)
-                plan = project_to_corridor(plan, centre, width)
-            elif surface is not None:
-                flat = plan.reshape(-1, 2).cpu().numpy()
-                plan = torch.as_tensor(surface.project_to_road(flat), dtype=plan.dtype,
-                                       device=plan.device).reshape(plan.shape)
-            if sim_cfg.lqr:
-                dt = self.dt
-                v0 = initial_velocity(past_w[:, -1], past_w[:, -2],
-                                      data.past_mask[:, -2:].all(1), plan[:, 0], None, dt)
-                lqr = LQRSmoother(mean.shape[1], dt, sim_cfg.lqr_eta,
-                                  sim_cfg.lqr_discretisation)
-                plan = lqr(past_w[:, -1].double(), v0.double(), plan.double()).float()
+            # the simulator's post-processing (PlanPostprocessor): the scene's route waypoints
+            # (from the current position) are the corridor
+            lay = pl_module.layout
+            wpf = lay.unpack_ctx(data.ctx)["waypoints"]
+            corridor = (torch.cat([past_w[:, -1:], frame_to_world(wpf[..., :2], o, h)], 1),
+                        torch.cat([wpf[:, :1, 2], wpf[..., 2]], 1))
+            post = PlanPostprocessor(pl_module.sim_cfg, self._dt(datamodule), surface)
+            plan = post(mean_w, past_w[:, -1], past_w[:, -2], data.past_mask[:, -2:].all(1),
+                        None, corridor)
         pl_module.train(was_training)
 
         fig, axes = plt.subplots(1, len(pick), figsize=(3.6 * max(1, len(pick)), 3.6),

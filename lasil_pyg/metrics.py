@@ -506,11 +506,14 @@ def peak_speed(pos: np.ndarray, dt: float = STEP_DT) -> float:
 
 
 # ---------------------------------------------------------------- aggregation
-def recorded_grid(period, steps: np.ndarray, agents: np.ndarray) -> np.ndarray:
-    """Recorded positions of period vehicles ``agents [A]`` at ``steps [T]`` -> [T, A, 2] f64,
-    NaN where a vehicle is not recorded (a pure gather, see ``PeriodData.point_index``)."""
+def recorded_grid(period, steps: np.ndarray, agents: np.ndarray, dtype=np.float64
+                  ) -> np.ndarray:
+    """Recorded positions of period vehicles ``agents [A]`` at ``steps [T]`` -> [T, A, 2]
+    (``dtype``, float64 by default; the stored float32 values either way), NaN where a vehicle
+    is not recorded (a pure gather, see ``PeriodData.point_index``). ``Rollout.recorded`` is
+    this, in float32."""
     idx, valid = period.point_index(np.asarray(agents), np.asarray(steps))
-    pos = np.asarray(period.pos, dtype=np.float64)[idx]  # [A, T, 2]
+    pos = np.asarray(period.pos)[idx].astype(dtype)  # [A, T, 2]
     pos[~valid] = np.nan
     return pos.transpose(1, 0, 2)
 

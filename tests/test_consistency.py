@@ -86,10 +86,10 @@ def test_replay_progress_follows_cache_toy(toy):
 def test_replay_scenes_equal_expert_scenes_tiny_synth(tiny_synth, tmp_path):
     """On SUMO traffic with junctions, turns and lights (prepared with the net's programs).
 
-    The simulator cannot know the map matcher's position along the route that ``prepare``
-    uses to pick ``prog``, so where the nearest route point is ambiguous (inside junctions,
-    a few metres from the route) the progress may differ by a few points on a tiny fraction
-    of agent-steps; everything else must be identical.
+    ``prepare`` computes ``prog`` with the simulator's own progress rule from each track's
+    first point (cache format 2), so the replayed scenes are the expert scenes exactly.
+    (Format 1 searched near the map matcher's position instead: 2.5 % of agent-steps had
+    another progress on the tiny preset.)
     """
     from lasil_pyg.data.cache import Cache
     from lasil_pyg.data.prepare import prepare
@@ -125,10 +125,7 @@ def test_replay_scenes_equal_expert_scenes_tiny_synth(tiny_synth, tmp_path):
                 assert bool((wpd > 1e-3).all()), f"{pid} step {s}: context differs " \
                     "without a progress difference"
     assert n_rows > 500
-    # measured: 2.5% (the tiny preset's cache has 1.3% of points whose ``prog`` is > 1 m
-    # farther than the nearest route point; the town cache 0.001%, where the simulator
-    # then agrees on 99.93% of agent-steps). The old +-20 non-monotone search: ~10% on town.
-    assert n_wp_rows / n_rows < 0.04, f"{n_wp_rows}/{n_rows} agent-steps with another progress"
+    assert n_wp_rows == 0, f"{n_wp_rows}/{n_rows} agent-steps with another progress"
 
 
 def test_learned_policy_frame_to_world_is_equivariant(toy):

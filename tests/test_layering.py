@@ -124,9 +124,12 @@ def _violations(layer: str, forbidden: tuple[str, ...]) -> list[str]:
 
 # docs/architecture.md, "Layers": a module imports only from its own layer or those above
 # (smaller numbers); `models` and `sim` share layer 4 but must not import each other.
+# A "package.module" key places one module of a package in another layer than its package:
+# the scene layout and the period gathers depend only on `constants` (and torch), so the data
+# and road layers use them (prepare's route progress, LightSchedule.state).
 LAYERS = {
     "lasil_pyg": 1, "constants": 1, "features": 1, "validation": 1, "sim_config": 1,
-    "replay": 1, "model_meta": 1, "configs": 1,
+    "replay": 1, "model_meta": 1, "configs": 1, "scene.layout": 1, "scene.gathers": 1,
     "data": 2, "roads": 2, "synth": 2, "metrics": 2, "stats": 2, "figures": 2, "rl": 2,
     "scene": 3,
     "models": 4, "sim": 4,
@@ -137,9 +140,11 @@ LAYERS = {
 def layer_of(module: str) -> int:
     if is_composition(module):
         return 6
-    top = module.split(".")[1] if "." in module else module
-    assert top in LAYERS, f"{module}: add its package to LAYERS (and docs/architecture.md)"
-    return LAYERS[top]
+    parts = module.split(".")[1:] or [module]
+    if ".".join(parts[:2]) in LAYERS:
+        return LAYERS[".".join(parts[:2])]
+    assert parts[0] in LAYERS, f"{module}: add its package to LAYERS (and docs/architecture.md)"
+    return LAYERS[parts[0]]
 
 
 def test_sources_found():
@@ -219,6 +224,24 @@ def test_checker_sees_violations():
     assert bad_graph({"lasil_pyg.models.lasil_module": "lasil_pyg.datamodules.replay"})
     assert bad_graph({"lasil_pyg.sim.simulator": "lasil_pyg.checkpoints"})  # transitive
     assert not bad_graph({"lasil_pyg.sim.cli": "lasil_pyg.checkpoints"})  # composition
+
+
+def test_foundation_scene_modules_import_only_constants():
+    # the layout and the gathers may be used by any layer: they import only `constants`
+    for module in ("lasil_pyg.scene.layout", "lasil_pyg.scene.gathers"):
+        assert GRAPH[module] <= {"lasil_pyg.constants"}, (module, GRAPH[module])
+    for layer in ("lasil_pyg.data", "lasil_pyg.roads"):
+        for module in SOURCES:
+            if _in(module, layer) and module != "lasil_pyg.data.pneuma":  # its owner's next
+                assert "lasil_pyg.features" not in GRAPH[module], module
+
+
+def test_layout_and_constants_load_without_torch():
+    code = ("import sys, lasil_pyg.constants, lasil_pyg.scene.layout, lasil_pyg.features; "
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "False"
 
 
 def test_importing_models_loads_neither_sim_nor_datamodules():

@@ -396,7 +396,7 @@ def test_neighbour_graph_torch_cluster_path(monkeypatch):
     """The torch_cluster branch (used when installed) gives the KD-tree's graph."""
     import types
 
-    import lasil_pyg.scene as scene_mod
+    from lasil_pyg.scene import graph as scene_mod
 
     def knn(x, y, k, batch_x=None, batch_y=None):  # dense reference of torch_cluster.knn
         d = torch.cdist(y, x)
@@ -415,3 +415,92 @@ def test_neighbour_graph_torch_cluster_path(monkeypatch):
     monkeypatch.setattr(scene_mod, "torch_cluster", types.SimpleNamespace(knn=knn))
     got = neighbour_graph(pos, 20.0, 6, True, batch=batch)
     assert torch.equal(got, ref)
+
+
+# ------------------------------------------------------------------------ layout owner
+def test_layout_blocks_pack_unpack_roundtrip():
+    from lasil_pyg.scene.layout import CTX_BLOCKS, FeatureLayout
+
+    lay = FeatureLayout(n_past=8, n_waypoints=20)
+    assert tuple(lay.ctx_slices) == CTX_BLOCKS and lay.ctx_dim == 6 + 60 + 6 + 2
+    n = 5
+    g = torch.Generator().manual_seed(0)
+    blocks = {"type": torch.rand(n, 6, generator=g), "waypoints": torch.rand(n, 20, 3, generator=g),
+              "light": torch.rand(n, 6, generator=g), "destination": torch.rand(n, 2, generator=g)}
+    ctx = lay.pack_ctx(**blocks)
+    out = lay.unpack_ctx(ctx)
+    for name, b in blocks.items():
+        assert torch.equal(out[name], b), name
+    # the waypoint block is waypoint-major [x0, y0, w0, x1, ...]
+    assert torch.equal(ctx[:, lay.ctx_slices["waypoints"]][:, 3:6], blocks["waypoints"][:, 1])
+    with pytest.raises(ValueError, match="block waypoints"):
+        lay.pack_ctx(**{**blocks, "waypoints": torch.rand(n, 30, 3)})
+    with pytest.raises(ValueError, match="n_waypoints=20"):
+        lay.unpack_ctx(torch.zeros(n, LAYOUT.ctx_dim))
+
+
+def test_inconsistent_layouts_are_rejected_at_config_time():
+    from lasil_pyg.scene.layout import FeatureLayout
+
+    for bad, msg in ((dict(n_past=1), "SceneConfig.n_past must be an integer >= 2"),
+                     (dict(n_waypoints=1), "SceneConfig.n_waypoints must be an integer >= 2"),
+                     (dict(n_future=0), "SceneConfig.n_future"),
+                     (dict(n_past=8.5), "SceneConfig.n_past"),
+                     (dict(max_neighbors=-2), "SceneConfig.max_neighbors"),
+                     (dict(n_waypoints=400, waypoint_spacing=3.0), "1200 m exceeds 1000 m")):
+        with pytest.raises(ValueError, match=msg):
+            SceneConfig(**bad)
+    for bad, msg in ((dict(n_types=5), "n_types must be 6"), (dict(version=0), "version 0"),
+                     (dict(n_past=1), "FeatureLayout.n_past")):
+        with pytest.raises(ValueError, match=msg):
+            FeatureLayout(**bad)
+    cfg = SceneConfig(n_future=5)
+    cfg.check_plan_length(5)
+    with pytest.raises(ValueError, match="n_plan = 10 but SceneConfig.n_future = 5"):
+        cfg.check_plan_length(10)
+    # a stored layout: sizes compared where stored, the version always
+    lay = SceneConfig(n_past=8).layout
+    lay.check_compatible({"version": 1}, "cache")
+    with pytest.raises(ValueError, match="n_past: stored 10 vs expected 8"):
+        lay.check_compatible(LAYOUT.to_dict(), "checkpoint")
+    with pytest.raises(ValueError, match="version: stored None"):
+        lay.check_compatible({}, "checkpoint")
+
+
+def test_non_default_layout_scenes_and_reframe(toy):
+    from lasil_pyg.scene.layout import FeatureLayout
+
+    period, _ = toy
+    cfg = SceneConfig(n_past=8, n_waypoints=20, max_neighbors=4)
+    d = scene_from_period(period, 120, cfg)
+    n = d.num_nodes
+    assert d.past.shape == (n, 8, 2) and d.ctx.shape == (n, cfg.layout.ctx_dim)
+    assert int(torch.bincount(d.edge_index[1], minlength=n).max()) <= 5  # 4 + self loop
+    assert FeatureLayout.of_scene(d) == cfg.layout
+    ref = scene_from_period(period, 120, SceneConfig())
+    # the first 20 waypoints and every other block are the default layout's
+    a, b = cfg.layout.unpack_ctx(d.ctx), LAYOUT.unpack_ctx(ref.ctx)
+    assert torch.equal(a["waypoints"], b["waypoints"][:, :20])
+    for name in ("type", "light", "destination"):
+        assert torch.equal(a[name], b[name])
+    assert torch.equal(d.past, ref.past[:, 2:])
+    batch = Batch.from_data_list([d, scene_from_period(period, 121, cfg)])
+    out = reframe(batch, 0.0)
+    assert torch.allclose(out.ctx, batch.ctx, atol=1e-4)
+    with pytest.raises(ValueError, match="context width"):
+        FeatureLayout.of_scene(type("S", (), {"ctx": torch.zeros(1, 15), "past": d.past,
+                                              "future": d.future, "edge_attr": d.edge_attr}))
+
+
+def test_normalise_scene_transform_is_the_network_input(toy):
+    from lasil_pyg.models.egat import scene_edge_inputs, scene_node_inputs
+    from lasil_pyg.scene import NormaliseScene
+
+    period, _ = toy
+    cfg = SceneConfig(n_past=8, n_waypoints=20)
+    d = scene_from_period(period, 120, cfg)
+    t = NormaliseScene(cfg.layout)(d.clone())
+    assert torch.equal(t.x, scene_node_inputs(d, layout=cfg.layout))
+    assert torch.equal(t.edge_input, scene_edge_inputs(d.edge_attr))
+    assert torch.equal(NormaliseScene()(d.clone()).x, t.x)  # layout read from the shapes
+    assert torch.equal(t.ctx, d.ctx)  # the scene stays in SI units

@@ -167,7 +167,7 @@ def test_lqr_switch_changes_motion(toy_mod):
     assert acc(a) < acc(b)
 
 
-def test_torch_waypoints_and_lights_match_numpy(toy_mod):
+def test_waypoints_and_lights_are_the_route_gathers(toy_mod):
     period, road = toy_mod
     from lasil_pyg.scene import SceneConfig
 
@@ -176,13 +176,17 @@ def test_torch_waypoints_and_lights_match_numpy(toy_mod):
     idx = torch.arange(len(sim.veh_np))
     sim.prog = torch.randint(0, 300, (len(idx),), generator=torch.Generator().manual_seed(0))
     xy, w, e = sim.waypoints(idx)
-    rxy, rw, re = period.waypoints(sim.veh_np, sim.prog.numpy(), 30, 3.0)
-    np.testing.assert_array_equal(xy.numpy(), rxy)
-    np.testing.assert_array_equal(w.numpy(), rw)
-    np.testing.assert_array_equal(e.numpy(), re)
+    # reference: waypoint k is route point min(prog + 3 (k + 1), last) of the vehicle's route
+    veh, prog = sim.veh_np, sim.prog.numpy()
+    ahead = np.minimum(prog[:, None] + 3 * np.arange(1, 31), period.route_length[veh, None] - 1)
+    ri = period.route_offset[veh, None] + ahead
+    here = period.route_offset[veh] + np.minimum(prog, period.route_length[veh] - 1)
+    np.testing.assert_array_equal(xy.numpy(), period.route_xy[ri])
+    np.testing.assert_array_equal(w.numpy(), period.route_width[ri])
+    np.testing.assert_array_equal(e.numpy(), period.route_edge[here])
     for t in (0.0, 13.2, 29.99, 30.0, 61.7):
-        np.testing.assert_allclose(sim.light_state(e, t).numpy(), period.lights.state(re, t),
-                                   atol=1e-4)
+        np.testing.assert_allclose(sim.light_state(e, t).numpy(),
+                                   period.lights.state(period.route_edge[here], t), atol=1e-4)
 
 
 class TinyGaussian(torch.nn.Module):

@@ -21,7 +21,7 @@ Field reference (``V`` vehicles, ``P`` points, ``M`` route points):
 field           shape / dtype  meaning
 =============== ============== ==============================================================
 track_id        [V] int64      id of the track in the raw file
-vtype           [V] int8       index into ``features.VEHICLE_TYPES``
+vtype           [V] int8       index into ``constants.VEHICLE_TYPES``
 first_step      [V] int32      first step observed
 n_steps         [V] int32      number of consecutive steps observed (>= 1)
 offset          [V] int64      index of the first point in the point arrays
@@ -45,10 +45,15 @@ from typing import NoReturn
 
 import numpy as np
 
-from lasil_pyg.features import LAYOUT, STEP_DT, VEHICLE_TYPES
+from lasil_pyg.constants import STEP_DT, VEHICLE_TYPES
 from lasil_pyg.roads.schedule import LightSchedule
+from lasil_pyg.scene.layout import FEATURE_LAYOUT_VERSION
 
-CACHE_FORMAT_VERSION = 1
+CACHE_FORMAT_VERSION = 2
+"""Version of the arrays' meaning. 2: ``prog`` follows the simulator's progress rule
+(:meth:`lasil_pyg.scene.gathers.RouteArrays.advance`) from each track's first point; the
+manifest stamps only the feature layout's version. Caches of another version are refused
+with the instruction to prepare them again."""
 
 _VEHICLE_FIELDS = {
     "track_id": np.int64,
@@ -127,41 +132,23 @@ class PeriodData:
         """Point-array indices for vehicles ``veh`` [n] at ``steps`` [n, k] (or [k]).
 
         Returns ``(index [n, k] int64, valid [n, k] bool)``; invalid entries index the
-        vehicle's nearest observed point so gathers stay in range.
+        vehicle's nearest observed point so gathers stay in range. The numpy face of
+        :meth:`lasil_pyg.scene.gathers.PeriodTensors.point_index` (the history gather of
+        scenes and the simulator); the other gathers live there too.
         """
-        veh = np.asarray(veh, dtype=np.int64)
+        from lasil_pyg.scene.gathers import as_tensor, period_tensors
+
+        veh = as_tensor(np.ascontiguousarray(veh, dtype=np.int64).reshape(-1))
         steps = np.asarray(steps, dtype=np.int64)
-        steps = np.broadcast_to(steps, (len(veh),) + steps.shape[-1:])
-        rel = steps - self.first_step[veh, None]
-        valid = (rel >= 0) & (rel < self.n_steps[veh, None])
-        rel = np.clip(rel, 0, self.n_steps[veh, None] - 1)
-        return self.offset[veh, None] + rel, valid
+        steps_t = as_tensor(np.ascontiguousarray(steps if steps.ndim == 2 else steps[None, :]))
+        idx, valid = period_tensors(self).point_index(veh, steps_t)
+        shape = (len(veh), steps.shape[-1])
+        return idx.numpy().reshape(shape), valid.numpy().reshape(shape)
 
-    def window(self, veh: np.ndarray, step: int, n_past: int, n_future: int):
-        """Recorded past and future around ``step`` for vehicles ``veh`` [n].
-
-        Returns ``past [n, n_past, 2]`` (oldest first, last = ``step``), ``past_mask``,
-        ``future [n, n_future, 2]`` (steps ``step+1 .. step+n_future``), ``future_mask``;
-        positions are zero where the mask is False.
-        """
-        rel = np.arange(-n_past + 1, n_future + 1)
-        idx, valid = self.point_index(veh, step + rel)
-        xy = np.where(valid[..., None], self.pos[idx], 0.0).astype(np.float32)
-        return xy[:, :n_past], valid[:, :n_past], xy[:, n_past:], valid[:, n_past:]
-
-    def waypoints(self, veh: np.ndarray, prog: np.ndarray, n: int, spacing_m: float):
-        """Route points ahead of route index ``prog`` [n] for vehicles ``veh`` [n].
-
-        Returns ``xy [n, W, 2]``, ``width [n, W]`` and ``edge [n]`` (edge at ``prog``);
-        waypoint k is ``(k + 1) * spacing_m`` metres ahead, clamped to the route's end.
-        """
-        veh = np.asarray(veh, dtype=np.int64)
-        step = max(1, int(round(spacing_m / self.route_ds)))
-        ahead = np.asarray(prog, dtype=np.int64)[:, None] + step * np.arange(1, n + 1)
-        ahead = np.minimum(ahead, self.route_length[veh, None] - 1)
-        idx = self.route_offset[veh, None] + ahead
-        here = self.route_offset[veh] + np.minimum(prog, self.route_length[veh] - 1)
-        return self.route_xy[idx], self.route_width[idx], self.route_edge[here]
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state.pop("_tensors", None)  # the gathers' tensors: rebuilt on first use
+        return state
 
     # ------------------------------------------------------------------ disk
     def save(self, directory: str | Path) -> None:
@@ -190,8 +177,7 @@ class PeriodData:
         if not isinstance(meta, dict):
             raise ValueError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}")
         if meta.get("format") != CACHE_FORMAT_VERSION:
-            raise ValueError(f"{meta_path}: cache format {meta.get('format')} != "
-                             f"{CACHE_FORMAT_VERSION}; re-run lasil-pyg prepare")
+            raise ValueError(_format_message(meta_path, meta.get("format")))
         missing = [k for k in ("period_id", "n_total_steps", "dt", "route_ds") if k not in meta]
         if missing:
             raise ValueError(f"{meta_path}: missing field(s) {', '.join(missing)}")
@@ -215,6 +201,12 @@ class PeriodData:
             raise ValueError(f"{d}: {err}; the cache is corrupted or from another version: "
                              "prepare it again") from None
         return period
+
+
+def _format_message(path: Path, found: object) -> str:
+    return (f"{path}: cache format {found!r}, this version reads format {CACHE_FORMAT_VERSION} "
+            "(the route progress `prog` is computed by the simulator's rule since format 2); "
+            "prepare the cache again with `lasil-pyg prepare` (or `lasil-pyg synth`)")
 
 
 MAX_PLAUSIBLE_SPEED_MS = 70.0
@@ -424,7 +416,9 @@ class CacheManifest:
 
     periods: list[PeriodInfo]
     network: str  # file name inside the cache directory
-    feature_layout: dict = field(default_factory=LAYOUT.to_dict)
+    feature_layout: dict = field(default_factory=lambda: {"version": FEATURE_LAYOUT_VERSION})
+    """Only the layout version: the arrays serve every layout size (see
+    :meth:`~lasil_pyg.scene.layout.FeatureLayout.check_compatible`)."""
     vehicle_types: list[str] = field(default_factory=lambda: list(VEHICLE_TYPES))
     format: int = CACHE_FORMAT_VERSION
     dt: float = STEP_DT
@@ -454,7 +448,7 @@ class CacheManifest:
         if not isinstance(raw, dict):
             raise ValueError(f"{path}: expected a JSON object, got {type(raw).__name__}")
         if raw.get("format") != CACHE_FORMAT_VERSION:
-            raise ValueError(f"{path}: cache format {raw.get('format')} != {CACHE_FORMAT_VERSION}")
+            raise ValueError(_format_message(path, raw.get("format")))
         if raw.get("vehicle_types") != list(VEHICLE_TYPES):
             raise ValueError(f"{path}: field vehicle_types {raw.get('vehicle_types')} differs from "
                              f"this version's {list(VEHICLE_TYPES)}")
@@ -529,7 +523,6 @@ class Cache:
     def __init__(self, root: str | Path):
         self.root = Path(root)
         self.manifest = CacheManifest.load(self.root)
-        LAYOUT.check_compatible(self.manifest.feature_layout, f"{self.root}/manifest.json")
         self._periods: dict[str, PeriodData] = {}
 
     @property

@@ -32,9 +32,12 @@ name is refused before anything is prepared, as is a ``--test-days`` that leaves
 training day.
 
 Positions are resampled linearly onto the period's global grid ``t = k * 0.4`` (period time);
-speeds are the recorded speeds (km/h -> m/s) resampled the same way. ``prog`` is the nearest
-route point within a window around the matcher's position along the route, made
-non-decreasing. The destination is the last kept point.
+speeds are the recorded speeds (km/h -> m/s) resampled the same way. ``prog`` starts at the
+nearest route point within ``prog_window`` points of the matcher's position along the route
+at a track's first point, then follows the simulator's progress rule
+(:meth:`lasil_pyg.scene.gathers.RouteArrays.advance`: nearest route point ahead, within the
+distance driven) point by point, so a replay of the log has exactly the cache's progress.
+The destination is the last kept point.
 
 Resumability: each period is written to ``periods/.<id>.tmp-<pid>`` and renamed to
 ``periods/<id>`` only when complete; a period counts as done iff ``periods/<id>/meta.json``
@@ -73,8 +76,9 @@ from pathlib import Path
 import numpy as np
 
 from lasil_pyg import validation as V
+from lasil_pyg.constants import STEP_DT
 from lasil_pyg.data.cache import CACHE_FORMAT_VERSION, CacheManifest, PeriodData, PeriodInfo
-from lasil_pyg.features import STEP_DT
+from lasil_pyg.sim_config import SimConfig
 
 FAULT_ENV = "LASIL_PYG_PREPARE_FAULT"
 """Fault injection for tests: a period id whose worker dies after writing its temp dir."""
@@ -82,7 +86,12 @@ FAULT_ENV = "LASIL_PYG_PREPARE_FAULT"
 
 @dataclass
 class PrepareRules:
-    """The explicit rules applied to every track (see the module docstring)."""
+    """The explicit rules applied to every track (see the module docstring).
+
+    ``prog_window``: the first point's route progress is searched within this many route
+    points of the matcher's position along the route. ``progress_window``: the simulator's
+    ``SimConfig.progress_window`` (the later points follow its progress rule).
+    """
 
     max_speed: float = 40.0
     min_steps: int = 5
@@ -90,6 +99,7 @@ class PrepareRules:
     trim_dist: float = 15.0
     route_ds: float = 1.0
     prog_window: int = 8
+    progress_window: int = field(default_factory=lambda: SimConfig().progress_window)
     match_batch: int = 512
 
 
@@ -138,12 +148,15 @@ def _longest_clean_run(step_ok: np.ndarray) -> tuple[int, int]:
     return int(cuts[k] + 1), int(cuts[k] + 1 + lens[k])
 
 
-def _prog(route_xy: np.ndarray, route_edge: np.ndarray, route: list[int], pos: np.ndarray,
-          occ: np.ndarray, to_end: np.ndarray, ds: float, window: int) -> np.ndarray:
-    """[T] nearest route-point index per step, searched near the matcher's route position.
+def _start_prog(route_xy: np.ndarray, route_edge: np.ndarray, route: list[int],
+                pos: np.ndarray, occ: np.ndarray, to_end: np.ndarray, ds: float,
+                window: int) -> int:
+    """Route-point index of a track's first point, searched near the matcher's route position.
 
     A polyline run of an edge is its junction connector followed by the edge's shape, so the
-    matcher's position is located by its distance ``to_end`` [T] (m) to the end of the run.
+    matcher's position is located by its distance ``to_end`` (m) to the end of the run;
+    the nearest route point within ``window`` points of it is the start (the whole route when
+    the runs do not match the route's edges). ``pos``, ``occ``, ``to_end``: [1] the first point.
     """
     m = len(route_xy)
     change = np.flatnonzero(np.concatenate([[True], route_edge[1:] != route_edge[:-1]]))
@@ -159,8 +172,30 @@ def _prog(route_xy: np.ndarray, route_edge: np.ndarray, route: list[int], pos: n
     idx = np.minimum(base[:, None] + np.arange(2 * window + 1)[None, :], m - 1)
     diff = route_xy[idx] - pos[:, None, :]
     d = diff[..., 0] ** 2 + diff[..., 1] ** 2
-    best = idx[np.arange(len(pos)), d.argmin(axis=1)]
-    return np.maximum.accumulate(best).astype(np.int32)
+    return int(idx[0, int(d[0].argmin())])
+
+
+def _follow_routes(pos: np.ndarray, offset: np.ndarray, route_offset: np.ndarray,
+                   route_xy: np.ndarray, route_width: np.ndarray, route_edge: np.ndarray,
+                   prog0: np.ndarray, rules: PrepareRules) -> np.ndarray:
+    """[P] int32 ``prog`` of every kept point: each track's start progress, then the
+    simulator's progress rule (:meth:`lasil_pyg.scene.gathers.RouteArrays.follow`) over its
+    stored (float32) positions, so a log replay's progress is the cache's exactly."""
+    import torch
+
+    from lasil_pyg.scene.gathers import RouteArrays, as_tensor
+
+    if len(offset) == 0:
+        return np.zeros(0, np.int32)
+    ro = as_tensor(route_offset.astype(np.int64))
+    routes = RouteArrays(as_tensor(route_xy), as_tensor(route_width),
+                         as_tensor(route_edge.astype(np.int64)), ro[:-1], ro[1:] - ro[:-1])
+    with torch.inference_mode():
+        prog = routes.follow(as_tensor(pos), torch.arange(len(offset)),
+                             as_tensor(offset.astype(np.int64)),
+                             as_tensor(prog0.astype(np.int64)), rules.route_ds,
+                             rules.progress_window)
+    return prog.numpy().astype(np.int32)
 
 
 def _edge_metrics(pred: list[list[int]], truth: list[list[int]]) -> tuple[int, int, int]:
@@ -231,7 +266,8 @@ def process_file(job: _Job) -> dict:
         results += matcher.match_many([g_vals[g_off[i]:g_off[i + 1], :2] for i in part])
 
     V: dict[str, list] = {k: [] for k in ("track_id", "vtype", "first_step", "n_steps")}
-    P: dict[str, list] = {k: [] for k in ("pos", "speed", "edge", "prog")}
+    P: dict[str, list] = {k: [] for k in ("pos", "speed", "edge")}
+    prog0: list[int] = []
     R: dict[str, list] = {k: [] for k in ("route_xy", "route_width", "route_edge")}
     route_len = [0]
     kept_routes: list[list[int]] = []
@@ -266,8 +302,8 @@ def process_file(job: _Job) -> dict:
         occ = res.occ_per_step[lo:hi]
         end = np.cumsum(net.edge_length[res.route])
         to_end = end[np.maximum(occ, 0)] - res.arc_per_step[lo:hi]
-        prog = _prog(rxy.astype(np.float64), re_, res.route, pos, occ, to_end,
-                     rules.route_ds, rules.prog_window)
+        prog0.append(_start_prog(rxy.astype(np.float64), re_, res.route, pos[:1], occ[:1],
+                                 to_end[:1], rules.route_ds, rules.prog_window))
         V["track_id"].append(int(tracks.track_id[i]))
         V["vtype"].append(int(tracks.vtype[i]))
         V["first_step"].append(int(g_steps[a + lo]))
@@ -277,7 +313,6 @@ def process_file(job: _Job) -> dict:
         _add(dropped, "speed_capped", int((speed > rules.max_speed).sum()))
         P["speed"].append(np.clip(speed, 0.0, rules.max_speed))
         P["edge"].append(res.edge_per_step[lo:hi])
-        P["prog"].append(prog)
         R["route_xy"].append(rxy)
         R["route_width"].append(rw)
         R["route_edge"].append(re_)
@@ -298,6 +333,10 @@ def process_file(job: _Job) -> dict:
     offset = np.concatenate([[0], np.cumsum(n_steps)[:-1]]).astype(np.int64) if nv else \
         np.zeros(0, np.int64)
     first_step = np.array(V["first_step"], dtype=np.int32)
+    route_offset = np.cumsum(route_len).astype(np.int64)
+    route_xy = cat(R["route_xy"], (0, 2), np.float32)
+    route_width = cat(R["route_width"], (0,), np.float32)
+    route_edge = cat(R["route_edge"], (0,), np.int32)
     truth_lights = schedule_from_network(net, time_shift=job.time_shift or 0.0) \
         if net.tl_programs else None
     if job.lights_from_net:
@@ -314,11 +353,10 @@ def process_file(job: _Job) -> dict:
         track_id=np.array(V["track_id"], dtype=np.int64),
         vtype=np.array(V["vtype"], dtype=np.int8), first_step=first_step, n_steps=n_steps,
         offset=offset, pos=pos_all, speed=speed_all, edge=edge_all,
-        prog=cat(P["prog"], (0,), np.int32),
-        route_offset=np.cumsum(route_len).astype(np.int64),
-        route_xy=cat(R["route_xy"], (0, 2), np.float32),
-        route_width=cat(R["route_width"], (0,), np.float32),
-        route_edge=cat(R["route_edge"], (0,), np.int32),
+        prog=_follow_routes(pos_all, offset, route_offset, route_xy, route_width, route_edge,
+                            np.asarray(prog0, np.int64), rules),
+        route_offset=route_offset, route_xy=route_xy, route_width=route_width,
+        route_edge=route_edge,
         lights=lights, dt=STEP_DT, route_ds=rules.route_ds)
     summary = {"period_id": pid, "raw_file": raw.name, "inputs": job.inputs,
                "n_raw_tracks": n_raw,

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from lasil_pyg.constants import STEP_DT, VEHICLE_TYPES
 from lasil_pyg.data.cache import PeriodData
-from lasil_pyg.features import STEP_DT, VEHICLE_TYPES
 from lasil_pyg.roads.schedule import LightSchedule
 
 

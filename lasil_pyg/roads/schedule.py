@@ -23,8 +23,6 @@ from pathlib import Path
 
 import numpy as np
 
-from lasil_pyg.features import LIGHT_GREEN, LIGHT_NONE, LIGHT_RED
-
 
 @dataclass
 class LightSchedule:
@@ -77,33 +75,29 @@ class LightSchedule:
     def has_light(self) -> np.ndarray:
         return self.cycle > 0
 
-    def state(self, edge: np.ndarray, t: float | np.ndarray) -> np.ndarray:
+    def state(self, edge, t: float | np.ndarray):
         """Light features of edges at period time ``t``.
 
         Args:
-            edge: [N] int edge indices; -1 (unknown edge) gives "no light".
+            edge: [N] int edge indices (numpy or torch); outside ``[0, E)`` (``-1`` = unknown
+                edge) gives "no light".
             t: scalar or [N] period time in s.
 
         Returns:
-            [N, 4] float32: (state code LIGHT_NONE/RED/GREEN, time since last change,
+            [N, 4] float32 (state code LIGHT_NONE/RED/GREEN, time since last change,
             cycle length, green duration); the three times are 0 where there is no light.
+            A numpy array for numpy input, a tensor on ``edge``'s device for a tensor.
+            Computed by :func:`lasil_pyg.scene.gathers.light_state` (the simulator's).
         """
-        edge = np.asarray(edge, dtype=np.int64)
-        known = edge >= 0
-        e = np.where(known, edge, 0)
-        cycle = np.where(known, self.cycle[e], 0.0)
-        lit = cycle > 0
-        safe_cycle = np.where(lit, cycle, 1.0)
-        phase = np.mod(np.asarray(t, dtype=np.float64) - self.green_start[e], safe_cycle)
-        green_dur = self.green_duration[e]
-        green = phase < green_dur
-        since = np.where(green, phase, phase - green_dur)
-        out = np.zeros((len(edge), 4), dtype=np.float32)
-        out[:, 0] = np.where(lit, np.where(green, LIGHT_GREEN, LIGHT_RED), LIGHT_NONE)
-        out[:, 1] = np.where(lit, since, 0.0)
-        out[:, 2] = np.where(lit, cycle, 0.0)
-        out[:, 3] = np.where(lit, green_dur, 0.0)
-        return out
+        import torch
+
+        from lasil_pyg.scene.gathers import LightArrays, as_tensor
+
+        if isinstance(edge, torch.Tensor):
+            return LightArrays.of(self, edge.device).state(edge, t)
+        e = as_tensor(np.ascontiguousarray(edge, dtype=np.int64))
+        tt = t if np.ndim(t) == 0 else as_tensor(np.asarray(t, dtype=np.float64))
+        return LightArrays.of(self).state(e, tt).numpy()
 
     def save(self, path: str | Path) -> None:
         extra = {"unknown": self.unknown} if self.unknown.any() else {}
@@ -118,10 +112,3 @@ class LightSchedule:
                            f["unknown"] if "unknown" in f.files else None)
         except (OSError, KeyError, ValueError) as err:
             raise ValueError(f"{path}: not a valid light schedule ({err})") from err
-
-
-def light_features(states: np.ndarray) -> np.ndarray:
-    """[N, 4] output of :meth:`LightSchedule.state` -> [N, 6] ctx block (one-hot + 3 times)."""
-    code = states[:, 0].astype(np.int64)
-    onehot = np.eye(3, dtype=np.float32)[code]
-    return np.concatenate([onehot, states[:, 1:4]], axis=1)

@@ -14,8 +14,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from lasil_pyg.constants import STEP_DT
 from lasil_pyg.data.cache import PeriodData
-from lasil_pyg.features import STEP_DT
 
 
 @dataclass

@@ -87,3 +87,64 @@ def initial_velocity(current: Tensor, previous: Tensor, has_previous: Tensor,
     spd = torch.zeros_like(current[:, 0]) if speed is None else speed
     fallback = unit * spd[:, None]
     return torch.where(has_previous.reshape(-1, 1), (current - previous) / dt, fallback)
+
+
+class PlanPostprocessor:
+    """The simulator's post-processing of plans (projection, then LQR smoothing), as one object
+    the simulator and the trajectory-figure callback share.
+
+    Args:
+        cfg: the switches (``project``, ``projection``, ``lqr``, ``lqr_eta``,
+            ``lqr_discretisation``) of a :class:`~lasil_pyg.sim_config.SimConfig`.
+        dt: the step length (s) of the plans (the period's / cache's ``dt``).
+        surface: drivable surface for ``projection='road'`` (None: no road projection).
+
+    The LQR map is built once per plan length (the policy's future ``F``).
+    """
+
+    def __init__(self, cfg, dt: float, surface=None):
+        self.cfg = cfg
+        self.dt = float(dt)
+        self.surface = surface
+        self._lqr: dict[int, object] = {}
+
+    def lqr(self, n_steps: int):
+        """The :class:`~lasil_pyg.sim.lqr.LQRSmoother` of ``n_steps``-step plans."""
+        from lasil_pyg.sim.lqr import LQRSmoother
+
+        n = int(n_steps)
+        if n not in self._lqr:
+            self._lqr[n] = LQRSmoother(n, self.dt, self.cfg.lqr_eta, self.cfg.lqr_discretisation)
+        return self._lqr[n]
+
+    def project(self, plan: Tensor, corridor=None) -> Tensor:
+        """``plan`` [N, F, 2] projected as ``cfg`` says: into the route corridor (``corridor``
+        = (centre [N, C, 2], width [N, C]), or a callable returning it) or onto the surface.
+        Unchanged when ``cfg.project`` is off or the mode's input is missing."""
+        if not self.cfg.project:
+            return plan
+        if self.cfg.projection == "route":
+            if corridor is None:
+                return plan
+            centre, width = corridor() if callable(corridor) else corridor
+            return project_to_corridor(plan, centre.to(plan.dtype), width.to(plan.dtype))
+        if self.surface is None:
+            return plan
+        flat = plan.reshape(-1, 2).detach().cpu().numpy()
+        proj = torch.as_tensor(self.surface.project_to_road(flat), dtype=plan.dtype)
+        return proj.to(plan.device).view_as(plan)
+
+    def smooth(self, plan: Tensor, current: Tensor, previous: Tensor, has_previous: Tensor,
+               speed: Tensor | None) -> Tensor:
+        """LQR smoothing of ``plan`` [N, F, 2] from the current position [N, 2] and the
+        :func:`initial_velocity`; unchanged when ``cfg.lqr`` is off."""
+        if not self.cfg.lqr:
+            return plan
+        v0 = initial_velocity(current, previous, has_previous, plan[:, 0], speed, self.dt)
+        return self.lqr(plan.shape[1])(current, v0, plan)
+
+    def __call__(self, plan: Tensor, current: Tensor, previous: Tensor, has_previous: Tensor,
+                 speed: Tensor | None = None, corridor=None) -> Tensor:
+        """:meth:`project`, then :meth:`smooth`."""
+        plan = self.project(plan, corridor)
+        return self.smooth(plan, current, previous, has_previous, speed)

@@ -16,16 +16,18 @@ One :meth:`Simulator.run` step at period step ``s``, for all active vehicles at 
    without meeting its goal). A policy with a ``finished(agents, step)`` method (the log
    replay) decides exits itself (``'end_of_log'``). Vehicles never disappear otherwise;
 4. observation gather (history, waypoints ahead of the route progress, light state of the
-   current edge) -> scene graph -> policy (``torch.inference_mode``) -> one sampled (or
-   mean) future per vehicle;
+   current edge: the gathers of :mod:`lasil_pyg.scene.gathers`, the ones expert scenes use)
+   -> scene graph -> policy (``torch.inference_mode``) -> one sampled (or mean) future per
+   vehicle;
 5. NaN/inf guard: a plan with a non-finite value is replaced by holding the current
    position, counted in ``counters['nan_guard']``;
-6. post-processing (policies with ``postprocess``, :mod:`lasil_pyg.sim.postprocess`):
+6. post-processing (policies with ``postprocess``: :class:`~lasil_pyg.sim.postprocess.
+   PlanPostprocessor`, shared with the trajectory figure):
    projection of every planned position into the vehicle's own route corridor (default,
    ``SimConfig.projection = 'route'``) or onto the nearest point of any road (``'road'``),
    then LQR smoothing from the current position and velocity;
-7. every vehicle moves to its first planned position; progress, stuck and off-road
-   bookkeeping.
+7. every vehicle moves to its first planned position; progress (the cache's rule,
+   :meth:`~lasil_pyg.scene.gathers.RouteArrays.advance`), stuck and off-road bookkeeping.
 
 No per-vehicle Python loop runs inside a step.
 """
@@ -43,11 +45,11 @@ import numpy as np
 import torch
 
 from lasil_pyg.data.cache import PeriodData
-from lasil_pyg.features import LAYOUT, LIGHT_GREEN, LIGHT_NONE, LIGHT_RED
 from lasil_pyg.roads.surface import RoadSurface
-from lasil_pyg.sim.lqr import LQRSmoother
+from lasil_pyg.scene.gathers import LightArrays, as_tensor, period_tensors, waypoint_stride
+from lasil_pyg.scene.layout import SceneConfig
 from lasil_pyg.sim.policies import Observation, Policy
-from lasil_pyg.sim.postprocess import initial_velocity
+from lasil_pyg.sim.postprocess import PlanPostprocessor
 from lasil_pyg.sim_config import SimConfig
 
 REASONS = ("not_removed", "goal", "end_of_route", "end_of_log")
@@ -102,11 +104,11 @@ class Rollout:
         return len(self.steps)
 
     def recorded(self, period: PeriodData) -> np.ndarray:
-        """[T, V_w, 2] logged positions on the rollout grid (NaN where not recorded)."""
-        idx, valid = period.point_index(self.agents, self.steps)  # [V_w, T]
-        xy = np.asarray(period.pos)[idx].astype(np.float32)
-        xy[~valid] = np.nan
-        return xy.transpose(1, 0, 2)
+        """[T, V_w, 2] float32 logged positions on the rollout grid (NaN where not recorded):
+        :func:`lasil_pyg.metrics.recorded_grid` of the rollout's steps and agents."""
+        from lasil_pyg.metrics import recorded_grid
+
+        return recorded_grid(period, self.steps, self.agents, dtype=np.float32)
 
     def velocity(self, dt: float | None = None) -> np.ndarray:
         """[T, V_w, 2] backward-difference velocity (m/s); NaN at each vehicle's first step."""
@@ -178,12 +180,13 @@ def _rss_mb() -> float:
 
 @contextlib.contextmanager
 def _time_neighbours():
-    """Measure the time spent in ``lasil_pyg.scene.neighbour_graph`` (the neighbour search).
+    """Measure the time spent in ``lasil_pyg.scene.graph.neighbour_graph`` (the neighbour
+    search).
 
     ``build_scene`` calls the module-level function, so a temporary timing wrapper around it
     splits the scene stage into scene features and neighbour search without duplicating work.
     """
-    import lasil_pyg.scene as scene_mod
+    from lasil_pyg.scene import graph as scene_mod
 
     acc = [0.0]
     orig = scene_mod.neighbour_graph
@@ -226,7 +229,8 @@ class Simulator:
         surface: drivable surface for projection and the off-road check; None disables both.
         policy: any :class:`~lasil_pyg.sim.policies.Policy`.
         cfg: :class:`SimConfig`.
-        scene_cfg: ``SceneConfig`` for scene building (also gives the waypoint spacing).
+        scene_cfg: ``SceneConfig`` for scene building (history length, waypoints and their
+            spacing); default the policy's ``scene_cfg``, else ``SceneConfig()``.
     """
 
     def __init__(self, period: PeriodData, surface: RoadSurface | None, policy: Policy,
@@ -235,130 +239,83 @@ class Simulator:
         self.surface = surface
         self.policy = policy
         self.cfg = cfg or SimConfig()
-        self.scene_cfg = scene_cfg if scene_cfg is not None else getattr(policy, "scene_cfg",
-                                                                         None)
+        if scene_cfg is None:
+            scene_cfg = getattr(policy, "scene_cfg", None)
+        self.scene_cfg = scene_cfg if scene_cfg is not None else SceneConfig()
         self.device = torch.device(self.cfg.device)
-        self.lqr = LQRSmoother(self.cfg.n_plan, period.dt, self.cfg.lqr_eta,
-                               self.cfg.lqr_discretisation)
+        self.post = PlanPostprocessor(self.cfg, period.dt, surface)
         spacing = self.cfg.waypoint_spacing
         if spacing is None:
-            spacing = float(getattr(self.scene_cfg, "waypoint_spacing", 1.0))
-        self.wp_step = max(1, int(round(spacing / period.route_ds)))
-        self.n_past = int(getattr(self.scene_cfg, "n_past", LAYOUT.n_past))
-        self.n_wp = int(getattr(self.scene_cfg, "n_waypoints", LAYOUT.n_waypoints))
-        dev = self.device
-        lights = period.lights
-        self._cycle = torch.as_tensor(lights.cycle, dtype=torch.float64, device=dev)
-        self._gstart = torch.as_tensor(lights.green_start, dtype=torch.float64, device=dev)
-        self._gdur = torch.as_tensor(lights.green_duration, dtype=torch.float64, device=dev)
+            spacing = float(self.scene_cfg.waypoint_spacing)
+        self.wp_step = waypoint_stride(spacing, period.route_ds)
+        self.n_past = int(self.scene_cfg.n_past)
+        self.n_wp = int(self.scene_cfg.n_waypoints)
+        self._lights = LightArrays.of(period.lights, self.device)
 
     # ----------------------------------------------------------------- helpers
+    @property
+    def lqr(self):
+        """The LQR smoother of ``SimConfig.n_plan``-step plans (plans of another length get
+        their own, :meth:`PlanPostprocessor.lqr`)."""
+        return self.post.lqr(self.cfg.n_plan)
+
     def light_state(self, edge: torch.Tensor, t: float) -> torch.Tensor:
-        """Torch twin of :meth:`LightSchedule.state`: [N] edges at time t -> [N, 4] float32."""
-        n_edges = self._cycle.shape[0]
-        known = (edge >= 0) & (edge < n_edges)
-        e = torch.where(known, edge, torch.zeros_like(edge))
-        if n_edges == 0:
-            return torch.zeros(edge.shape[0], 4, device=edge.device)
-        cycle = torch.where(known, self._cycle[e], torch.zeros_like(self._cycle[e]))
-        lit = cycle > 0
-        safe = torch.where(lit, cycle, torch.ones_like(cycle))
-        phase = torch.remainder(t - self._gstart[e], safe)
-        gdur = self._gdur[e]
-        green = phase < gdur
-        since = torch.where(green, phase, phase - gdur)
-        code = torch.where(lit, torch.where(green, float(LIGHT_GREEN), float(LIGHT_RED)),
-                           float(LIGHT_NONE))
-        zero = torch.zeros_like(cycle)
-        out = torch.stack([code, torch.where(lit, since, zero), torch.where(lit, cycle, zero),
-                           torch.where(lit, gdur, zero)], dim=1)
-        return out.float()
+        """[N] edges at period time t -> [N, 4] float32 (:func:`lasil_pyg.scene.gathers.
+        light_state`, as :meth:`LightSchedule.state`)."""
+        return self._lights.state(edge, t)
 
     def _setup(self, start: int, n_steps: int) -> None:
         """Gather the window's vehicles and their route arrays onto the device."""
         p, dev = self.period, self.device
+        pt = period_tensors(p)
         end = start + n_steps
         last = p.first_step.astype(np.int64) + p.n_steps - 1
         veh = np.flatnonzero((p.first_step <= end) & (last >= start)).astype(np.int64)
         self.veh_np = veh
-        enter = np.maximum(p.first_step[veh].astype(np.int64), start)
+        veh_t = as_tensor(veh)
+        enter = torch.clamp_min(pt.first_step[veh_t], start)
         # Recorded history up to each vehicle's entry step (masked where not recorded).
-        rel = np.arange(-self.n_past + 1, 1)
-        idx, valid = p.point_index(veh, enter[:, None] + rel)
-        past = np.where(valid[..., None], np.asarray(p.pos)[idx], 0.0).astype(np.float32)
-        past_mask = valid
-        here = idx[:, -1]
-        t = lambda a, dt=None: torch.as_tensor(np.ascontiguousarray(a), dtype=dt,  # noqa: E731
-                                               device=dev)
-        self.agents = t(veh, torch.long)
-        self.enter_step = t(enter, torch.long)
-        self.vtype = t(np.asarray(p.vtype)[veh].astype(np.int64), torch.long)
-        self.dest = t(p.destination[veh].astype(np.float32), torch.float32)
-        self.hist = t(past, torch.float32)
-        self.hist_mask = t(past_mask, torch.bool)
-        self.prog = t(np.asarray(p.prog)[here].astype(np.int64), torch.long)
-        self.entry_speed = t(np.asarray(p.speed)[here].astype(np.float32), torch.float32)
-        # Compact route arrays of the window vehicles.
-        r0 = p.route_offset[veh].astype(np.int64)
-        rlen = (p.route_offset[veh + 1] - p.route_offset[veh]).astype(np.int64)
-        roff = np.concatenate([[0], np.cumsum(rlen)])[:-1]
-        ridx = (np.repeat(r0 - roff, rlen) + np.arange(int(rlen.sum()))) if len(veh) else \
-            np.zeros(0, np.int64)
-        self.route_xy = t(np.asarray(p.route_xy)[ridx].astype(np.float32), torch.float32)
-        self.route_width = t(np.asarray(p.route_width)[ridx].astype(np.float32), torch.float32)
-        self.route_edge = t(np.asarray(p.route_edge)[ridx].astype(np.int64), torch.long)
-        self.route_off = t(roff, torch.long)
-        self.route_len = t(rlen, torch.long)
+        past, past_mask, _, _ = pt.window(veh_t, enter, self.n_past, 0)
+        here = pt.offset[veh_t] + (enter - pt.first_step[veh_t])
+        self.agents = veh_t.to(dev)
+        self.enter_step = enter.to(dev)
+        self.vtype = pt.vtype[veh_t].to(dev)
+        self.dest = pt.destination(veh_t).to(dev)
+        self.hist = past.to(dev)
+        self.hist_mask = past_mask.to(dev)
+        self.prog = pt.prog[here].long().to(dev)
+        self.entry_speed = pt.speed[here].to(dev)
+        # Compact route arrays of the window vehicles (slot i = row i).
+        self.routes = pt.routes.select(veh_t).to(dev)
         v = len(veh)
         self.state = torch.zeros(v, dtype=torch.int8, device=dev)  # 0 pending 1 active 2 gone
         self.still_s = torch.zeros(v, dtype=torch.float32, device=dev)
 
+    @property
+    def route_xy(self) -> torch.Tensor:
+        """[M, 2] route points of the window's vehicles (``routes.xy``)."""
+        return self.routes.xy
+
     def waypoints(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Torch twin of :meth:`PeriodData.waypoints` for window slots ``idx`` [N].
+        """Waypoints ahead of the route progress of window slots ``idx`` [N]
+        (:meth:`~lasil_pyg.scene.gathers.RouteArrays.waypoints`, as expert scenes).
 
         Returns ``xy [N, W, 2]``, ``width [N, W]``, ``edge [N]`` (edge at the progress).
         """
-        prog, rlen, roff = self.prog[idx], self.route_len[idx], self.route_off[idx]
-        k = torch.arange(1, self.n_wp + 1, device=idx.device) * self.wp_step
-        ahead = torch.minimum(prog[:, None] + k[None, :], rlen[:, None] - 1)
-        ri = (roff[:, None] + ahead).flatten()
-        here = roff + torch.minimum(prog, rlen - 1)
-        n = idx.shape[0]
-        # index_select on flat indices: much cheaper than 2-D advanced indexing on CPU
-        return (self.route_xy.index_select(0, ri).view(n, self.n_wp, 2),
-                self.route_width.index_select(0, ri).view(n, self.n_wp),
-                self.route_edge.index_select(0, here))
+        return self.routes.waypoints(idx, self.prog[idx], self.n_wp, self.wp_step)
 
     def _update_progress(self, idx: torch.Tensor, pos: torch.Tensor, moved: torch.Tensor
                          ) -> None:
-        """Advance the route progress of slots ``idx`` [N] to their new positions ``pos``.
-
-        The same rule as ``prepare`` (nearest route point, made non-decreasing): the nearest
-        route point among the last progress and the points ahead of it, at most
-        ``moved / route_ds + 3`` points ahead (``moved`` [N] = distance driven this step, m)
-        and never more than ``progress_window``. Bounding the search by the distance driven
-        keeps the progress from jumping to a later part of the route that passes close by
-        (a U-turn, a loop round a block); never going back matches the cache's ``prog``.
-        """
-        w = int(self.cfg.progress_window)
-        prog, rlen, roff = self.prog[idx], self.route_len[idx], self.route_off[idx]
-        k = torch.arange(0, w + 1, device=idx.device)
-        cand = torch.minimum(prog[:, None] + k[None, :], rlen[:, None] - 1)
-        pts = self.route_xy.index_select(0, (roff[:, None] + cand).flatten())
-        d = (pts.view(*cand.shape, 2) - pos[:, None, :]).square().sum(-1)
-        reach = torch.ceil(moved / float(self.period.route_ds)) + 3.0
-        d = torch.where(k[None, :].to(d.dtype) <= reach[:, None], d, torch.full_like(d, math.inf))
-        self.prog[idx] = cand.gather(1, d.argmin(dim=1, keepdim=True)).squeeze(1)
+        """Advance the route progress of slots ``idx`` [N] to their new positions ``pos``
+        (``moved`` [N] = distance driven this step, m) by the rule that made the cache's
+        ``prog`` (:meth:`~lasil_pyg.scene.gathers.RouteArrays.advance`)."""
+        self.prog[idx] = self.routes.advance(idx, self.prog[idx], pos, moved,
+                                             float(self.period.route_ds),
+                                             int(self.cfg.progress_window))
 
     def _past_route_end(self, idx: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
         """[N] bool: progress at the last route point and past it along the final direction."""
-        prog, rlen, roff = self.prog[idx], self.route_len[idx], self.route_off[idx]
-        at_end = prog >= rlen - 1
-        last = self.route_xy[roff + rlen - 1]
-        prev = self.route_xy[roff + (rlen - 2).clamp_min(0)]
-        beyond = ((pos - last) * (last - prev)).sum(-1) > 0
-        # A one-point route has no direction: any position counts as past its end.
-        return at_end & (beyond | (rlen < 2))
+        return self.routes.past_end(idx, self.prog[idx], pos)
 
     def corridor(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Route corridor of window slots ``idx`` [N] around their route progress.
@@ -373,25 +330,7 @@ class Simulator:
         back = int(math.ceil(cfg.corridor_back_m / ds / step))
         ahead = int(math.ceil(cfg.corridor_ahead_m / ds / step))
         k = torch.arange(-back, ahead + 1, device=idx.device) * step
-        prog, rlen, roff = self.prog[idx], self.route_len[idx], self.route_off[idx]
-        ri = torch.minimum((prog[:, None] + k[None, :]).clamp_min(0), rlen[:, None] - 1)
-        flat = (roff[:, None] + ri).flatten()
-        n = idx.shape[0]
-        return (self.route_xy.index_select(0, flat).view(n, -1, 2),
-                self.route_width.index_select(0, flat).view(n, -1))
-
-    def _project(self, plan: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        """Projection of ``plan`` [N, F, 2] of slots ``idx`` (mode ``SimConfig.projection``)."""
-        if self.cfg.projection == "route":
-            from lasil_pyg.sim.postprocess import project_to_corridor
-
-            centre, width = self.corridor(idx)
-            return project_to_corridor(plan, centre.to(plan.dtype), width.to(plan.dtype))
-        if self.surface is None:
-            return plan
-        flat = plan.reshape(-1, 2).detach().cpu().numpy()
-        proj = np.asarray(self.surface.project_to_road(flat), dtype=np.float32)
-        return torch.from_numpy(proj).to(plan.device).view_as(plan)
+        return self.routes.points(idx, self.prog[idx], k)
 
     # --------------------------------------------------------------------- run
     def reset(self, start_step: int, n_steps: int) -> SimState:
@@ -422,6 +361,7 @@ class Simulator:
         self._memory: list = []
         self._cross: list[torch.Tensor] = []
         self._timer = _Timer(dev)
+        self._k0 = torch.zeros(1, dtype=torch.long, device=dev)
         return self._arrive(0)
 
     def step(self, state: SimState, plan: torch.Tensor | None = None) -> SimState:
@@ -588,18 +528,14 @@ class Simulator:
             n_bad = int(bad.sum())
         if n_bad:
             plan = torch.where(bad[:, None, None], cur[:, None, :], plan)
-        if post and cfg.project:
-            plan = self._project(plan, idx)
+        if post:
+            plan = self.post.project(plan, lambda: self.corridor(idx))
         timer.lap("projection")
-        if post and cfg.lqr:
-            if plan.shape[1] != self.lqr.n_steps:
-                raise ValueError(f"policy plans {plan.shape[1]} steps but SimConfig.n_plan is "
-                                 f"{self.lqr.n_steps}")
+        if post:
             # v0: backward difference; a just-entered vehicle (no history) has its recorded
             # entry speed, pointing at its first planned position.
-            v0 = initial_velocity(cur, obs.past_world[:, -2], obs.past_mask[:, -2:].all(dim=1),
-                                  plan[:, 0], obs.speed, dt)
-            plan = self.lqr(cur, v0, plan)
+            plan = self.post.smooth(plan, cur, obs.past_world[:, -2],
+                                    obs.past_mask[:, -2:].all(dim=1), obs.speed)
         timer.lap("lqr")
         new = plan[:, 0]
         if not bool(torch.isfinite(new.sum(dtype=torch.float64))):
@@ -617,8 +553,8 @@ class Simulator:
             [self.hist_mask[idx, 1:], torch.ones_like(self.hist_mask[idx, :1])], dim=1)
         moved = (new - cur).norm(dim=1)
         self._update_progress(idx, new, moved)
-        here = self.route_off[idx] + torch.minimum(self.prog[idx], self.route_len[idx] - 1)
-        self._cross.append((new - self.route_xy.index_select(0, here)).norm(dim=1))
+        on_route, _ = self.routes.points(idx, self.prog[idx], self._k0)
+        self._cross.append((new - on_route[:, 0]).norm(dim=1))
         speed = moved / dt
         still = torch.where(speed < cfg.stuck_speed, self.still_s[idx] + dt,
                             torch.zeros_like(speed))

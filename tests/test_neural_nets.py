@@ -1,4 +1,4 @@
-"""The three networks: Gaussian policy, context-conditioned VAE, naive VAE."""
+"""The three neural networks: Gaussian policy, context-conditioned VAE, naive VAE."""
 
 from __future__ import annotations
 

@@ -1,0 +1,73 @@
+"""Agent frames: world <-> frame transforms and the frame heading.
+
+Agent frame
+    origin ``o`` = current position + isotropic Gaussian noise (``SceneConfig.origin_noise_std``,
+    0 allowed), heading ``(c, s)`` = unit vector from ``o`` to the destination (the end of the
+    route). World -> frame: ``p_f = R^T (p_w - o)`` with ``R = [[c, -s], [s, c]]``.
+    Degenerate heading (destination within 1 m of the origin): the direction of the last
+    observed displacement of at least 5 cm (current position minus the most recent valid
+    earlier position that is that far away), else ``(1, 0)``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+_DEGENERATE_DEST_M = 1.0
+_MIN_DISPLACEMENT_M = 0.05
+
+
+# ---------------------------------------------------------------------------- frames
+def _rot(heading: Tensor) -> tuple[Tensor, Tensor]:
+    return heading[..., 0], heading[..., 1]
+
+
+def _expand(t: Tensor, xy: Tensor) -> Tensor:
+    """[N, 2] per-agent tensor -> broadcastable against xy [N, 2], [N, K, 2] or [S, N, K, 2]."""
+    if xy.dim() == 2:
+        return t
+    return t.unsqueeze(-2)
+
+
+def world_to_frame(xy: Tensor, origin: Tensor, heading: Tensor) -> Tensor:
+    """World points -> agent frames: ``R^T (p - o)``.
+
+    Args:
+        xy: [N, 2], [N, K, 2] or [S, N, K, 2] world points (agent n in dim -3 / -2).
+        origin: [N, 2] frame origins. heading: [N, 2] (cos, sin) of the frame x-axis.
+    """
+    xy, origin, heading = (torch.as_tensor(a) for a in (xy, origin, heading))
+    o, h = _expand(origin, xy), _expand(heading, xy)
+    d = xy - o
+    c, s = _rot(h)
+    return torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], dim=-1)
+
+
+def frame_to_world(xy: Tensor, origin: Tensor, heading: Tensor) -> Tensor:
+    """Agent-frame points -> world: ``o + R p`` (shapes as in :func:`world_to_frame`)."""
+    xy, origin, heading = (torch.as_tensor(a) for a in (xy, origin, heading))
+    o, h = _expand(origin, xy), _expand(heading, xy)
+    c, s = _rot(h)
+    return torch.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]],
+                       dim=-1) + o
+
+
+def _headings(origin: Tensor, dest: Tensor, past: Tensor, past_mask: Tensor) -> Tensor:
+    """[N, 2] unit heading towards ``dest``; degenerate cases documented in the module."""
+    d = dest - origin
+    norm = d.norm(dim=-1, keepdim=True)
+    to_dest = d / norm.clamp_min(1e-9)
+    # fallback: current minus the most recent earlier valid point at least 5 cm away
+    disp = past[:, -1:, :] - past[:, :-1, :]  # [N, P-1, 2]
+    dn = disp.norm(dim=-1)
+    ok = past_mask[:, :-1] & (dn >= _MIN_DISPLACEMENT_M)
+    rank = torch.where(ok, torch.arange(ok.shape[1], device=ok.device), -1)
+    best = rank.argmax(dim=1) if ok.shape[1] else torch.zeros(len(d), dtype=torch.long)
+    has = ok.any(dim=1, keepdim=True)
+    pick = disp[torch.arange(len(d), device=d.device), best]
+    pick = pick / pick.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    unit_x = torch.zeros_like(d)
+    unit_x[:, 0] = 1.0
+    fallback = torch.where(has, pick, unit_x)
+    return torch.where(norm > _DEGENERATE_DEST_M, to_dest, fallback)

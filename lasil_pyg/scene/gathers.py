@@ -1,0 +1,315 @@
+"""The gathers over a prepared period, once, in torch: history window, waypoints ahead of the
+route progress, light state of an edge at a time, route-progress update.
+
+Expert scenes (:func:`lasil_pyg.scene.scene_from_period`), the closed-loop simulator
+(:mod:`lasil_pyg.sim.simulator`), ``prepare`` (the cache's ``prog``) and
+:meth:`~lasil_pyg.roads.schedule.LightSchedule.state` all call these functions, so what a
+policy is trained on and what it sees in simulation are the same computation, not two
+implementations kept equal by tests.
+
+Pure tensor code on any device, no per-vehicle Python loop, importing nothing of the package
+but :mod:`lasil_pyg.constants`: a period is read through its attributes (a
+:class:`~lasil_pyg.data.cache.PeriodData` or anything with the same fields).
+
+Route arrays (:class:`RouteArrays`) are ragged: row ``r``'s polyline is
+``xy[start[r] : start[r] + length[r]]``, points ``route_ds`` metres apart; a route index
+(``prog``) is an index into the row's own polyline, clamped to its ends.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from lasil_pyg.constants import LIGHT_CODES, LIGHT_GREEN, LIGHT_NONE, LIGHT_RED
+
+__all__ = ["LightArrays", "PeriodTensors", "RouteArrays", "as_tensor", "light_block",
+           "light_state", "period_tensors", "waypoint_stride"]
+
+
+def as_tensor(a, dtype: torch.dtype | None = None, device: torch.device | str | None = None
+              ) -> Tensor:
+    """A tensor sharing ``a``'s memory where it can (a read-only memory map included: the
+    gathers never write to their inputs), converted to ``dtype`` / ``device`` otherwise."""
+    if isinstance(a, Tensor):
+        return a.to(device=device, dtype=dtype) if (dtype or device) else a
+    arr = np.asarray(a)
+    if not arr.flags.c_contiguous or arr.dtype.byteorder not in "=|":
+        arr = np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("="))
+    with warnings.catch_warnings():  # read-only arrays: shared, never written
+        warnings.simplefilter("ignore", UserWarning)
+        t = torch.from_numpy(arr)
+    return t.to(device=device, dtype=dtype) if (dtype or device) else t
+
+
+def waypoint_stride(spacing_m: float, route_ds: float) -> int:
+    """Route points between two waypoints ``spacing_m`` apart (at least 1)."""
+    return max(1, int(round(float(spacing_m) / float(route_ds))))
+
+
+# --------------------------------------------------------------------------- lights
+@dataclass
+class LightArrays:
+    """A light schedule as tensors (see :class:`~lasil_pyg.roads.schedule.LightSchedule`)."""
+
+    cycle: Tensor  # [E] float64, 0 = no light
+    green_start: Tensor  # [E] float64
+    green_duration: Tensor  # [E] float64
+
+    @classmethod
+    def of(cls, schedule, device: torch.device | str | None = None) -> LightArrays:
+        return cls(*(as_tensor(getattr(schedule, n), torch.float64, device)
+                     for n in ("cycle", "green_start", "green_duration")))
+
+    def state(self, edge: Tensor, t: float | Tensor) -> Tensor:
+        """[N] edges at period time ``t`` -> [N, 4] float32 (:func:`light_state`)."""
+        return light_state(self.cycle, self.green_start, self.green_duration, edge, t)
+
+
+def light_state(cycle: Tensor, green_start: Tensor, green_duration: Tensor, edge: Tensor,
+                t: float | Tensor) -> Tensor:
+    """Light features of edges at period time ``t``.
+
+    Args:
+        cycle, green_start, green_duration: [E] the schedule (``cycle`` 0 = no light).
+        edge: [N] edge indices; outside ``[0, E)`` (``-1`` = unknown edge) gives "no light".
+        t: scalar or [N] period time (s).
+
+    Returns:
+        [N, 4] float32 (state code LIGHT_NONE/RED/GREEN, time since the last change, cycle
+        length, green duration); the three times are 0 where there is no light.
+    """
+    edge = edge.long()
+    n_edges = cycle.shape[0]
+    if n_edges == 0:
+        return torch.zeros(edge.shape[0], 4, device=edge.device)
+    known = (edge >= 0) & (edge < n_edges)
+    e = torch.where(known, edge, torch.zeros_like(edge))
+    c = torch.where(known, cycle[e], torch.zeros((), dtype=cycle.dtype, device=cycle.device))
+    lit = c > 0
+    safe = torch.where(lit, c, torch.ones_like(c))
+    t = torch.as_tensor(t, dtype=torch.float64, device=c.device)
+    phase = torch.remainder(t - green_start[e], safe)
+    gdur = green_duration[e]
+    green = phase < gdur
+    since = torch.where(green, phase, phase - gdur)
+    code = torch.where(lit, torch.where(green, float(LIGHT_GREEN), float(LIGHT_RED)),
+                       float(LIGHT_NONE))
+    zero = torch.zeros_like(c)
+    return torch.stack([code, torch.where(lit, since, zero), torch.where(lit, c, zero),
+                        torch.where(lit, gdur, zero)], dim=1).float()
+
+
+def light_block(state: Tensor) -> Tensor:
+    """[N, 4] :func:`light_state` -> [N, 6] context block (one-hot none/red/green + 3 times)."""
+    code = state[:, 0].round().long().clamp(0, LIGHT_CODES - 1)
+    onehot = torch.nn.functional.one_hot(code, LIGHT_CODES).to(state.dtype)
+    return torch.cat([onehot, state[:, 1:4]], dim=1)
+
+
+# --------------------------------------------------------------------------- routes
+@dataclass
+class RouteArrays:
+    """Ragged route polylines: row ``r`` is ``xy[start[r] : start[r] + length[r]]``."""
+
+    xy: Tensor  # [M, 2] float32
+    width: Tensor  # [M] float32
+    edge: Tensor  # [M] integer edge index of each point
+    start: Tensor  # [R] long
+    length: Tensor  # [R] long (>= 1)
+
+    def select(self, rows: Tensor) -> RouteArrays:
+        """A compact copy holding only ``rows`` (in that order): the simulator's window."""
+        rows = rows.long()
+        length = self.length[rows]
+        start = torch.cumsum(length, 0) - length
+        n = int(length.sum())
+        ridx = (torch.repeat_interleave(self.start[rows] - start, length)
+                + torch.arange(n, device=length.device))
+        return RouteArrays(self.xy.index_select(0, ridx).contiguous(),
+                           self.width.index_select(0, ridx).contiguous(),
+                           self.edge.index_select(0, ridx).long(), start, length)
+
+    def to(self, device: torch.device | str) -> RouteArrays:
+        return RouteArrays(*(t.to(device) for t in (self.xy, self.width, self.edge, self.start,
+                                                      self.length)))
+
+    def index(self, rows: Tensor, prog: Tensor, k: Tensor) -> Tensor:
+        """[N, K] flat point indices of route indices ``prog[:, None] + k[None, :]`` of
+        ``rows`` [N], clamped to each route's ends."""
+        length = self.length[rows]
+        ri = torch.minimum((prog[:, None] + k[None, :]).clamp_min(0), length[:, None] - 1)
+        return self.start[rows][:, None] + ri
+
+    def points(self, rows: Tensor, prog: Tensor, k: Tensor) -> tuple[Tensor, Tensor]:
+        """Centre-line points ``[N, K, 2]`` and widths ``[N, K]`` at ``prog + k`` (clamped).
+
+        ``index_select`` on flat indices: much cheaper than 2-D advanced indexing on CPU.
+        """
+        flat = self.index(rows, prog, k).flatten()
+        n = rows.shape[0]
+        return (self.xy.index_select(0, flat).view(n, -1, 2),
+                self.width.index_select(0, flat).view(n, -1))
+
+    def edge_at(self, rows: Tensor, prog: Tensor) -> Tensor:
+        """[N] edge of the route point at ``prog`` (clamped)."""
+        here = self.start[rows] + torch.minimum(prog, self.length[rows] - 1)
+        return self.edge.index_select(0, here).long()
+
+    def waypoints(self, rows: Tensor, prog: Tensor, n: int, stride: int
+                  ) -> tuple[Tensor, Tensor, Tensor]:
+        """The ``n`` waypoints ahead of route index ``prog`` [N] of ``rows`` [N].
+
+        Waypoint ``k`` is ``(k + 1) * stride`` route points ahead, clamped to the route's end.
+        Returns ``xy [N, n, 2]``, ``width [N, n]`` and ``edge [N]`` (the edge at ``prog``).
+        """
+        k = torch.arange(1, n + 1, device=prog.device) * int(stride)
+        xy, width = self.points(rows, prog, k)
+        return xy, width, self.edge_at(rows, prog)
+
+    def advance(self, rows: Tensor, prog: Tensor, pos: Tensor, moved: Tensor,
+                route_ds: float, window: int) -> Tensor:
+        """The route progress of ``rows`` [N] after moving to ``pos`` [N, 2].
+
+        The rule (one for the cache's ``prog`` and the simulator): the nearest route point
+        among the last progress ``prog`` [N] and the points ahead of it, at most
+        ``ceil(moved / route_ds) + 3`` points ahead (``moved`` [N] = distance driven this step,
+        m) and never more than ``window``. Bounding the search by the distance driven keeps
+        the progress from jumping to a later part of the route that passes close by (a
+        U-turn, a loop round a block); it never goes back. Ties: the nearer index.
+        """
+        k = torch.arange(0, int(window) + 1, device=prog.device)
+        cand = torch.minimum(prog[:, None] + k[None, :], self.length[rows][:, None] - 1)
+        pts = self.xy.index_select(0, (self.start[rows][:, None] + cand).flatten())
+        d = (pts.view(*cand.shape, 2) - pos[:, None, :]).square().sum(-1)
+        reach = torch.ceil(moved / float(route_ds)) + 3.0
+        d = torch.where(k[None, :].to(d.dtype) <= reach[:, None], d, torch.full_like(d, math.inf))
+        return cand.gather(1, d.argmin(dim=1, keepdim=True)).squeeze(1)
+
+    def follow(self, pos: Tensor, point_row: Tensor, first: Tensor, prog0: Tensor,
+               route_ds: float, window: int) -> Tensor:
+        """Route progress of every point of recorded tracks, by :meth:`advance` step by step.
+
+        Args:
+            pos: [P, 2] points of all tracks, each track's points contiguous and in time order.
+            point_row: [T] route row of each track. first: [T] index of its first point.
+            prog0: [T] progress at each track's first point.
+        Returns:
+            [P] long progress: ``prog0`` at a track's first point, then each point advanced
+            from the previous one with the distance between them as ``moved``, exactly as
+            the simulator advances a vehicle that drives the recorded positions.
+        """
+        n_pts = torch.diff(torch.cat([first, first.new_tensor([pos.shape[0]])]))
+        out = torch.empty(pos.shape[0], dtype=torch.long, device=pos.device)
+        out[first] = prog0.long()
+        prog = prog0.long().clone()
+        for r in range(1, int(n_pts.max()) if len(n_pts) else 0):
+            live = torch.nonzero(n_pts > r).squeeze(1)
+            i = first[live] + r
+            new, cur = pos[i], pos[i - 1]
+            moved = (new - cur).norm(dim=1)
+            prog[live] = self.advance(point_row[live], prog[live], new, moved, route_ds, window)
+            out[i] = prog[live]
+        return out
+
+    def past_end(self, rows: Tensor, prog: Tensor, pos: Tensor) -> Tensor:
+        """[N] bool: progress at the last route point and ``pos`` past it along the route's
+        final direction (a one-point route has no direction: any position counts)."""
+        length, start = self.length[rows], self.start[rows]
+        at_end = prog >= length - 1
+        last = self.xy[start + length - 1]
+        prev = self.xy[start + (length - 2).clamp_min(0)]
+        beyond = ((pos - last) * (last - prev)).sum(-1) > 0
+        return at_end & (beyond | (length < 2))
+
+
+# -------------------------------------------------------------------------- periods
+@dataclass
+class PeriodTensors:
+    """A prepared period's arrays as tensors (memory shared with the period's arrays on the
+    CPU), with the gathers scenes and the simulator read from it."""
+
+    pos: Tensor  # [P, 2] float32
+    speed: Tensor  # [P] float32
+    edge: Tensor  # [P] integer
+    prog: Tensor  # [P] integer
+    first_step: Tensor  # [V] long
+    n_steps: Tensor  # [V] long
+    offset: Tensor  # [V] long
+    vtype: Tensor  # [V] long
+    routes: RouteArrays  # one row per vehicle
+    lights: LightArrays
+    dt: float
+    route_ds: float
+
+    @classmethod
+    def of(cls, period, device: torch.device | str = "cpu") -> PeriodTensors:
+        dev = torch.device(device)
+        t = lambda name, dtype=None: as_tensor(getattr(period, name), dtype, dev)  # noqa: E731
+        ro = as_tensor(period.route_offset, torch.long, dev)
+        return cls(pos=t("pos", torch.float32), speed=t("speed", torch.float32),
+                   edge=t("edge"), prog=t("prog"), first_step=t("first_step", torch.long),
+                   n_steps=t("n_steps", torch.long), offset=t("offset", torch.long),
+                   vtype=t("vtype", torch.long),
+                   routes=RouteArrays(t("route_xy", torch.float32),
+                                      t("route_width", torch.float32), t("route_edge"),
+                                      ro[:-1], ro[1:] - ro[:-1]),
+                   lights=LightArrays.of(period.lights, dev), dt=float(period.dt),
+                   route_ds=float(period.route_ds))
+
+    @property
+    def n_vehicles(self) -> int:
+        return int(self.first_step.shape[0])
+
+    def destination(self, veh: Tensor) -> Tensor:
+        """[N, 2] final recorded position of vehicles ``veh``."""
+        return self.pos[self.offset[veh] + self.n_steps[veh] - 1]
+
+    def point_index(self, veh: Tensor, steps: Tensor) -> tuple[Tensor, Tensor]:
+        """Point indices of vehicles ``veh`` [N] at ``steps`` ([N, K], [K] or [N, 1]).
+
+        Returns ``(index [N, K] long, valid [N, K] bool)``; invalid entries index the
+        vehicle's nearest observed point so gathers stay in range.
+        """
+        steps = steps if steps.dim() == 2 else steps[None, :]
+        rel = steps - self.first_step[veh][:, None]
+        n = self.n_steps[veh][:, None]
+        valid = (rel >= 0) & (rel < n)
+        rel = torch.minimum(rel.clamp_min(0), n - 1)
+        return self.offset[veh][:, None] + rel, valid
+
+    def window(self, veh: Tensor, step: int | Tensor, n_past: int, n_future: int
+               ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Recorded past and future around ``step`` (scalar or [N]) of vehicles ``veh`` [N].
+
+        Returns ``past [N, n_past, 2]`` (oldest first, last = ``step``), ``past_mask``,
+        ``future [N, n_future, 2]`` (steps ``step+1 .. step+n_future``), ``future_mask``;
+        float32 positions, zero where the mask is False.
+        """
+        rel = torch.arange(-n_past + 1, n_future + 1, device=veh.device)
+        step = torch.as_tensor(step, dtype=torch.long, device=veh.device).reshape(-1, 1)
+        idx, valid = self.point_index(veh, step + rel[None, :])
+        xy = self.pos.index_select(0, idx.flatten()).view(*idx.shape, 2)
+        xy = torch.where(valid.unsqueeze(-1), xy, torch.zeros((), dtype=xy.dtype))
+        return xy[:, :n_past], valid[:, :n_past], xy[:, n_past:], valid[:, n_past:]
+
+
+def period_tensors(period, device: torch.device | str = "cpu") -> PeriodTensors:
+    """:class:`PeriodTensors` of ``period`` on ``device``, made once per period and device
+    (kept on the period object; a pickled period leaves them behind)."""
+    dev = torch.device(device)
+    cache = period.__dict__.setdefault("_tensors", {})
+    key = tuple(id(getattr(period, n)) for n in _PERIOD_ARRAYS)  # an array replaced: rebuild
+    hit = cache.get(dev)
+    if hit is None or hit[0] != key:
+        hit = cache[dev] = (key, PeriodTensors.of(period, dev))
+    return hit[1]
+
+
+_PERIOD_ARRAYS = ("pos", "speed", "edge", "prog", "first_step", "n_steps", "offset", "vtype",
+                  "route_offset", "route_xy", "route_width", "route_edge", "lights")

@@ -1,0 +1,118 @@
+"""The scene's neighbour graph and its edge features.
+
+Edges
+    directed, source ``j`` -> target ``i``, from each of the ``max_neighbors`` nearest other
+    agents whose origin lies within ``radius`` of ``i``'s origin, plus a self loop. Ordered by
+    target, then self loop first, then neighbours by increasing distance. ``edge_attr`` = the
+    source's origin in the target's frame, plus ``(cos, sin)`` of the source's heading in the
+    target's frame with ``edge_heading``. The search is a KD-tree (``scipy.spatial.cKDTree``)
+    or ``torch_cluster.knn`` when importable: O(N log N), no dense N x N.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from lasil_pyg.scene.frames import _rot, world_to_frame
+
+try:  # optional GPU neighbour search
+    import torch_cluster  # type: ignore[import-not-found]
+except ImportError:  # pragma: no cover - depends on the environment
+    torch_cluster = None
+
+
+# ------------------------------------------------------------------ neighbour search
+def _kdtree_candidates(pos: np.ndarray, batch: np.ndarray | None, k: int, radius: float):
+    """KD-tree k-nearest within radius -> (idx [N, k] with -1 = none, dist [N, k])."""
+    from scipy.spatial import cKDTree
+
+    pos = pos.astype(np.float64)
+    if batch is not None and len(pos):
+        # separate the scenes by shifting each one far along x (one tree, one query)
+        span = float(pos[:, 0].max() - pos[:, 0].min()) + 4.0 * radius + 10.0
+        pos = pos.copy()
+        pos[:, 0] += batch.astype(np.float64) * span
+    n = len(pos)
+    k = min(k, n)
+    if n == 0 or k == 0:
+        return np.zeros((n, 0), np.int64), np.zeros((n, 0))
+    dist, idx = cKDTree(pos).query(pos, k=k, distance_upper_bound=radius * (1 + 1e-9) + 1e-9)
+    dist, idx = dist.reshape(n, k), idx.reshape(n, k).astype(np.int64)
+    idx[idx >= n] = -1
+    return idx, dist
+
+
+def _cluster_candidates(pos: Tensor, batch: Tensor | None, k: int):
+    """torch_cluster.knn -> padded (idx [N, k] with -1, dist [N, k]) sorted by distance."""
+    n = pos.shape[0]
+    k = min(k, n)
+    if n == 0 or k == 0:
+        return (torch.zeros((n, 0), dtype=torch.long, device=pos.device),
+                torch.zeros((n, 0), dtype=pos.dtype, device=pos.device))
+    row, col = torch_cluster.knn(pos, pos, k, batch, batch)  # row: query (target), col: source
+    dist = (pos[row] - pos[col]).norm(dim=-1)
+    order = torch.argsort(dist, stable=True)
+    order = order[torch.argsort(row[order], stable=True)]
+    row, col, dist = row[order], col[order], dist[order]
+    counts = torch.bincount(row, minlength=n)
+    start = torch.cumsum(counts, 0) - counts
+    rank = torch.arange(len(row), device=pos.device) - start[row]
+    idx = torch.full((n, k), -1, dtype=torch.long, device=pos.device)
+    dd = torch.full((n, k), float("inf"), dtype=pos.dtype, device=pos.device)
+    idx[row, rank] = col
+    dd[row, rank] = dist
+    return idx, dd
+
+
+def neighbour_graph(origin: Tensor, radius: float = 20.0, max_neighbors: int = 6,
+                    self_loop: bool = True, batch: Tensor | None = None) -> Tensor:
+    """Directed k-nearest-within-radius graph over agents (see the module docstring).
+
+    Args:
+        origin: [N, 2] positions (frame origins).
+        radius: keep neighbours at distance <= radius (m).
+        max_neighbors: at most this many other agents per target.
+        self_loop: add i -> i (first among i's incoming edges).
+        batch: [N] scene index per agent; agents of different scenes are never linked.
+
+    Returns:
+        edge_index [2, E] long on ``origin``'s device, row 0 = source j, row 1 = target i,
+        sorted by target, then self loop, then increasing distance (ties: KD-tree order).
+    """
+    origin = torch.as_tensor(origin)
+    device = origin.device
+    n = origin.shape[0]
+    k = int(max_neighbors) + 1  # + the agent itself
+    if torch_cluster is not None:
+        idx, dist = _cluster_candidates(origin.detach().float(), batch, k)
+        idx_t, dist_t = idx, dist
+    else:
+        b = None if batch is None else batch.detach().cpu().numpy()
+        i_np, d_np = _kdtree_candidates(origin.detach().cpu().numpy(), b, k, float(radius))
+        idx_t = torch.from_numpy(i_np).to(device)
+        dist_t = torch.from_numpy(d_np).to(device)
+    targets = torch.arange(n, device=device).unsqueeze(1).expand_as(idx_t)
+    keep = (idx_t >= 0) & (idx_t != targets) & (dist_t <= radius)
+    keep &= torch.cumsum(keep.long(), dim=1) <= int(max_neighbors)
+    src, dst = idx_t[keep], targets[keep]  # row-major: grouped by target, by distance
+    if self_loop:
+        loops = torch.arange(n, device=device)
+        src = torch.cat([loops.unsqueeze(1), idx_t.masked_fill(~keep, -1)], dim=1)
+        dst = torch.cat([loops.unsqueeze(1), targets], dim=1)
+        m = src >= 0
+        src, dst = src[m], dst[m]
+    return torch.stack([src, dst]).long()
+
+
+def edge_features(origin: Tensor, heading: Tensor, edge_index: Tensor, with_heading: bool
+                  ) -> Tensor:
+    """[E, D_e] ``edge_attr``: the source origin in the target frame (+ relative heading)."""
+    src, dst = edge_index
+    rel = world_to_frame(origin[src], origin[dst], heading[dst])
+    if not with_heading:
+        return rel
+    cd, sd = _rot(heading[dst])
+    cs, ss = _rot(heading[src])
+    return torch.cat([rel, torch.stack([cd * cs + sd * ss, cd * ss - sd * cs], dim=-1)], dim=-1)
