@@ -217,6 +217,17 @@ class RLModule(pl.LightningModule):
                                   float(critic_coeff))
         self.rollouts = RolloutBuffer()
 
+    SHAPE_KEYS = _SHAPE_KEYS
+    """Hyper-parameters a checkpoint must agree on with the config that loads it."""
+
+    def setup(self, stage: str) -> None:
+        """Refuse a data module whose scenes are laid out differently from the networks'
+        (``lasil-pyg fit`` links them; in Python they are configured separately)."""
+        from lasil_pyg.models.lasil_module import check_scene_matches
+
+        dm = getattr(self.trainer, "datamodule", None)
+        check_scene_matches(getattr(dm, "scene_cfg", None), self.expert_scene_cfg)
+
     # ----------------------------------------------------------------- networks
     def value(self, data) -> Tensor:
         """[N] critic value of every agent of a scene (batch)."""
@@ -344,6 +355,8 @@ class RLModule(pl.LightningModule):
     # -------------------------------------------------------------- checkpoints
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["lasil_pyg"] = {"module": "rl", "variant": self.variant,
+                                   "class_path": f"{type(self).__module__}."
+                                                 f"{type(self).__qualname__}",
                                    "model_format": RL_MODEL_FORMAT,
                                    "feature_layout": self.layout.to_dict()}
 

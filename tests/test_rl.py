@@ -260,3 +260,41 @@ def test_rl_resume_and_checkpoint_refusals(cache_dir, tmp_path, toy):
     with pytest.raises(ValueError, match="variant 'rail'"):
         _fit(RLModule(variant="marl", **TINY), cache_dir, tmp_path / "other", 6,
              ckpt_path=str(last))
+
+
+@pytest.mark.slow
+def test_rl_configs_fit_and_resume_through_the_cli(cache_dir, tmp_path):
+    """`lasil-pyg fit --config configs/<variant>.yaml` (CPU overlay stacked) trains, logs the
+    PPO / rollout / discriminator metrics to the CSV logger, and a stopped run resumes from
+    its last checkpoint."""
+    import csv
+
+    from lasil_pyg.configs import config_path
+    from lasil_pyg.train_cli import main
+
+    variant = "rail"  # the other variants differ in loss terms, tested through the API above
+    args = ["fit", "--config", str(config_path(f"{variant}.yaml")), "--config",
+            str(config_path("demo_rl.yaml")), "--data.cache_dir", str(cache_dir),
+            "--data.crop_radius", "30", "--data.max_agents", "8", "--data.batch_size", "2",
+            "--model.init_args.hidden", "16", "--trainer.logger", "CSVLogger",
+            "--trainer.enable_progress_bar", "false", "--trainer.limit_val_batches", "1",
+            "--trainer.val_check_interval", "2", "--trainer.log_every_n_steps", "1",
+            "--run_root", str(tmp_path), "--run_name", "rl"]
+    assert main([*args, "--trainer.max_steps", "4"]) == 0
+    last = tmp_path / "rl" / "checkpoints" / "last.ckpt"
+    assert last.is_file()
+    assert main([*args, "--trainer.max_steps", "6", "--ckpt_path", "last"]) == 0
+    assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == 6
+    rows = [r for f in sorted((tmp_path / "rl").rglob("metrics.csv"))
+            for r in csv.DictReader(f.open())]
+    logged = {k for r in rows for k, v in r.items() if v}
+    assert {"rollout/return", "rollout/episode_length", "train/ppo/kl_approx",
+            "train/ppo/entropy", "val/policy_nll"} <= logged
+    assert {"train/disc/accuracy", "rollout/reward_gail", "rollout/reward_offroad"} <= logged
+
+
+def test_rl_module_refuses_a_data_module_with_other_scene_settings(cache_dir, tmp_path):
+    from lasil_pyg.models.rl_module import RLModule
+
+    with pytest.raises(ValueError, match="n_past: data 10 vs model 8"):
+        _fit(RLModule(variant="marl", n_past=8, **TINY), cache_dir, tmp_path, 2)
