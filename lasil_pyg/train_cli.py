@@ -169,7 +169,9 @@ def check_checkpoint_matches(ckpt_path: str | Path, model_cfg) -> None:
     class_path, init = _model_parts(model_cfg)
     want = _canonical(class_path or DEFAULT_MODEL)
     stored_path = _class_path_of(ckpt)
-    if stored_path is not None and _canonical(stored_path) != want:
+    # a path read from the file is imported only inside this package (importing runs code)
+    if stored_path is not None and stored_path not in (want, class_path) and (
+            not stored_path.startswith("lasil_pyg.") or _canonical(stored_path) != want):
         raise ValueError(f"{ckpt_path}: a checkpoint of {stored_path}, but the config builds "
                          f"{want}; use the config of that run (or start a new run without "
                          "--ckpt_path)")
