@@ -779,3 +779,96 @@ def test_garbage_bytes_only_value_errors(tmp_path_factory, blob, where):
         else:
             assert len(tr.errors) == sum(v for k, v in tr.skipped.items()
                                          if k not in ("pedestrian", "bicycle"))
+
+
+# ------------------------------------------------------- per-line checks while decoding
+
+
+def _mixed_file(tmp_path, name=PERIOD_NAME):
+    """Many canonical lines with, in between: a range error, a time gap, times going back
+    inside a canonical line, a non-numeric field and a line of the second tier."""
+    tr = _random_tracks(40, seed=21)
+    f = write_pneuma_csv(tmp_path / name, tr)
+    lines = f.read_text().splitlines(keepends=True)
+    lines[6] = lines[6].replace("; 37.9", "; 97.9", 1)  # lat out of range (canonical line)
+    gap = _frames(3, t0=10.0) + _frames(2, t0=11.5)  # a 1.42 s step: split there
+    back = _frames(2, t0=5.0) + _frames(2, t0=4.0)  # times not increasing
+    lines[12:12] = [_line(500, "Car", gap), _line(501, "Bus", back),
+                    _line(502, "Taxi", _frames(3)).replace("4.9178", "4.9x78", 1),
+                    _line(503, "Car", _frames(4), sep=";")]  # no blanks: second tier
+    f.write_text("".join(lines))
+    return f
+
+
+@pytest.mark.parametrize("strict", [False, True])
+def test_line_checks_in_groups_same_as_exact(tmp_path, monkeypatch, strict):
+    """Canonical lines checked as they are stored (times, ranges, gaps), over many line
+    groups: the same tracks, errors and splits as the exact parser (a copy of the file
+    without canonical lines)."""
+    import lasil_pyg.data.pneuma as pn
+
+    seen = _canon_counts(monkeypatch)
+    monkeypatch.setattr(pn, "_CHUNK_BYTES", 700)  # dozens of groups
+    f = _mixed_file(tmp_path)
+    g = tmp_path / "exact" / PERIOD_NAME
+    g.parent.mkdir()
+    g.write_text(f.read_text().replace("; ", ";"))
+    got = {}
+    for key, path in (("canonical", f), ("exact", g)):
+        if strict:
+            with pytest.raises(ValueError) as err:
+                read_pneuma_csv(path)
+            got[key] = str(err.value).split(":", 1)[1]  # the folder differs
+        else:
+            got[key] = read_pneuma_csv(path, strict=False)
+    if strict:
+        assert got["canonical"] == got["exact"]
+        assert got["canonical"].startswith("7: field 5 (lat (frame 1)): latitude 97.9")
+        return
+    one, exact = got["canonical"], got["exact"]
+    assert seen["taken"] >= 40  # the canonical lines (and the range error) were taken
+    assert exact.equals(one) and exact.skipped == one.skipped and one.gap_splits == 1
+    assert list(exact.raw_id) == list(one.raw_id)
+    assert [e.split(":", 1)[1] for e in exact.errors] == [
+        e.split(":", 1)[1] for e in one.errors]
+    assert one.skipped == {"lat_range": 1, "time_not_increasing": 1, "non_numeric": 1}
+    assert 500 in one.track_id and 503 in one.track_id and 501 not in one.track_id
+    _assert_bits_equal(read_pneuma_csv(f, strict=False, max_gap=None), _kept_frames(g))
+
+
+def _kept_frames(path):
+    """Frames of the lines the exact parser keeps (valid, in range), in file order."""
+    from lasil_pyg.data.pneuma import _Limits, _LineError, _parse_line
+
+    lim = _Limits(path)
+    with open(path, encoding="utf-8", newline="") as fh:
+        lines = fh.read().splitlines()[1:]
+    out = []
+    for ln in lines:
+        try:
+            fr = _parse_line(ln)[4]
+        except _LineError:
+            continue
+        if lim.line_error(fr) is None:
+            out.append(fr)
+    return out
+
+
+def test_gap_check_per_line_same_as_split(tmp_path, monkeypatch):
+    """Splits are found per line while decoding; the result is split_time_gaps' on the
+    unsplit tracks, and a file without gaps is not split at all."""
+    import lasil_pyg.data.pneuma as pn
+    from lasil_pyg.data.pneuma import split_time_gaps
+
+    monkeypatch.setattr(pn, "_CHUNK_BYTES", 700)
+    f = _mixed_file(tmp_path)
+    for max_gap in (1.0, 0.03, 0.04, 5.0):
+        tr = read_pneuma_csv(f, strict=False, max_gap=max_gap)
+        ref = split_time_gaps(read_pneuma_csv(f, strict=False, max_gap=None), max_gap)
+        assert tr.equals(ref) and tr.gap_splits == ref.gap_splits
+        assert list(tr.raw_id) == list(ref.raw_id)
+    calls = []
+    monkeypatch.setattr(pn, "split_time_gaps", lambda t, g: calls.append(g) or t)
+    plain = write_pneuma_csv(tmp_path / "p.csv", _random_tracks(20, seed=2))
+    read_pneuma_csv(plain)
+    assert calls == []  # no step above 1 s: no pass over the whole time column

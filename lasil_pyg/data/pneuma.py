@@ -46,7 +46,9 @@ dot-anchored one for the canonical layout of real files (``"; "`` separators, fr
 with at most 4 integer digits and 6 decimals) and a general fixed-point one for other plain
 decimals; lines neither takes, and files with other characters, go through an exact
 per-line parser. All give the same float64 bits and the same errors (see the comments
-above :func:`_canon_batch`; ``benchmarks/bench_pneuma_parse.py`` measures the speed).
+above :func:`_canon_batch`; ``benchmarks/bench_pneuma_parse.py`` measures the speed). Each
+canonical line's columns are stored and checked (times, ranges, gaps) while they are still in
+cache, so no pass over the whole output follows when nothing is wrong.
 
 Writing (:func:`write_pneuma_csv`) uses the decimals of real pNEUMA files by default
 (:data:`DEFAULT_DECIMALS`: lat/lon 6, speed and accelerations 4, time 2, traveled_d 2,
@@ -348,11 +350,11 @@ def _check_header(line: str, where: str) -> None:
 # 0..MAX_SPEED_KMH; time >= 0 and at most the recording period the file name gives (plus
 # PERIOD_SLACK_S), or MAX_TIME_S for a file not named like a recording; accelerations only
 # finite. Fixed fields: track id in 0..MAX_TRACK_ID (it must fit the int64 column),
-# traveled_d >= 0, avg_speed in 0..MAX_SPEED_KMH. The canonical decoder's output columns are
-# checked at once with min/max reductions (the common case: nothing out of range, a few
-# passes over memory); only when something is out of range is the mask computed, and the
-# lines it hits are named by the exact per-line check (:func:`_range_error`), the same
-# predicate that checks lines decoded by the other tiers.
+# traveled_d >= 0, avg_speed in 0..MAX_SPEED_KMH. The columns of each canonical line are
+# checked with min/max reductions as they are stored, while in cache (the common case:
+# nothing out of range); a line flagged so is named by the exact per-line check
+# (:meth:`_Limits.line_error`), the same predicate that checks lines decoded by the other
+# tiers.
 
 MAX_SPEED_KMH = 200.0
 """Highest plausible speed (km/h) of a frame (``speed``) or a track (``avg_speed``)."""
@@ -401,19 +403,6 @@ class _Limits:
         self.lo = np.array([-90.0, -180.0, 0.0, -np.inf, -np.inf, 0.0])
         self.hi = np.array([90.0, 180.0, MAX_SPEED_KMH, np.inf, np.inf, self.t_hi])
 
-    def bad_frames(self, cols: np.ndarray) -> np.ndarray:
-        """[6, n] frame columns -> indices of the frames with a value out of range."""
-        n = cols.shape[1]
-        lo, hi = self.lo, self.hi
-        if n == 0 or all(bool(cols[r].min() >= lo[r]) and bool(cols[r].max() <= hi[r])
-                         for r in _RANGE_ROWS):
-            return np.empty(0, dtype=np.int64)
-        bad = np.zeros(n, dtype=np.bool_)
-        for r in _RANGE_ROWS:
-            x = cols[r]
-            bad |= ~((x >= lo[r]) & (x <= hi[r]))
-        return np.flatnonzero(bad)
-
     def line_error(self, frames: np.ndarray) -> _LineError | None:
         """[F, 6] frames of one line -> the error of its first value out of range, or None."""
         ok = (frames >= self.lo) & (frames <= self.hi)
@@ -453,17 +442,6 @@ def _fixed_range_error(tid: int, dist: float, avg: float,
         return _LineError("avg_speed_range", f"field 4 (avg_speed): {avg!r} km/h outside "
                           f"0..{MAX_SPEED_KMH:g} km/h")
     return None
-
-
-def _flag_blocks(store: _FrameStore, entries: list, limits: _Limits) -> set[int]:
-    """Starts of the canonical blocks in ``store`` with a frame out of range (vectorised)."""
-    bad = limits.bad_frames(store.out[:, :store.at])
-    if len(bad) == 0:
-        return set()
-    starts = np.array([e[1][4].start for e in entries
-                       if e[1] is not None and isinstance(e[1][4], _Block)], dtype=np.int64)
-    hit = np.unique(np.searchsorted(starts, bad, side="right") - 1)
-    return set(starts[hit].tolist())
 
 
 def split_time_gaps(tracks: PneumaTracks, max_gap: float = MAX_GAP_S) -> PneumaTracks:
@@ -744,6 +722,7 @@ _U32 = np.uint32
 _C30 = _U64(0x3030303030303030)  # '0' in every byte
 _C76 = _U64(0x7676767676767676)  # + 0x76 sets bit 7 of a byte x ^ '0' that is not a digit
 _C80 = _U64(0x8080808080808080)
+_C0B = _U64(0x0B0B0B0B0B0B0B0B)  # ';' ^ '0' in every byte
 _M16 = _U64(0x00FF00FF00FF00FF)
 _M32 = _U64(0x0000FFFF0000FFFF)
 _K1, _K2, _K3 = _U64(2561), _U64(6553601), _U64(42949672960001)  # SWAR digit-sum factors
@@ -793,19 +772,17 @@ def _canon_batch(buf: np.ndarray, words: np.ndarray, h0: int,
     w2 <<= r
     b |= w2
     b >>= _SH[8]  # bytes p+1..p+7
-    # Fraction: digits up to the lowest non-digit, which must be ';' (x ^ '0' == 0x0B).
+    # Fraction: digits up to the lowest non-digit (byte k), which must be ';' (x ^ '0' ==
+    # 0x0B). Byte 7 is zero, never a digit: t != 0 and k <= 7 (k == 7 fails the ';' test).
     b ^= _C30
     t = b + _C76
     t &= _C80
-    u = _U64(0) - t
-    u &= t
-    u >>= _SH[7]  # 1 << 8k for k decimals; 0 if none of bytes 0..6 ends the fraction
-    ok = u != 0
-    t = u * _U64(255)
-    t &= b
-    w1 = u * _U64(11)
-    ok &= t == w1
-    u -= _U64(1)
+    u = t - _U64(1)
+    u ^= t  # bits 0..8k+7
+    np.bitwise_xor(b, _C0B, out=t)
+    t &= u  # bytes 0..k-1: digit ^ 0x0B, byte k: 0 iff ';'
+    u >>= _SH[8]  # bytes 0..k-1: the fraction digits
+    ok = t <= u  # byte k of t is zero
     b &= u  # fraction digits in bytes 0..k-1
     # Integer part: digits above the highest non-digit (byte t), which must be 3..6.
     a ^= _C30
@@ -853,7 +830,8 @@ def _canon_batch(buf: np.ndarray, words: np.ndarray, h0: int,
 
 def _canon_line(data: bytearray, buf: np.ndarray, dots: tuple, s: int,
                 e: int) -> tuple | None:
-    """Line bytes ``s..e`` -> what :func:`_parse_line` returns, from the canonical decoder.
+    """Line bytes ``s..e`` -> ``(track id, type, traveled_d, avg_speed, (a, b))``: its frame
+    values are ``dots[1][a:b]`` (frame-major); the store checks their times.
 
     ``None`` when the line is not entirely canonical. The frame fields are taken only if the
     valid dots between the 4th ';' (at p4) and the last ';' (at q, followed by blanks only)
@@ -883,11 +861,7 @@ def _canon_line(data: bytearray, buf: np.ndarray, dots: tuple, s: int,
         tid, dist, avg = _parse_fixed(tid_s, dist_s, avg_s)
     except _LineError:
         return None
-    frames = val[a:b].reshape(-1, 6)
-    t = frames[:, 5]
-    if len(t) > 1 and not bool((t[1:] > t[:-1]).all()):
-        return None
-    return tid, type_s.strip(), dist, avg, frames
+    return tid, type_s.strip(), dist, avg, (a, b)
 
 
 def _read_padded(path: Path) -> tuple[bytearray, np.ndarray, int, int] | None:
@@ -978,8 +952,8 @@ def _byte_entries(data, buf: np.ndarray, start: int, end: int, where: str,
         return None
     _check_header(head, where)
     words = np.frombuffer(buf, dtype=_U64, count=len(buf) // 8)
-    general = _GeneralPath(data)
     entries: list[list] = []
+    groups: list[tuple[int, int, list[list]]] = []  # (first byte, end, lines) of each group
     group: list[list] = []
     s, lineno, g0 = h + 1, 2, h + 1
     while s < end:
@@ -995,21 +969,24 @@ def _byte_entries(data, buf: np.ndarray, start: int, end: int, where: str,
         lineno += 1
         s = nxt
         if group and (s - g0 >= _CHUNK_BYTES or s >= end):
-            dots = _group_dots(buf, words, g0, s)
-            for entry in group:
-                a, b = entry[2]
-                parsed = _canon_line(data, buf, dots, a, b)
-                block = None if parsed is None else store.put(parsed[4])
-                if block is not None:
-                    entry[1] = (*parsed[:4], block)
-                    entry[2] = None
-                    continue
-                if _NOT_PLAIN.search(data, a, b) is not None:
-                    return None
-                general.add(entry, a, b)
+            groups.append((g0, s, group))
             group = []
         if not group:
             g0 = s
+    general = _GeneralPath(data)
+    for g0, g1, group in groups:
+        dots = _group_dots(buf, words, g0, g1)
+        for entry in group:
+            a, b = entry[2]
+            parsed = _canon_line(data, buf, dots, a, b)
+            block = None if parsed is None else store.put_dots(dots[1], *parsed[4])
+            if block is not None:
+                entry[1] = (*parsed[:4], block)
+                entry[2] = None
+                continue
+            if _NOT_PLAIN.search(data, a, b) is not None:
+                return None
+            general.add(entry, a, b)
     general.flush()
     return entries
 
@@ -1064,12 +1041,16 @@ def _close(data: object) -> None:
 
 
 class _Block:
-    """Frames of a canonical line, already stored in :attr:`_FrameStore.out` columns."""
+    """Frames of a canonical line, already stored in :attr:`_FrameStore.out` columns.
 
-    __slots__ = ("start", "n")
+    ``out_of_range``: some value is outside the limits (the line's error is then named by
+    :meth:`_Limits.line_error`); ``gap``: some time step exceeds the gap limit.
+    """
 
-    def __init__(self, start: int, n: int):
-        self.start, self.n = start, n
+    __slots__ = ("start", "n", "out_of_range", "gap")
+
+    def __init__(self, start: int, n: int, out_of_range: bool = False, gap: bool = False):
+        self.start, self.n, self.out_of_range, self.gap = start, n, out_of_range, gap
 
     def __len__(self) -> int:
         return self.n
@@ -1086,17 +1067,43 @@ class _FrameStore:
     line is such a block, in order, the result is a view of ``out``.
     """
 
-    def __init__(self, size: int):
+    def __init__(self, size: int, limits: _Limits | None = None,
+                 gap_limit: float | None = None):
         self.out = np.empty((6, size // 32 + 1), dtype=np.float64)
         self.at = 0
+        self.limits, self.gap_limit = limits, gap_limit
 
-    def put(self, frames: np.ndarray) -> _Block | None:
-        n = len(frames)
-        if self.at + n > self.out.shape[1]:
+    def put_dots(self, vals: np.ndarray, a: int, b: int) -> _Block | None:
+        """Frame-major values ``vals[a:b]`` of a canonical line -> a block of columns, or None
+        (no room, or times not strictly increasing: the line goes to the other tiers).
+
+        The copies, the time, range and gap checks run on the line's columns while they are
+        in cache (a few passes over 1/6 of the values each).
+        """
+        n = (b - a) // 6
+        at = self.at
+        if at + n > self.out.shape[1]:
             return None
-        self.out[:, self.at:self.at + n] = frames.T
-        self.at += n
-        return _Block(self.at - n, n)
+        out = self.out
+        for c in range(6):
+            np.copyto(out[c, at:at + n], vals[a + c:b:6])
+        gap = False
+        if n > 1:
+            t = out[5, at:at + n]
+            d = t[1:] - t[:-1]
+            if not d.min() > 0:  # canonical values are finite: same as t[1:] > t[:-1]
+                return None
+            gap = self.gap_limit is not None and bool(d.max() > self.gap_limit)
+        bad = False
+        lim = self.limits
+        if lim is not None:
+            for r in _RANGE_ROWS:
+                x = out[r, at:at + n]
+                if not (x.min() >= lim.lo[r] and x.max() <= lim.hi[r]):
+                    bad = True
+                    break
+        self.at = at + n
+        return _Block(at, n, bad, gap)
 
     def columns(self, chunks: list) -> np.ndarray:
         """[6, P] columns of the kept lines' frames (``_Block`` or ``[F, 6]`` arrays)."""
@@ -1139,6 +1146,8 @@ def read_pneuma_csv(path: str | Path, strict: bool = True, max_gap: float | None
     """
     path = Path(path)
     where = str(path)
+    limits = _Limits(path)
+    gap_limit = None if max_gap is None else max_gap + _GAP_EPS
     raw = _open_text(path)
     entries = None
     data: object = b""
@@ -1146,7 +1155,7 @@ def read_pneuma_csv(path: str | Path, strict: bool = True, max_gap: float | None
     if raw is not None:
         data, buf, start, end = raw
         raw = None  # the memory map can only be closed once nothing views it
-        store = _FrameStore(end - start)
+        store = _FrameStore(end - start, limits if check_ranges else None, gap_limit)
         try:
             entries = _byte_entries(data, buf, start, end, where, store)
         finally:
@@ -1166,8 +1175,7 @@ def read_pneuma_csv(path: str | Path, strict: bool = True, max_gap: float | None
         entries = [[lineno, None, line] for lineno, line in enumerate(lines[1:], start=2)
                    if line.strip()]
         del lines
-    limits = _Limits(path)
-    flagged = _flag_blocks(store, entries, limits) if check_ranges else set()
+    any_gap = False
     skipped: dict[str, int] = {}
     errors: list[str] = []
     tids: list[int] = []
@@ -1196,7 +1204,7 @@ def read_pneuma_csv(path: str | Path, strict: bool = True, max_gap: float | None
             err = _fixed_range_error(tid, dist, avg, check_ranges)
             if err is None and check_ranges:
                 if isinstance(frames, _Block):
-                    if frames.start in flagged:
+                    if frames.out_of_range:
                         err = limits.line_error(
                             store.out[:, frames.start:frames.start + frames.n].T)
                 else:
@@ -1214,6 +1222,11 @@ def read_pneuma_csv(path: str | Path, strict: bool = True, max_gap: float | None
             errors.append(msg)
             continue
         seen[tid] = lineno
+        if gap_limit is not None and not any_gap:
+            if isinstance(frames, _Block):
+                any_gap = frames.gap
+            elif len(frames) > 1:  # the same steps split_time_gaps computes
+                any_gap = bool((np.diff(frames[:, 5]) > gap_limit).any())
         tids.append(tid)
         codes.append(_TYPE_CODES[key])
         dists.append(dist)
@@ -1233,7 +1246,8 @@ def read_pneuma_csv(path: str | Path, strict: bool = True, max_gap: float | None
         **{name: cols[c] for c, name in enumerate(POINT_FIELDS)},
         skipped=skipped, errors=errors, source=where,
     )
-    return tracks if max_gap is None else split_time_gaps(tracks, max_gap)
+    # Lines without a step above the gap limit: split_time_gaps would return tracks as is.
+    return split_time_gaps(tracks, max_gap) if any_gap else tracks
 
 
 def write_pneuma_csv(path: str | Path, tracks: PneumaTracks,
