@@ -169,10 +169,12 @@ def test_junction_without_events_is_unknown(grid_path, tmp_path):
     first = next(iter(tls))
     keep = np.array([e for e in tls[first] if truth.has_light[e]])
     ev = _events_from_truth(truth, keep, 900.0, np.random.default_rng(0))
-    est = L.estimate_from_events(net, ev)
+    prov: dict[int, str] = {}
+    est = L.estimate_from_events(net, ev, neighbour_fill=False, provenance=prov)
     assert est.has_light[keep].all() and not est.unknown[keep].any()
     others = [e for tl, es in tls.items() if tl != first for e in es if truth.has_light[e]]
     assert len(others) and est.unknown[others].all() and not est.has_light[others].any()
+    assert {prov[e] for e in others} == {"unknown"} and {prov[e] for e in keep} == {"onsets"}
     est.save(tmp_path / "l.npz")
     back = LightSchedule.load(tmp_path / "l.npz")
     assert (back.unknown == est.unknown).all()
@@ -204,3 +206,48 @@ def test_junction_with_crossings_only(grid_path):
     assert est.has_light[lit].all() and not est.unknown.any()
     assert np.allclose(est.cycle[lit], truth.cycle[lit])
     assert L.schedule_accuracy(est, truth, None, 0.0, 900.0) >= 0.9
+
+
+def test_junction_without_observations_takes_nearest_junction(grid_path):
+    """A junction nobody was seen at gets the windows of the nearest estimated junction's
+    approach of the same direction group (a recorded guess, ``neighbour``), not "no light"."""
+    net = RoadNetwork.load(grid_path, use_cache=False)
+    truth = L.schedule_from_network(net, time_shift=5.0)
+    tls = L.signalised_edges(net)
+    first = next(iter(tls))
+    keep = np.array([e for e in tls[first] if truth.has_light[e]])
+    ev = _events_from_truth(truth, keep, 900.0, np.random.default_rng(0))
+    prov: dict[int, str] = {}
+    est = L.estimate_from_events(net, ev, provenance=prov)
+    others = [e for tl, es in tls.items() if tl != first for e in es if truth.has_light[e]]
+    assert est.has_light[others].all() and not est.unknown.any()
+    assert {prov[e] for e in others} == {"neighbour"}
+    for e in others:  # each copies an estimated approach of the first junction (or its complement)
+        d = L._approach_dir(net, e)
+        k = max(keep, key=lambda k: abs(float(L._approach_dir(net, k) @ d)))
+        assert est.cycle[e] == est.cycle[k]
+        if abs(float(L._approach_dir(net, k) @ d)) > 0.9:
+            assert est.green_start[e] == est.green_start[k]
+
+
+def test_junction_with_few_crossings_is_estimated_sparse(grid_path):
+    """A junction with only a handful of stop-line crossings: its green covers them."""
+    net = RoadNetwork.load(grid_path, use_cache=False)
+    truth = L.schedule_from_network(net, time_shift=17.0)
+    tls = L.signalised_edges(net)
+    first, second = list(tls)[:2]
+    keep = np.array([e for e in tls[first] if truth.has_light[e]])
+    ev = _events_from_truth(truth, keep, 900.0, np.random.default_rng(3))
+    e2 = next(e for e in tls[second] if truth.has_light[e])
+    c, g, gd = truth.cycle[e2], truth.green_start[e2], truth.green_duration[e2]
+    few = g + c * np.array([1.0, 3.0, 6.0]) + np.array([0.3, 0.5, 0.6]) * gd  # 3 crossings
+    ev2 = L.LightEvents(np.concatenate([ev.edge, np.full(3, e2)]).astype(np.int32),
+                        np.concatenate([ev.time, few]),
+                        np.concatenate([ev.kind, np.full(3, L.PASS)]).astype(np.int8))
+    prov: dict[int, str] = {}
+    est = L.estimate_from_events(net, ev2, provenance=prov)
+    assert prov[e2] == "sparse" and est.cycle[e2] == c
+    state = est.state(np.full(3, e2), few)[:, 0]
+    assert (state == LIGHT_GREEN).all()
+    assert est.green_duration[e2] >= 0.3 * c  # widened to a typical share, not the 3 s span
+    assert all(prov[e] in ("sparse", "sibling") for e in tls[second] if truth.has_light[e])

@@ -38,14 +38,21 @@ first phase at simulation time ``offset``, so the cycle position at SUMO time ``
    light of its junction whose approach is most nearly parallel (the same window when within
    45 degrees, the complementary one otherwise). A junction without any start event but
    with ``min_passes`` crossings on an approach is estimated from the crossings alone
-   (:func:`_from_passes_only`). Signalised approaches of junctions without any estimate are
-   marked ``unknown`` in the schedule (never a silent "no light").
+   (:func:`_from_passes_only`).
+6. A junction still without any estimate: from its few crossings when an approach has at
+   least ``sparse_passes`` (:func:`_from_sparse_passes`: cycle of the nearest estimated
+   junction unless the crossings tell, green widened to the typical share around them);
+   without any observation (``neighbour_fill``) the windows of the nearest estimated
+   junction's approach of the same or crossing direction group, a recorded guess
+   (``provenance`` says which edges got one). Only with ``neighbour_fill=False`` are
+   approaches left ``unknown`` in the schedule (never a silent "no light").
 
-Defaults (``v_stop`` 1 m/s, ``min_stop`` 3 s, ``gap`` 5 s, ``tol`` 1 s, ``miss_weight`` 0.25,
-``clearance`` 5 s, ``min_passes`` 10, ``pass_near`` 0.15, ``pass_weight`` 3: the cycle of a
-junction is chosen by its onset fit plus ``pass_weight`` times the red-gap share of its
-crossings) were tuned on synthetic Athens periods 15 and 16 (seeds 0 and 1) and are
-reported on periods 18 and 19 (seeds 7 and 5): ``benchmarks/bench_prepare.py``.
+Defaults (``v_stop`` 1 m/s, ``min_stop`` 3 s, ``gap`` 5 s, ``tol`` 1.5 s, ``miss_weight``
+0.25, ``clearance`` 5 s, ``min_passes`` 20, ``pass_near`` 0.15, ``pass_weight`` 6: the cycle
+of a junction is chosen by its onset fit plus ``pass_weight`` times the red-gap share of its
+crossings) were tuned on synthetic Athens periods 15, 16, 18 and 19 (seeds 0, 1, 7, 5; two
+5-minute files each) and are reported on period 17 with seed 3, a period and seed they
+were not tuned on: ``benchmarks/bench_lights.py``.
 """
 
 from __future__ import annotations
@@ -253,20 +260,29 @@ def fit_phase(obs: np.ndarray, cycle: float, grid: float = 0.01, tol: float = 2.
 
 
 def estimate_from_events(network, events: LightEvents, cycles: tuple[float, ...] = (45.0, 90.0),
-                         gap: float = 5.0, grid: float = 0.01, tol: float = 1.0,
+                         gap: float = 5.0, grid: float = 0.01, tol: float = 1.5,
                          miss_weight: float = 0.25, min_onsets: int = 1,
                          min_green: float = 5.0, clearance: float = 5.0,
                          start_delay: float = 1.0, n_edges: int | None = None,
-                         min_passes: int = 10, pass_lag: float = 1.0,
-                         pass_near: float = 0.15, pass_weight: float = 3.0,
-                         min_red_share: float = 0.2) -> LightSchedule:
+                         min_passes: int = 20, pass_lag: float = 1.0,
+                         pass_near: float = 0.15, pass_weight: float = 6.0,
+                         min_red_share: float = 0.2, sparse_passes: int = 1,
+                         neighbour_fill: bool = True,
+                         provenance: dict[int, str] | None = None) -> LightSchedule:
     """Fit a schedule from start/stop events (steps 2-4 of the module docstring).
 
     ``start_delay`` is subtracted from green onsets (reaction time of the first vehicle).
-    Edges with fewer than ``min_onsets`` green onsets get no light.
+    Edges with fewer than ``min_onsets`` green onsets get no light. ``provenance``, when
+    given, is filled with how each signalised edge got its window: ``"onsets"`` (its own
+    green onsets), ``"passes"`` (its own crossings, junction without start events),
+    ``"sibling"`` (another approach of its junction), ``"sparse"`` (junction with only a few
+    crossings, at least ``sparse_passes``, see :func:`_from_sparse_passes`),
+    ``"neighbour"`` (junction without any observation, ``neighbour_fill``: the nearest
+    estimated junction's window of the same direction group, a guess), ``"unknown"``.
     """
     n = int(network.n_edges if n_edges is None else n_edges)
     sched = LightSchedule.empty(n)
+    prov: dict[int, str] = {} if provenance is None else provenance
     by_edge_start: dict[int, np.ndarray] = {}
     by_edge_stop: dict[int, np.ndarray] = {}
     for kind, store in ((START, by_edge_start), (STOP, by_edge_stop)):
@@ -290,6 +306,7 @@ def estimate_from_events(network, events: LightEvents, cycles: tuple[float, ...]
         if not green_obs:
             if _from_passes_only(sched, edges, n, by_edge_pass, cycles, min_passes, pass_lag,
                                  start_delay, min_red_share):
+                prov.update({e: "passes" for e in edges if e < n and sched.cycle[e] > 0})
                 _fill_from_siblings(network, sched, [e for e in edges if e < n], clearance)
             continue
         # one cycle for the junction: the best total score
@@ -325,13 +342,19 @@ def estimate_from_events(network, events: LightEvents, cycles: tuple[float, ...]
             sched.cycle[e] = cycle
             sched.green_start[e] = phase
             sched.green_duration[e] = green_dur
+            prov[e] = "onsets"
         _fill_from_siblings(network, sched, [e for e in edges if e < n], clearance)
-    # signalised approaches of junctions without any estimate: explicitly unknown, never a
-    # silent "no light"
+    _fill_unknown_junctions(network, sched, n, by_edge_pass, cycles, sparse_passes,
+                            pass_lag, start_delay, clearance, neighbour_fill, prov)
+    # signalised approaches still without any estimate: explicitly unknown, never a silent
+    # "no light"
     for edges in signalised_edges(network).values():
         for e in edges:
             if e < n and sched.cycle[e] <= 0:
                 sched.unknown[e] = True
+                prov[e] = "unknown"
+            elif e < n:
+                prov.setdefault(e, "sibling")
     return sched
 
 
@@ -395,6 +418,84 @@ def _green_from_passes(passes: np.ndarray | None, phase: float, cycle: float,
     if min(gap_end, cycle - gap_end) > near * cycle:
         return None
     return float(ph[j]) - lag
+
+
+def _junction_centre(network, edges: list[int]) -> np.ndarray:
+    """Mean stop-line position (edge end) of a junction's approaches."""
+    return np.mean([np.asarray(network.edge_shape[e], dtype=np.float64)[-1] for e in edges],
+                   axis=0)
+
+
+def _from_sparse_passes(sched: LightSchedule, obs: dict[int, np.ndarray],
+                        cycles: tuple[float, ...], prior_cycle: float, green_share: float,
+                        lag: float, start_delay: float) -> None:
+    """Windows of the approaches of a junction that saw only a few crossings (``obs``).
+
+    The cycle is the candidate whose folded crossings leave the largest gaps (as in
+    :func:`_from_passes_only`) when some approach has two or more crossings and the
+    candidates differ, else ``prior_cycle`` (the nearest estimated junction's). A light's
+    green covers its crossings: from ``start_delay`` s before the first one after their
+    largest gap to ``lag`` s before the last one, widened symmetrically to at least
+    ``green_share`` of the cycle (the typical estimated share; a few crossings span less than
+    the green they fell into).
+    """
+    scores = {c: sum(_red_gap_share(p, c, 2) for p in obs.values()) for c in cycles}
+    best = max(scores.values())
+    tied = [c for c in cycles if scores[c] >= best - 1e-9]
+    cycle = prior_cycle if prior_cycle in tied else tied[0]
+    for e, p in obs.items():
+        ph = np.sort(np.mod(p, cycle))
+        ext = np.concatenate([ph, [ph[0] + cycle]])
+        j = int(np.argmax(np.diff(ext)))
+        start = float(ext[j + 1] - start_delay)
+        dur = float(np.mod(ph[j] - lag - start, cycle)) if len(ph) > 1 else 0.0
+        want = green_share * cycle
+        if dur < want:
+            start -= (want - dur) / 2
+            dur = want
+        sched.cycle[e] = cycle
+        sched.green_start[e] = float(np.mod(start, cycle))
+        sched.green_duration[e] = float(np.clip(dur, 1.0, cycle - 1.0))
+
+
+def _fill_unknown_junctions(network, sched: LightSchedule, n: int, by_edge_pass: dict,
+                            cycles: tuple[float, ...], sparse_passes: int, lag: float,
+                            start_delay: float, clearance: float, neighbour_fill: bool,
+                            prov: dict[int, str]) -> None:
+    """Junctions left without any estimate: from their few crossings, else a neighbour.
+
+    A junction with at least ``sparse_passes`` crossings on some approach is estimated from
+    them (:func:`_from_sparse_passes`, provenance ``"sparse"``); its other approaches follow
+    as siblings. A junction without any observation takes, when ``neighbour_fill``, the
+    windows of the nearest junction with an estimate (the approach of the same or the
+    crossing direction group, as :func:`_fill_from_siblings` does within a junction;
+    provenance ``"neighbour"``): a guess, never better than that junction's coordination with
+    it, but not a silent "no light".
+    """
+    sig = {tl: [e for e in edges if e < n] for tl, edges in signalised_edges(network).items()}
+    sig = {tl: edges for tl, edges in sig.items() if edges}
+    known = [tl for tl, edges in sig.items() if any(sched.cycle[e] > 0 for e in edges)]
+    todo = [tl for tl in sig if tl not in set(known)]
+    if not known or not todo:
+        return
+    centre = {tl: _junction_centre(network, edges) for tl, edges in sig.items()}
+    kc = np.stack([centre[tl] for tl in known])
+    lit = [e for tl in known for e in sig[tl] if sched.cycle[e] > 0]
+    share = float(np.median(sched.green_duration[lit] / sched.cycle[lit]))
+    for tl in todo:
+        near = known[int(np.argmin(np.hypot(*(kc - centre[tl]).T)))]
+        edges = sig[tl]
+        obs = {e: by_edge_pass[e] for e in edges
+               if sparse_passes > 0 and len(by_edge_pass.get(e, ())) >= sparse_passes}
+        if obs:
+            prior = float(max(sched.cycle[e] for e in sig[near]))
+            _from_sparse_passes(sched, obs, cycles, prior, share, lag, start_delay)
+            prov.update({e: "sparse" for e in obs})
+            _fill_from_siblings(network, sched, edges, clearance)
+        elif neighbour_fill:
+            _fill_from_siblings(network, sched, edges + [e for e in sig[near]
+                                                         if sched.cycle[e] > 0], clearance)
+            prov.update({e: "neighbour" for e in edges if sched.cycle[e] > 0})
 
 
 def _approach_dir(network, e: int, back: float = 20.0) -> np.ndarray:
