@@ -58,6 +58,7 @@ class EvalConfig:
     long_s: float = 800.0
     area: list[str] | None = None  # evaluation edge ids; None = all edges
     extended: bool = True
+    batched: bool = True  # a learned method's short-term rollouts of a scene step together
 
     def __post_init__(self) -> None:
         V.require_int(self.n_scenes, "EvalConfig.n_scenes (--scenes)")
@@ -89,7 +90,6 @@ def learned_method(ckpt: str | Path, net, device: str = "cpu", project: bool | N
     another method's checkpoint is an error, not a mislabelled row)."""
     from lasil_pyg.checkpoints import load_policy_module
     from lasil_pyg.sim.policies import LearnedPolicy
-    from lasil_pyg.sim.simulator import Simulator
 
     module = load_policy_module(ckpt, map_location=device)  # weights_only: no code runs
     if variant is not None and getattr(module, "variant", None) != variant:
@@ -102,11 +102,27 @@ def learned_method(ckpt: str | Path, net, device: str = "cpu", project: bool | N
     if lqr is not None:
         base = replace(base, lqr=lqr)
     policy = LearnedPolicy(module.policy, module.scene_cfg, device=device)
+    return policy_method(policy, net, base)
+
+
+def policy_method(policy, net, sim_cfg) -> RolloutFn:
+    """Rollouts of a :class:`~lasil_pyg.sim.policies.LearnedPolicy` on ``net`` with
+    ``sim_cfg`` (its seed replaced per rollout). The function has a ``many(period, start,
+    n_steps, seeds)`` attribute that steps the rollouts of several seeds together, one policy
+    forward per step (:func:`lasil_pyg.sim.batched.run_batched`; same results)."""
+    from lasil_pyg.sim.batched import run_batched
+    from lasil_pyg.sim.simulator import Simulator
 
     def rollout(period, start_step: int, n_steps: int, seed: int):
-        sim = Simulator(period, net, policy, replace(base, seed=int(seed)), module.scene_cfg)
+        sim = Simulator(period, net, policy, replace(sim_cfg, seed=int(seed)), policy.scene_cfg)
         return sim.run(start_step, n_steps)
 
+    def many(period, start_step: int, n_steps: int, seeds: list[int]):
+        sims = [Simulator(period, net, policy, replace(sim_cfg, seed=int(s)), policy.scene_cfg)
+                for s in seeds]
+        return run_batched(sims, policy, start_step, n_steps)
+
+    rollout.many = many
     return rollout
 
 
@@ -202,6 +218,16 @@ def _timed(rollout: RolloutFn, period, start: int, n: int, seed: int, runtime: l
     return ro
 
 
+def _timed_many(many, period, start: int, n: int, seeds: list[int], runtime: list):
+    t0 = time.perf_counter()
+    ros = many(period, start, n, seeds)
+    wall = (time.perf_counter() - t0) / max(len(ros), 1)
+    for ro in ros:
+        agents = M.present(np.asarray(ro.pos)).sum(1).mean() if n else 0.0
+        runtime.append((float(agents), wall / max(n, 1)))
+    return ros
+
+
 def evaluate_short(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
                    runtime: list | None = None, log=print) -> dict:
     """Short-term protocol; returns the mean over scenes of each short-term metric."""
@@ -212,8 +238,11 @@ def evaluate_short(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
     per_scene = []
     for n, (pid, s) in enumerate(scenes):
         period = cache.period(pid)
-        ros = [_timed(rollout, period, s, horizon, seed * 1000 + k, rt)
-               for k in range(cfg.n_rollouts)]
+        seeds = [seed * 1000 + k for k in range(cfg.n_rollouts)]
+        if hasattr(rollout, "many") and cfg.batched:
+            ros = _timed_many(rollout.many, period, s, horizon, seeds, rt)
+        else:
+            ros = [_timed(rollout, period, s, horizon, k, rt) for k in seeds]
         agents, steps = ros[0].agents, ros[0].steps
         sims = np.stack([_align(r, agents) for r in ros]).astype(np.float64)
         rec = M.recorded_grid(period, steps, agents)
@@ -523,6 +552,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="results", help="output directory")
     parser.add_argument("--figures", action="store_true", help="write the figures (PNG)")
     parser.add_argument("--wandb-run", default=None, help="log figures to this wandb run name")
+    parser.add_argument("--no-batched", dest="batched", action="store_false",
+                        help="run a learned method's short-term rollouts one at a time (by "
+                             "default the rollouts of a scene step together, one policy "
+                             "forward per step; same results)")
     parser.add_argument("--device", type=V.device, default="cpu")
     parser.add_argument("--threads", type=V.non_negative_int, default=1,
                         help="torch threads (0: torch's default; 1 is fastest for the small "
@@ -550,7 +583,8 @@ def run(args: argparse.Namespace) -> int:
     cache = Cache(args.cache)
     net = RoadNetwork.load(cache.network_path)
     cfg = EvalConfig(n_scenes=args.scenes, n_rollouts=args.rollouts,
-                     long_s=args.long_seconds, area=load_area(net, args.area))
+                     long_s=args.long_seconds, area=load_area(net, args.area),
+                     batched=args.batched)
     flags = ("bc", "lasil", "naive_vae", *RL_ROWS)
     for flag in flags:
         path = getattr(args, flag, None)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -124,3 +125,25 @@ def test_baseline_sumo_command(grid_cache, tmp_path, capsys):
     res = json.loads((out / "results.json").read_text())["results"]["SUMO"]
     assert res["long"]["density_rmse"]["mean"] is not None
     assert (out / "idm_calibration.json").is_file()
+
+
+def test_batched_short_term_equals_one_rollout_at_a_time(grid_cache):
+    """A learned method's short-term rollouts stepped together (the default) score exactly
+    as when run one at a time (`--no-batched`)."""
+    import torch
+
+    from lasil_pyg.models.policy import GaussianPolicy
+    from lasil_pyg.scene import SceneConfig
+    from lasil_pyg.sim.policies import LearnedPolicy
+    from lasil_pyg.sim.simulator import SimConfig
+
+    cache, net = grid_cache
+    torch.manual_seed(0)
+    scene_cfg = SceneConfig(origin_noise_std=1.0)
+    method = ev.policy_method(LearnedPolicy(GaussianPolicy(16), scene_cfg), net, SimConfig())
+    cfg = ev.EvalConfig(n_scenes=2, n_rollouts=3, short_s=4.0, long_s=8.0)
+    together = ev.evaluate_short(cache, method, cfg, 0, net, log=None)
+    alone = ev.evaluate_short(cache, method, replace(cfg, batched=False), 0, net, log=None)
+    assert together.keys() == alone.keys()
+    for k in together:
+        assert together[k] == pytest.approx(alone[k], rel=1e-4, abs=1e-4, nan_ok=True), k
