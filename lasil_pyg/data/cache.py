@@ -170,14 +170,7 @@ class PeriodData:
         meta_path = d / "meta.json"
         if not meta_path.is_file():
             raise FileNotFoundError(f"{d}: not a prepared period (no meta.json)")
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ValueError(f"{meta_path}: not valid JSON ({err})") from None
-        if not isinstance(meta, dict):
-            raise ValueError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}")
-        if meta.get("format") != CACHE_FORMAT_VERSION:
-            raise ValueError(_format_message(meta_path, meta.get("format")))
+        meta = _read_versioned_json(meta_path)
         missing = [k for k in ("period_id", "n_total_steps", "dt", "route_ds") if k not in meta]
         if missing:
             raise ValueError(f"{meta_path}: missing field(s) {', '.join(missing)}")
@@ -203,10 +196,24 @@ class PeriodData:
         return period
 
 
-def _format_message(path: Path, found: object) -> str:
-    return (f"{path}: cache format {found!r}, this version reads format {CACHE_FORMAT_VERSION} "
-            "(the route progress `prog` is computed by the simulator's rule since format 2); "
-            "prepare the cache again with `lasil-pyg prepare` (or `lasil-pyg synth`)")
+def _read_versioned_json(path: Path) -> dict:
+    """A cache JSON object (meta.json, manifest.json) of this cache format.
+
+    Raises:
+        ValueError: not JSON, not an object, or another format (with what to do about it).
+    """
+    try:
+        raw = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(raw).__name__}")
+    if raw.get("format") != CACHE_FORMAT_VERSION:
+        raise ValueError(f"{path}: cache format {raw.get('format')!r}, this version reads format "
+                         f"{CACHE_FORMAT_VERSION} (the route progress `prog` is computed by the "
+                         "simulator's rule since format 2); prepare the cache again with "
+                         "`lasil-pyg prepare` (or `lasil-pyg synth`)")
+    return raw
 
 
 MAX_PLAUSIBLE_SPEED_MS = 70.0
@@ -441,14 +448,7 @@ class CacheManifest:
             path = path / "manifest.json"
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no cache manifest; run `lasil-pyg prepare` first")
-        try:
-            raw = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ValueError(f"{path}: not valid JSON ({err})") from None
-        if not isinstance(raw, dict):
-            raise ValueError(f"{path}: expected a JSON object, got {type(raw).__name__}")
-        if raw.get("format") != CACHE_FORMAT_VERSION:
-            raise ValueError(_format_message(path, raw.get("format")))
+        raw = _read_versioned_json(path)
         if raw.get("vehicle_types") != list(VEHICLE_TYPES):
             raise ValueError(f"{path}: field vehicle_types {raw.get('vehicle_types')} differs from "
                              f"this version's {list(VEHICLE_TYPES)}")

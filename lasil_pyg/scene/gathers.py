@@ -93,8 +93,10 @@ def light_state(cycle: Tensor, green_start: Tensor, green_duration: Tensor, edge
     c = torch.where(known, cycle[e], torch.zeros((), dtype=cycle.dtype, device=cycle.device))
     lit = c > 0
     safe = torch.where(lit, c, torch.ones_like(c))
-    t = torch.as_tensor(t, dtype=torch.float64, device=c.device)
-    phase = torch.remainder(t - green_start[e], safe)
+    if isinstance(t, Tensor):
+        t = t.to(device=c.device, dtype=torch.float64)
+    phase = torch.remainder(float(t) - green_start[e] if not isinstance(t, Tensor)
+                            else t - green_start[e], safe)
     gdur = green_duration[e]
     green = phase < gdur
     since = torch.where(green, phase, phase - gdur)
@@ -142,9 +144,12 @@ class RouteArrays:
     def index(self, rows: Tensor, prog: Tensor, k: Tensor) -> Tensor:
         """[N, K] flat point indices of route indices ``prog[:, None] + k[None, :]`` of
         ``rows`` [N], clamped to each route's ends."""
-        length = self.length[rows]
+        return self._index(self.start[rows], self.length[rows], prog, k)
+
+    @staticmethod
+    def _index(start: Tensor, length: Tensor, prog: Tensor, k: Tensor) -> Tensor:
         ri = torch.minimum((prog[:, None] + k[None, :]).clamp_min(0), length[:, None] - 1)
-        return self.start[rows][:, None] + ri
+        return start[:, None] + ri
 
     def points(self, rows: Tensor, prog: Tensor, k: Tensor) -> tuple[Tensor, Tensor]:
         """Centre-line points ``[N, K, 2]`` and widths ``[N, K]`` at ``prog + k`` (clamped).
@@ -156,10 +161,17 @@ class RouteArrays:
         return (self.xy.index_select(0, flat).view(n, -1, 2),
                 self.width.index_select(0, flat).view(n, -1))
 
+    def here(self, rows: Tensor, prog: Tensor) -> Tensor:
+        """[N] flat index of the route point at ``prog`` (clamped to the route's end)."""
+        return self.start[rows] + torch.minimum(prog, self.length[rows] - 1)
+
+    def point_at(self, rows: Tensor, prog: Tensor) -> Tensor:
+        """[N, 2] the route point at ``prog``."""
+        return self.xy.index_select(0, self.here(rows, prog))
+
     def edge_at(self, rows: Tensor, prog: Tensor) -> Tensor:
         """[N] edge of the route point at ``prog`` (clamped)."""
-        here = self.start[rows] + torch.minimum(prog, self.length[rows] - 1)
-        return self.edge.index_select(0, here).long()
+        return self.edge.index_select(0, self.here(rows, prog)).long()
 
     def waypoints(self, rows: Tensor, prog: Tensor, n: int, stride: int
                   ) -> tuple[Tensor, Tensor, Tensor]:
@@ -168,9 +180,14 @@ class RouteArrays:
         Waypoint ``k`` is ``(k + 1) * stride`` route points ahead, clamped to the route's end.
         Returns ``xy [N, n, 2]``, ``width [N, n]`` and ``edge [N]`` (the edge at ``prog``).
         """
+        start, length = self.start[rows], self.length[rows]
         k = torch.arange(1, n + 1, device=prog.device) * int(stride)
-        xy, width = self.points(rows, prog, k)
-        return xy, width, self.edge_at(rows, prog)
+        flat = self._index(start, length, prog, k).flatten()
+        here = start + torch.minimum(prog, length - 1)
+        m = rows.shape[0]
+        return (self.xy.index_select(0, flat).view(m, n, 2),
+                self.width.index_select(0, flat).view(m, n),
+                self.edge.index_select(0, here).long())
 
     def advance(self, rows: Tensor, prog: Tensor, pos: Tensor, moved: Tensor,
                 route_ds: float, window: int) -> Tensor:

@@ -361,7 +361,6 @@ class Simulator:
         self._memory: list = []
         self._cross: list[torch.Tensor] = []
         self._timer = _Timer(dev)
-        self._k0 = torch.zeros(1, dtype=torch.long, device=dev)
         return self._arrive(0)
 
     def step(self, state: SimState, plan: torch.Tensor | None = None) -> SimState:
@@ -553,8 +552,7 @@ class Simulator:
             [self.hist_mask[idx, 1:], torch.ones_like(self.hist_mask[idx, :1])], dim=1)
         moved = (new - cur).norm(dim=1)
         self._update_progress(idx, new, moved)
-        on_route, _ = self.routes.points(idx, self.prog[idx], self._k0)
-        self._cross.append((new - on_route[:, 0]).norm(dim=1))
+        self._cross.append((new - self.routes.point_at(idx, self.prog[idx])).norm(dim=1))
         speed = moved / dt
         still = torch.where(speed < cfg.stuck_speed, self.still_s[idx] + dt,
                             torch.zeros_like(speed))
