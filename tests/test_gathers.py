@@ -73,11 +73,12 @@ def test_select_keeps_each_rows_gathers():
 
 
 def test_light_state_bounds_checks_edges():
-    cycle = torch.tensor([90.0, 0.0], dtype=torch.float64)
-    gs = torch.tensor([10.0, 0.0], dtype=torch.float64)
-    gd = torch.tensor([40.0, 0.0], dtype=torch.float64)
-    out = light_state(cycle, gs, gd, torch.tensor([0, 1, -1, 2, 99]), 15.0)
+    table = torch.tensor([[90.0, 10.0, 40.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    out = light_state(table, torch.tensor([0, 1, -1, 2, 99]), 15.0)
     assert out[0].tolist() == [2.0, 5.0, 90.0, 40.0]
     assert (out[1:] == 0).all()
-    empty = light_state(cycle[:0], gs[:0], gd[:0], torch.tensor([0, -1]), 3.0)
+    empty = light_state(table[:0], torch.tensor([0, -1]), 3.0)
+    # a time per edge
+    per = light_state(table, torch.tensor([0, 0]), torch.tensor([15.0, 55.0]))
+    assert per[:, 0].tolist() == [2.0, 1.0] and per[:, 1].tolist() == [5.0, 5.0]
     assert empty.shape == (2, 4) and (empty == 0).all()

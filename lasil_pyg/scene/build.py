@@ -39,10 +39,13 @@ def _check(name: str, t: Tensor, shape: tuple) -> None:
 def _frame_features(*, layout: FeatureLayout, past_w, past_mask, vtype, dest_w, wp_w, wp_width,
                     light6, fut_w, fut_mask, origin, heading, edge_index) -> dict[str, Tensor]:
     """Every frame-dependent feature from world-frame arrays (shared by build and reframe)."""
-    past = world_to_frame(past_w, origin, heading) * past_mask.unsqueeze(-1)
-    fut = world_to_frame(fut_w, origin, heading) * fut_mask.unsqueeze(-1)
-    wp = world_to_frame(wp_w, origin, heading)
-    dest = world_to_frame(dest_w, origin, heading)
+    P, F = past_w.shape[1], fut_w.shape[1]
+    # one transform of every point (past, future, waypoints, destination)
+    pts = world_to_frame(torch.cat([past_w, fut_w, wp_w, dest_w.unsqueeze(1)], dim=1),
+                         origin, heading)
+    past = pts[:, :P] * past_mask.unsqueeze(-1)
+    fut = pts[:, P:P + F] * fut_mask.unsqueeze(-1)
+    wp, dest = pts[:, P + F:-1], pts[:, -1]
     onehot = torch.nn.functional.one_hot(vtype, layout.n_types).to(past.dtype)
     ctx = layout.pack_ctx(type=onehot, waypoints=torch.cat([wp, wp_width.unsqueeze(-1)], -1),
                           light=light6.to(past.dtype), destination=dest)
@@ -112,13 +115,14 @@ def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypo
                          "the current position must be observed")
     past_w = torch.where(pmask.unsqueeze(-1), past_w, past_w[:, -1:, :])  # ignore masked junk
     fut_w = torch.where(fmask.unsqueeze(-1), fut_w, torch.zeros_like(fut_w))
-    for name, t in (("past_world", past_w), ("dest_world", dest_w), ("waypoints_world", wp_w),
-                    ("waypoint_width", wp_width), ("light_state", light),
-                    ("future_world", fut_w)):
-        # a float64 sum is finite iff every entry is (barring overflow of absurd values,
-        # which the exact test below then clears): one reduction, no [N, ...] bool tensor
-        if not bool(torch.isfinite(t.sum())) and not bool(torch.isfinite(t).all()):
-            raise ValueError(f"build_scene: {name} contains NaN or inf")
+    named = (("past_world", past_w), ("dest_world", dest_w), ("waypoints_world", wp_w),
+             ("waypoint_width", wp_width), ("light_state", light), ("future_world", fut_w))
+    # a float64 sum is finite iff every entry is (barring overflow of absurd values, which
+    # the exact test then clears): one reduction per input and one test for all of them
+    if not bool(torch.isfinite(torch.stack([t.sum() for _, t in named]).sum())):
+        for name, t in named:
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"build_scene: {name} contains NaN or inf")
 
     origin = past_w[:, -1].clone()
     if cfg.origin_noise_std > 0 and n:
@@ -167,7 +171,7 @@ def scene_from_period(period, step: int, cfg: SceneConfig, generator: torch.Gene
                              f"observed at step {step} of period {period.period_id!r}")
     pt = period_tensors(period)
     veh_t = as_tensor(np.ascontiguousarray(veh, dtype=np.int64))
-    cur = pt.offset[veh_t] + (step - pt.first_step[veh_t])
+    cur = pt.current_point(veh_t, step)
     if crop is not None:
         xmin, ymin, xmax, ymax = crop
         p = pt.pos[cur]

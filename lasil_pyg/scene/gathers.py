@@ -55,28 +55,26 @@ def waypoint_stride(spacing_m: float, route_ds: float) -> int:
 # --------------------------------------------------------------------------- lights
 @dataclass
 class LightArrays:
-    """A light schedule as tensors (see :class:`~lasil_pyg.roads.schedule.LightSchedule`)."""
+    """A light schedule as one tensor (see :class:`~lasil_pyg.roads.schedule.LightSchedule`):
+    ``table`` [E, 3] float64 columns cycle (0 = no light), green start, green duration."""
 
-    cycle: Tensor  # [E] float64, 0 = no light
-    green_start: Tensor  # [E] float64
-    green_duration: Tensor  # [E] float64
+    table: Tensor
 
     @classmethod
     def of(cls, schedule, device: torch.device | str | None = None) -> LightArrays:
-        return cls(*(as_tensor(getattr(schedule, n), torch.float64, device)
-                     for n in ("cycle", "green_start", "green_duration")))
+        return cls(torch.stack([as_tensor(getattr(schedule, n), torch.float64, device)
+                                for n in ("cycle", "green_start", "green_duration")], dim=1))
 
     def state(self, edge: Tensor, t: float | Tensor) -> Tensor:
         """[N] edges at period time ``t`` -> [N, 4] float32 (:func:`light_state`)."""
-        return light_state(self.cycle, self.green_start, self.green_duration, edge, t)
+        return light_state(self.table, edge, t)
 
 
-def light_state(cycle: Tensor, green_start: Tensor, green_duration: Tensor, edge: Tensor,
-                t: float | Tensor) -> Tensor:
+def light_state(table: Tensor, edge: Tensor, t: float | Tensor) -> Tensor:
     """Light features of edges at period time ``t``.
 
     Args:
-        cycle, green_start, green_duration: [E] the schedule (``cycle`` 0 = no light).
+        table: [E, 3] the schedule: cycle (0 = no light), green start, green duration (s).
         edge: [N] edge indices; outside ``[0, E)`` (``-1`` = unknown edge) gives "no light".
         t: scalar or [N] period time (s).
 
@@ -85,26 +83,23 @@ def light_state(cycle: Tensor, green_start: Tensor, green_duration: Tensor, edge
         length, green duration); the three times are 0 where there is no light.
     """
     edge = edge.long()
-    n_edges = cycle.shape[0]
+    n_edges = table.shape[0]
     if n_edges == 0:
         return torch.zeros(edge.shape[0], 4, device=edge.device)
     known = (edge >= 0) & (edge < n_edges)
-    e = torch.where(known, edge, torch.zeros_like(edge))
-    c = torch.where(known, cycle[e], torch.zeros((), dtype=cycle.dtype, device=cycle.device))
+    rows = table.index_select(0, edge.clamp(0, n_edges - 1))
+    c = rows[:, 0] * known  # 0 (no light) for unknown edges; cycles are >= 0
     lit = c > 0
-    safe = torch.where(lit, c, torch.ones_like(c))
     if isinstance(t, Tensor):
         t = t.to(device=c.device, dtype=torch.float64)
-    phase = torch.remainder(float(t) - green_start[e] if not isinstance(t, Tensor)
-                            else t - green_start[e], safe)
-    gdur = green_duration[e]
+    phase = torch.remainder(t - rows[:, 1], torch.where(lit, c, 1.0))
+    gdur = rows[:, 2]
     green = phase < gdur
     since = torch.where(green, phase, phase - gdur)
     code = torch.where(lit, torch.where(green, float(LIGHT_GREEN), float(LIGHT_RED)),
                        float(LIGHT_NONE))
-    zero = torch.zeros_like(c)
-    return torch.stack([code, torch.where(lit, since, zero), torch.where(lit, c, zero),
-                        torch.where(lit, gdur, zero)], dim=1).float()
+    on = lit.to(c.dtype)  # the times are 0 without a light (c is already)
+    return torch.stack([code, since * on, c, gdur * on], dim=1).float()
 
 
 def light_block(state: Tensor) -> Tensor:
@@ -144,7 +139,11 @@ class RouteArrays:
     def index(self, rows: Tensor, prog: Tensor, k: Tensor) -> Tensor:
         """[N, K] flat point indices of route indices ``prog[:, None] + k[None, :]`` of
         ``rows`` [N], clamped to each route's ends."""
-        return self._index(self.start[rows], self.length[rows], prog, k)
+        return self._index(*self._rows(rows), prog, k)
+
+    def _rows(self, rows: Tensor) -> tuple[Tensor, Tensor]:
+        """(start [N], length [N]) of ``rows``."""
+        return self.start.index_select(0, rows), self.length.index_select(0, rows)
 
     @staticmethod
     def _index(start: Tensor, length: Tensor, prog: Tensor, k: Tensor) -> Tensor:
@@ -163,7 +162,8 @@ class RouteArrays:
 
     def here(self, rows: Tensor, prog: Tensor) -> Tensor:
         """[N] flat index of the route point at ``prog`` (clamped to the route's end)."""
-        return self.start[rows] + torch.minimum(prog, self.length[rows] - 1)
+        start, length = self._rows(rows)
+        return start + torch.minimum(prog, length - 1)
 
     def point_at(self, rows: Tensor, prog: Tensor) -> Tensor:
         """[N, 2] the route point at ``prog``."""
@@ -180,8 +180,8 @@ class RouteArrays:
         Waypoint ``k`` is ``(k + 1) * stride`` route points ahead, clamped to the route's end.
         Returns ``xy [N, n, 2]``, ``width [N, n]`` and ``edge [N]`` (the edge at ``prog``).
         """
-        start, length = self.start[rows], self.length[rows]
-        k = torch.arange(1, n + 1, device=prog.device) * int(stride)
+        start, length = self._rows(rows)
+        k = torch.arange(int(stride), (n + 1) * int(stride), int(stride), device=prog.device)
         flat = self._index(start, length, prog, k).flatten()
         here = start + torch.minimum(prog, length - 1)
         m = rows.shape[0]
@@ -263,6 +263,15 @@ class PeriodTensors:
     lights: LightArrays
     dt: float
     route_ds: float
+    table: Tensor | None = None
+    """[V, 4] long per vehicle: point index minus first step, first step, last step, index of
+    the last point (one gather gives them all)."""
+
+    def __post_init__(self) -> None:
+        if self.table is None:
+            last = self.first_step + self.n_steps - 1
+            self.table = torch.stack([self.offset - self.first_step, self.first_step, last,
+                                      self.offset + self.n_steps - 1], dim=1)
 
     @classmethod
     def of(cls, period, device: torch.device | str = "cpu") -> PeriodTensors:
@@ -285,7 +294,11 @@ class PeriodTensors:
 
     def destination(self, veh: Tensor) -> Tensor:
         """[N, 2] final recorded position of vehicles ``veh``."""
-        return self.pos[self.offset[veh] + self.n_steps[veh] - 1]
+        return self.pos.index_select(0, self.table[:, 3].index_select(0, veh))
+
+    def current_point(self, veh: Tensor, step: int) -> Tensor:
+        """[N] point index of vehicles ``veh`` at ``step`` (they must be observed there)."""
+        return self.table[:, 0].index_select(0, veh) + int(step)
 
     def point_index(self, veh: Tensor, steps: Tensor) -> tuple[Tensor, Tensor]:
         """Point indices of vehicles ``veh`` [N] at ``steps`` ([N, K], [K] or [N, 1]).
@@ -293,12 +306,10 @@ class PeriodTensors:
         Returns ``(index [N, K] long, valid [N, K] bool)``; invalid entries index the
         vehicle's nearest observed point so gathers stay in range.
         """
-        steps = steps if steps.dim() == 2 else steps[None, :]
-        rel = steps - self.first_step[veh][:, None]
-        n = self.n_steps[veh][:, None]
-        valid = (rel >= 0) & (rel < n)
-        rel = torch.minimum(rel.clamp_min(0), n - 1)
-        return self.offset[veh][:, None] + rel, valid
+        tab = self.table.index_select(0, veh)
+        base, first, last = tab[:, 0:1], tab[:, 1:2], tab[:, 2:3]
+        valid = (steps >= first) & (steps <= last)
+        return base + torch.clamp(steps, first, last), valid
 
     def window(self, veh: Tensor, step: int | Tensor, n_past: int, n_future: int
                ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -308,9 +319,13 @@ class PeriodTensors:
         ``future [N, n_future, 2]`` (steps ``step+1 .. step+n_future``), ``future_mask``;
         float32 positions, zero where the mask is False.
         """
-        rel = torch.arange(-n_past + 1, n_future + 1, device=veh.device)
-        step = torch.as_tensor(step, dtype=torch.long, device=veh.device).reshape(-1, 1)
-        idx, valid = self.point_index(veh, step + rel[None, :])
+        if isinstance(step, Tensor):
+            rel = torch.arange(-n_past + 1, n_future + 1, device=veh.device)
+            steps = step.reshape(-1, 1) + rel[None, :]
+        else:
+            steps = torch.arange(int(step) - n_past + 1, int(step) + n_future + 1,
+                                 device=veh.device)
+        idx, valid = self.point_index(veh, steps)
         xy = self.pos.index_select(0, idx.flatten()).view(*idx.shape, 2)
         xy = torch.where(valid.unsqueeze(-1), xy, torch.zeros((), dtype=xy.dtype))
         return xy[:, :n_past], valid[:, :n_past], xy[:, n_past:], valid[:, n_past:]

@@ -46,6 +46,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING
 
 from lasil_pyg.constants import (
@@ -104,13 +105,13 @@ class FeatureLayout:
                              f"{FEATURE_LAYOUT_VERSION}")
 
     # ------------------------------------------------------------------ blocks
-    @property
+    @cached_property
     def ctx_widths(self) -> dict[str, int]:
         """Width of each context block, in column order."""
         return {"type": self.n_types, "waypoints": 3 * self.n_waypoints,
                 "light": LIGHT_BLOCK, "destination": 2}
 
-    @property
+    @cached_property
     def ctx_slices(self) -> dict[str, slice]:
         out, start = {}, 0
         for name, width in self.ctx_widths.items():
@@ -118,7 +119,7 @@ class FeatureLayout:
             start += width
         return out
 
-    @property
+    @cached_property
     def ctx_dim(self) -> int:
         return sum(self.ctx_widths.values())
 
@@ -139,16 +140,12 @@ class FeatureLayout:
 
         n = destination.shape[0]
         wp = waypoints.reshape(n, waypoints[0].numel() if n else 3 * self.n_waypoints)
-        blocks = {"type": type, "waypoints": wp, "light": light,
-                  "destination": destination}
-        out = torch.empty(n, self.ctx_dim, dtype=destination.dtype, device=destination.device)
-        for name, sl in self.ctx_slices.items():
-            b = blocks[name]
-            if tuple(b.shape) != (n, sl.stop - sl.start):
-                raise ValueError(f"pack_ctx: block {name} has shape {list(b.shape)}, expected "
-                                 f"[{n}, {sl.stop - sl.start}] for this layout")
-            out[:, sl] = b
-        return out
+        blocks = {"type": type, "waypoints": wp, "light": light, "destination": destination}
+        for name, width in self.ctx_widths.items():
+            if tuple(blocks[name].shape) != (n, width):
+                raise ValueError(f"pack_ctx: block {name} has shape {list(blocks[name].shape)}, "
+                                 f"expected [{n}, {width}] for this layout")
+        return torch.cat([blocks[name] for name in self.ctx_widths], dim=1)
 
     def unpack_ctx(self, ctx: torch.Tensor) -> dict[str, torch.Tensor]:
         """Views of the context's blocks (``waypoints`` as [N, W, 3]); see :meth:`pack_ctx`."""

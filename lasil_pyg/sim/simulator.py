@@ -276,7 +276,7 @@ class Simulator:
         enter = torch.clamp_min(pt.first_step[veh_t], start)
         # Recorded history up to each vehicle's entry step (masked where not recorded).
         past, past_mask, _, _ = pt.window(veh_t, enter, self.n_past, 0)
-        here = pt.offset[veh_t] + (enter - pt.first_step[veh_t])
+        here = pt.table[:, 0].index_select(0, veh_t) + enter
         self.agents = veh_t.to(dev)
         self.enter_step = enter.to(dev)
         self.vtype = pt.vtype[veh_t].to(dev)
