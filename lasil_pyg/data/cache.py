@@ -12,8 +12,11 @@ period's global step grid ``t = step * STEP_DT`` (period time, s since the file 
 Each vehicle is observed on one contiguous run of steps ``[first_step, first_step + n_steps)``
 and its points are stored contiguously in the point arrays starting at ``offset``.
 Routes are stored as centre-line polylines resampled every ``route_ds`` metres
-(ragged, by ``route_offset``); ``prog`` is, for every point, the index (within the
-vehicle's own route) of the nearest route point, so waypoints ahead are pure gathers.
+(ragged, by ``route_offset``); ``prog`` is, for every point, the vehicle's route
+progress: an index within its own route, found by the simulator's progress rule
+(:meth:`lasil_pyg.scene.gathers.RouteArrays.advance`, the nearest route point ahead within the
+distance driven) from its first point, so waypoints ahead are pure gathers
+(:mod:`lasil_pyg.scene.gathers`) and a log replay has exactly this progress.
 
 Field reference (``V`` vehicles, ``P`` points, ``M`` route points):
 
@@ -28,7 +31,7 @@ offset          [V] int64      index of the first point in the point arrays
 pos             [P, 2] f32     position in network coordinates (m)
 speed           [P] f32        speed (m/s)
 edge            [P] int32      matched edge index, -1 when unknown
-prog            [P] int32      nearest route point (index within the vehicle's route)
+prog            [P] int32      route progress (index within the vehicle's route, see above)
 route_offset    [V+1] int64    route points of vehicle v: route_offset[v]:route_offset[v+1]
 route_xy        [M, 2] f32     route centre line, ``route_ds`` apart
 route_width     [M] f32        road width at each route point (m)
