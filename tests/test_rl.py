@@ -298,3 +298,55 @@ def test_rl_module_refuses_a_data_module_with_other_scene_settings(cache_dir, tm
 
     with pytest.raises(ValueError, match="n_past: data 10 vs model 8"):
         _fit(RLModule(variant="marl", n_past=8, **TINY), cache_dir, tmp_path, 2)
+
+
+class RLRankReport(pl.Callback):
+    """Test helper: each DDP rank writes its on-policy buffer state at the end of training."""
+
+    def on_train_end(self, trainer, pl_module):
+        import json
+        import os
+        from pathlib import Path
+
+        out = Path(os.environ["LASIL_RANK_REPORT_DIR"])
+        out.mkdir(parents=True, exist_ok=True)
+        first = pl_module.rollouts.scenes[0] if len(pl_module.rollouts) else None
+        (out / f"rank{trainer.global_rank}.json").write_text(json.dumps({
+            "world": trainer.world_size, "step": trainer.global_step,
+            "fills": pl_module.rollouts.n_fills,
+            "first_action": None if first is None else float(first.action.sum())}))
+
+
+@pytest.mark.slow
+def test_rl_ddp_two_cpu_processes(cache_dir, tmp_path):
+    """`lasil-pyg fit --config configs/marl.yaml ... --trainer.strategy ddp --trainer.devices 2`
+    on gloo: both ranks collect their own episodes (distinct seeds) and train in step."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from lasil_pyg.configs import config_path
+
+    report = tmp_path / "report"
+    env = {**os.environ, "LASIL_RANK_REPORT_DIR": str(report), "WANDB_MODE": "offline",
+           "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent),
+                                          os.environ.get("PYTHONPATH", "")])}
+    cmd = [sys.executable, "-m", "lasil_pyg", "fit", "--config", str(config_path("marl.yaml")),
+           "--config", str(config_path("demo_rl.yaml")), "--data.cache_dir", str(cache_dir),
+           "--data.crop_radius", "30", "--data.max_agents", "8", "--data.batch_size", "2",
+           "--model.init_args.hidden", "16", "--trainer.max_steps", "4",
+           "--trainer.limit_val_batches", "0", "--trainer.strategy", "ddp",
+           "--trainer.devices", "2", "--trainer.accelerator", "cpu",
+           "--trainer.enable_progress_bar", "false",
+           "--trainer.callbacks+=test_rl.RLRankReport",
+           "--run_root", str(tmp_path / "runs"), "--trainer.logger", "CSVLogger"]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300,
+                          cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    reps = [json.loads((report / f"rank{r}.json").read_text()) for r in range(2)]
+    for r in reps:
+        assert r["world"] == 2 and r["step"] == 4 and r["fills"] >= 1
+    assert reps[0]["first_action"] != reps[1]["first_action"]  # distinct seeds per rank
+    assert (tmp_path / "runs" / "demo_rl" / "checkpoints" / "last.ckpt").is_file()
