@@ -40,7 +40,8 @@ def test_wheel_contents(wheel):
     tops = {n.split("/", 1)[0] for n in names}
     assert "lasil_pyg" in tops
     assert not tops & {"models", "datamodules", "callbacks", "configs", "tests", "benchmarks"}
-    for sub in ("models", "datamodules", "callbacks", "configs", "data", "roads", "synth"):
+    for sub in ("models", "datamodules", "callbacks", "configs", "data", "roads", "synth",
+                "scene"):
         assert f"lasil_pyg/{sub}/__init__.py" in names, sub
     yamls = sorted(p.name for p in (ROOT / "configs").glob("*.yaml"))
     if yamls:
