@@ -3,6 +3,7 @@
     python benchmarks/bench_synth.py                       # both
     python benchmarks/bench_synth.py --skip-town --athens-minutes 5
     python benchmarks/bench_synth.py --skip-town --athens-routes 17 --seed 3
+    python benchmarks/bench_synth.py --skip-town --skip-athens --downtown   # the preset
 
 The Athens part runs one shortened period of the real demand
 (``../shared/data/athens/all.net.xml.gz`` + ``routes15.rou.xml.gz``) with the generator's
@@ -88,6 +89,9 @@ def main() -> None:
     ap.add_argument("--athens-routes", type=int, default=15, choices=range(15, 20),
                     help="which recorded period's demand (routes15 ... routes19)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the Athens run")
+    ap.add_argument("--downtown", action="store_true",
+                    help="also run the downtown preset (period N's net with its lights and "
+                         "demand, N = --athens-routes) and compare it with the real sample")
     ap.add_argument("--out", type=Path, default=None, help="keep outputs here")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
@@ -108,6 +112,19 @@ def main() -> None:
                            step_length=0.4, frame_dt=0.4)
             _report(out, time.perf_counter() - t, f"athens routes{args.athens_routes} seed "
                     f"{args.seed}, {args.athens_minutes} min")
+        if args.downtown and (SHARED / "all.net.xml.gz").is_file():
+            from lasil_pyg import stats
+
+            n = args.athens_routes
+            t = time.perf_counter()
+            out = generate("downtown", root / "downtown", seed=args.seed,
+                           net=SHARED / f"{n}.net.xml.gz", routes=SHARED / f"routes{n}.rou.xml.gz")
+            _report(out, time.perf_counter() - t, f"downtown preset, period {n}, seed {args.seed}")
+            real = SHARED.parent / "pneuma_sample" / "sample_long.csv"
+            if real.is_file():
+                res = {"downtown": stats.realism(stats.load_kinematics(out / "raw")),
+                       "real sample": stats.realism(stats.load_kinematics(real))}
+                print(stats.format_table(res))
 
 
 if __name__ == "__main__":

@@ -275,3 +275,40 @@ def test_blocked_entries_spread_to_feeder_edges(tiny_synth, tmp_path):
         assert 0.0 < g["moved_back_m"] <= UPSTREAM_MAX_M + net.getEdge(g["edges"][0]).getLength()
         assert edge.getID() in g["edges"]
     assert all(g["upstream_edges"] == 0 for g in seen.values() if g["moved_back_m"] == 0.0)
+
+
+def test_thinned_demand_and_slower_drivers(tmp_path):
+    """The downtown preset's two knobs: recorded demand kept with a seeded share, desired-speed
+    factors scaled (mean and bounds)."""
+    import re
+
+    from lasil_pyg.synth import drivers as D
+    from lasil_pyg.synth.demand import prepare_routes
+    from lasil_pyg.synth.presets import PRESETS
+
+    src = tmp_path / "r.rou.xml"
+    src.write_text("<routes>\n" + "".join(
+        f'  <vehicle id="v{i}" type="car" depart="{i}" departPos="0"><route edges="a b"/>'
+        "</vehicle>\n" for i in range(400)) + "</routes>\n")
+    full = prepare_routes(src, tmp_path / "full.rou.xml")
+    assert full["n_vehicles"] == 400 and full["dropped"] == 0
+    a = prepare_routes(src, tmp_path / "a.rou.xml", 0.6, np.random.default_rng(5))
+    b = prepare_routes(src, tmp_path / "b.rou.xml", 0.6, np.random.default_rng(5))
+    assert a == b and (tmp_path / "a.rou.xml").read_bytes() == (tmp_path / "b.rou.xml").read_bytes()
+    assert 200 < a["n_vehicles"] < 280 and a["n_vehicles"] + a["dropped"] == 400
+    with pytest.raises(ValueError, match="keep_share"):
+        prepare_routes(src, tmp_path / "c.rou.xml", 0.0)
+    base = D.sample_population(np.random.default_rng(0), 4, 0.4)
+    slow = D.sample_population(np.random.default_rng(0), 4, 0.4, speed_scale=0.75)
+
+    def factors(pool):
+        return np.array([[float(x) for x in re.findall(r"[\d.]+", a["speedFactor"])]
+                         for a in pool])
+
+    assert np.allclose(factors(slow), 0.75 * factors(base), atol=2e-3)
+    assert [a["accel"] for a in slow] == [a["accel"] for a in base]  # nothing else changes
+    with pytest.raises(ValueError, match="speed_scale"):
+        D.sample_population(np.random.default_rng(0), 4, 0.4, speed_scale=0.0)
+    dt = PRESETS["downtown"]
+    assert dt.grid is None and 0 < dt.demand_share < 1 and 0 < dt.speed_scale < 1
+    assert PRESETS["town"].demand_share == 1.0 and PRESETS["town"].speed_scale == 1.0

@@ -89,7 +89,8 @@ def write_trips(path: Path, net_file: Path, rng: np.random.Generator, end_s: flo
 _FREE_LANES = {"free", "random", "allowed", "first", "random_free"}
 
 
-def prepare_routes(src: Path, dst: Path) -> dict:
+def prepare_routes(src: Path, dst: Path, keep_share: float = 1.0,
+                   rng: np.random.Generator | None = None) -> dict:
     """Copy a SUMO route file to ``dst`` with sound insertion attributes; returns a summary.
 
     Every ``vehicle`` / ``trip`` / ``flow`` keeps its ``depart``, ``departPos``, route and
@@ -103,8 +104,13 @@ def prepare_routes(src: Path, dst: Path) -> dict:
     * a missing ``departSpeed`` becomes ``max`` (the highest speed that is safe at the
       insertion point): the drone-view boundary is crossed moving, not from standstill.
 
-    Reads plain or gzipped XML; ``src`` is not modified.
+    ``keep_share`` < 1 keeps each ``vehicle`` / ``trip`` with that probability (``rng``,
+    seeded by the caller; flows are kept): a thinned copy of recorded demand for networks
+    whose simulated junctions pass less traffic than the real ones. Reads plain or gzipped
+    XML; ``src`` is not modified.
     """
+    if not 0.0 < keep_share <= 1.0:
+        raise ValueError(f"keep_share must be in (0, 1] (got {keep_share})")
     import gzip
     import xml.etree.ElementTree as ET
 
@@ -115,7 +121,13 @@ def prepare_routes(src: Path, dst: Path) -> dict:
         root = ET.fromstring(raw)
     except ET.ParseError as err:
         raise ValueError(f"{src}: not a readable SUMO route file ({err})") from None
-    n = lanes = speeds = 0
+    n = lanes = speeds = dropped = 0
+    if keep_share < 1.0:
+        rng = rng or np.random.default_rng(0)
+        for el in list(root):
+            if el.tag in ("vehicle", "trip") and rng.random() >= keep_share:
+                root.remove(el)
+                dropped += 1
     for el in root.iter():
         if el.tag not in ("vehicle", "trip", "flow"):
             continue
@@ -130,7 +142,7 @@ def prepare_routes(src: Path, dst: Path) -> dict:
         raise ValueError(f"{src}: no <vehicle>, <trip> or <flow> element")
     ET.ElementTree(root).write(dst, encoding="utf-8", xml_declaration=True)
     return {"routes_file": Path(src).name, "n_vehicles": n, "depart_lane_set_best": lanes,
-            "depart_speed_set_max": speeds}
+            "depart_speed_set_max": speeds, "keep_share": keep_share, "dropped": dropped}
 
 
 def read_departures(path: Path) -> dict[str, tuple[float, float, str, str]]:

@@ -216,13 +216,19 @@ def assign_models(rng: np.random.Generator, mix: dict[str, float], n: int) -> li
 
 
 def sample_population(rng: np.random.Generator, types_per_class: int, step_length: float,
-                      mix: dict[str, dict[str, float]] | None = None) -> list[dict]:
+                      mix: dict[str, dict[str, float]] | None = None,
+                      speed_scale: float = 1.0) -> list[dict]:
     """Draw ``types_per_class`` vTypes per class; returns their attribute dicts (strings).
 
     Every dict has ``id``, ``class`` (normalised type), ``style`` (the member's
     aggressiveness z) and the SUMO ``vType`` attributes, ``carFollowModel`` included.
-    ``mix`` replaces :data:`MODEL_MIX` (class -> model -> weight) for experiments.
+    ``mix`` replaces :data:`MODEL_MIX` (class -> model -> weight) for experiments;
+    ``speed_scale`` multiplies every desired-speed factor (mean and bounds of the ``normc``
+    distribution; e.g. 0.75: drivers aiming at 75 % of the limit, as in dense downtown
+    streets with parked cars, pedestrians and short blocks, which SUMO does not model).
     """
+    if not speed_scale > 0:
+        raise ValueError(f"speed_scale must be positive (got {speed_scale})")
     mix = MODEL_MIX if mix is None else mix
     out = []
     ks_all = np.arange(1, len(_ACTION_K_WEIGHTS) + 1)
@@ -240,7 +246,7 @@ def sample_population(rng: np.random.Generator, types_per_class: int, step_lengt
                 k = 1
             asl = round(k * step_length, 6)
             tau = max(p["tau"], asl + step_length)
-            sf = _SPEED_FACTOR[name]
+            sf = tuple(v * speed_scale for v in _SPEED_FACTOR[name])
             sf_mean = float(np.clip(sf[0] + _STYLE_COEF["speedFactor"] * z * sf[1],
                                     sf[2], sf[3]))
             attrs = {
@@ -257,7 +263,7 @@ def sample_population(rng: np.random.Generator, types_per_class: int, step_lengt
                 "tau": f"{tau:.3f}",
                 "minGap": f"{p['minGap']:.3f}",
                 "actionStepLength": f"{asl:g}",
-                "speedFactor": f"normc({sf_mean:.3f},{sf[1]},{sf[2]},{sf[3]})",
+                "speedFactor": f"normc({sf_mean:.3f},{sf[1]:.4g},{sf[2]:.4g},{sf[3]:.4g})",
             }
             if model == "Krauss":
                 attrs["sigma"] = f"{_draw(rng, _KRAUSS_SIGMA[name], z):.3f}"

@@ -207,7 +207,8 @@ def run_synth(cfg: SynthConfig) -> Path:
         else:
             raise ValueError(f"preset {cfg.preset!r} needs --net")
     rng = np.random.default_rng([cfg.seed, 1])
-    pool = drivers.sample_population(rng, int(r["types_per_class"]), float(r["step_length"]))
+    pool = drivers.sample_population(rng, int(r["types_per_class"]), float(r["step_length"]),
+                                     speed_scale=float(r["speed_scale"]))
     vtypes = drivers.write_vtypes(out / "sumo" / "vtypes.add.xml", pool)
     model_of = {a["id"]: a["carFollowModel"] for a in pool}
 
@@ -221,7 +222,8 @@ def run_synth(cfg: SynthConfig) -> Path:
         if cfg.routes is not None:
             routes = out / "sumo" / "routes.rou.xml"
             if day == 1:  # the same demand every day (each day has its own SUMO seed)
-                demand = prepare_routes(cfg.routes, routes)
+                demand = prepare_routes(cfg.routes, routes, float(r["demand_share"]),
+                                        np.random.default_rng([cfg.seed, 4]))
                 departures = read_departures(routes)
         else:
             routes = out / "sumo" / f"trips_day{day}.rou.xml"

@@ -50,6 +50,10 @@ class Preset:
     noise_tau_s: float = 0.6
     types_per_class: int = 12
     type_mix: dict[str, float] = field(default_factory=lambda: dict(PNEUMA_TYPE_MIX))
+    demand_share: float = 1.0
+    """Share of the vehicles of given demand (``--routes``) kept (seeded thinning)."""
+    speed_scale: float = 1.0
+    """Scale of every driver's desired-speed factor (see ``drivers.sample_population``)."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -79,6 +83,15 @@ PRESETS: dict[str, Preset] = {
         days=2, periods_per_day=2, period_minutes=1.0, warmup_s=50.0,
         step_length=0.2, frame_dt=0.2, veh_per_hour=1800.0, types_per_class=4,
     ),
+    # The real downtown network with its recorded demand (--net, --routes: e.g.
+    # ../shared/data/athens/15.net.xml.gz + routes15.rou.xml.gz): 2 days (train, test) of
+    # 2 x 5 min after 60 s of filling, 0.4 s frames (--frame-dt 0.04 for pNEUMA's, 10x the
+    # size). SUMO's junctions pass less than Athens drivers do, so the recorded demand is
+    # thinned (demand_share) and drivers aim below the limit (speed_scale); see README's
+    # realism table.
+    "downtown": Preset(name="downtown", grid=None, days=2, periods_per_day=2,
+                       period_minutes=5.0, warmup_s=60.0, step_length=0.4, frame_dt=0.4,
+                       demand_share=0.5, speed_scale=0.6),
     # A user network (--net) with generated or given (--routes) demand: pNEUMA frames.
     "net": Preset(name="net", grid=None, days=4, periods_per_day=2, period_minutes=5.0,
                   warmup_s=180.0, step_length=0.2, frame_dt=0.04, veh_per_hour=3000.0),
