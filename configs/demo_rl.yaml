@@ -19,9 +19,11 @@ trainer:
         rollout_steps: 25
         starts_per_period: 1
         max_periods: 1
+    # best = closed-loop validation position RMSE (the RL policy trains only its first future
+    # step, so its expert NLL over the 10-step future says little); evaluation uses last.ckpt
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
-        monitor: val/policy_nll
+        monitor: val_closed/pos_rmse
         mode: min
         save_top_k: 1
         save_last: true

@@ -26,9 +26,11 @@ trainer:
         rollout_steps: 50
         starts_per_period: 2
         max_periods: 4
+    # best = closed-loop validation position RMSE (the RL policy trains only its first future
+    # step, so its expert NLL over the 10-step future says little); evaluation uses last.ckpt
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
-        monitor: val/policy_nll
+        monitor: val_closed/pos_rmse
         mode: min
         save_top_k: 1
         save_last: true

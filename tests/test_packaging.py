@@ -40,8 +40,11 @@ def test_wheel_contents(wheel):
     tops = {n.split("/", 1)[0] for n in names}
     assert "lasil_pyg" in tops
     assert not tops & {"models", "datamodules", "callbacks", "configs", "tests", "benchmarks"}
-    for sub in ("models", "datamodules", "callbacks", "configs", "data", "roads", "synth",
-                "scene"):
+    # every sub-package of the source tree is in the wheel (a new folder missing from
+    # setup.cfg's `packages` would install without it)
+    subs = {p.parent.name for p in (ROOT / "lasil_pyg").glob("*/__init__.py")}
+    assert {"data", "roads", "synth", "scene", "sim", "rl", "baselines"} <= subs
+    for sub in sorted(subs | {"models", "datamodules", "callbacks", "configs"}):
         assert f"lasil_pyg/{sub}/__init__.py" in names, sub
     yamls = sorted(p.name for p in (ROOT / "configs").glob("*.yaml"))
     if yamls:
