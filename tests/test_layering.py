@@ -232,7 +232,7 @@ def test_foundation_scene_modules_import_only_constants():
         assert GRAPH[module] <= {"lasil_pyg.constants"}, (module, GRAPH[module])
     for layer in ("lasil_pyg.data", "lasil_pyg.roads"):
         for module in SOURCES:
-            if _in(module, layer) and module != "lasil_pyg.data.pneuma":  # its owner's next
+            if _in(module, layer):
                 assert "lasil_pyg.features" not in GRAPH[module], module
 
 

@@ -13,7 +13,7 @@ file's start). Lines may end with a trailing separator.
 
 Reading rules (:func:`read_pneuma_csv`):
 
-- Types are normalised to :data:`lasil_pyg.features.VEHICLE_TYPES` codes (``Car``, ``Taxi``,
+- Types are normalised to :data:`lasil_pyg.constants.VEHICLE_TYPES` codes (``Car``, ``Taxi``,
   ``Motorcycle``, ``Bus``, ``Medium Vehicle``, ``Heavy Vehicle``; case and inner blanks are
   ignored, so ``MediumVehicle`` / ``medium_vehicle`` also work).
 - Rows of non-motorised road users (types ``Pedestrian``, ``Bicycle``, also ``Bike``,
@@ -67,7 +67,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from lasil_pyg.features import PNEUMA_TYPE_NAMES, VEHICLE_TYPES
+from lasil_pyg.constants import PNEUMA_TYPE_NAMES, VEHICLE_TYPES
 
 HEADER: tuple[str, ...] = (
     "track_id", "type", "traveled_d", "avg_speed",
