@@ -166,18 +166,17 @@ class EGAT(torch.nn.Module):
 # ------------------------------------------------------------------ scene -> inputs
 def scene_node_inputs(data, past: OptTensor = None, layout=None,
                       past_mask: OptTensor = None) -> Tensor:
-    """[N, 3P + C] network input: ``normalise_past(past, past_mask)`` || ``normalise_ctx(ctx)``
-    (``past`` / ``past_mask`` default to ``data.past`` / ``data.past_mask``)."""
-    from lasil_pyg.features import LAYOUT, normalise_ctx, normalise_past
+    """[N, 3P + C] network input: normalised past || normalised context (the one
+    normalisation, :func:`lasil_pyg.scene.transforms.node_inputs`; ``past`` / ``past_mask``
+    default to ``data.past`` / ``data.past_mask``, ``layout`` to the scene's own)."""
+    from lasil_pyg.scene.transforms import node_inputs
 
-    past = data.past if past is None else past
-    past_mask = data.past_mask if past_mask is None else past_mask
-    return torch.cat([normalise_past(past, past_mask),
-                      normalise_ctx(data.ctx, layout or LAYOUT)], dim=1)
+    return node_inputs(data, layout, past=past, past_mask=past_mask)
 
 
 def scene_edge_inputs(edge_attr: Tensor) -> Tensor:
-    """[E, D_e] edge input: relative position / ``POS_SCALE_M`` (+ cos, sin unchanged)."""
-    from lasil_pyg.features import POS_SCALE_M
+    """[E, D_e] edge input: relative position / ``POS_SCALE_M`` (+ cos, sin unchanged), as
+    :func:`lasil_pyg.scene.transforms.edge_inputs`."""
+    from lasil_pyg.scene.layout import LAYOUT
 
-    return torch.cat([edge_attr[:, :2] / POS_SCALE_M, edge_attr[:, 2:]], dim=1)
+    return LAYOUT.normalise_edges(edge_attr)  # the same for every layout
