@@ -298,6 +298,12 @@ def test_thinned_demand_and_slower_drivers(tmp_path):
     assert 200 < a["n_vehicles"] < 280 and a["n_vehicles"] + a["dropped"] == 400
     with pytest.raises(ValueError, match="keep_share"):
         prepare_routes(src, tmp_path / "c.rou.xml", 0.0)
+    # a rate cap: 400 vehicles in 399 s (3,609/h) capped at 1,000/h keep about 28 %
+    capped = prepare_routes(src, tmp_path / "d.rou.xml", 1.0, np.random.default_rng(5),
+                            max_per_hour=1000.0)
+    assert capped["keep_share"] == pytest.approx(1000.0 * 399 / 3600 / 400)
+    assert 80 < capped["n_vehicles"] < 145
+    assert prepare_routes(src, tmp_path / "e.rou.xml", max_per_hour=1e6)["dropped"] == 0
     base = D.sample_population(np.random.default_rng(0), 4, 0.4)
     slow = D.sample_population(np.random.default_rng(0), 4, 0.4, speed_scale=0.75)
 
@@ -310,5 +316,6 @@ def test_thinned_demand_and_slower_drivers(tmp_path):
     with pytest.raises(ValueError, match="speed_scale"):
         D.sample_population(np.random.default_rng(0), 4, 0.4, speed_scale=0.0)
     dt = PRESETS["downtown"]
-    assert dt.grid is None and 0 < dt.demand_share < 1 and 0 < dt.speed_scale < 1
-    assert PRESETS["town"].demand_share == 1.0 and PRESETS["town"].speed_scale == 1.0
+    assert dt.grid is None and dt.demand_max_per_hour > 0 and 0 < dt.speed_scale < 1
+    town = PRESETS["town"]
+    assert (town.demand_share, town.demand_max_per_hour, town.speed_scale) == (1.0, None, 1.0)

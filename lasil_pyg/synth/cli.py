@@ -5,8 +5,9 @@ streets, two one-way streets, ~150-250 vehicles at once, 4 days x 2 periods x 5 
 every 0.4 s by default so the dataset stays tens of MB), ``tiny`` (4x3 grid, 2 lights, tens
 of vehicles, 2 days x 2 periods x 1 min at 0.2 s frames: seconds, for tests), ``downtown``
 (a real network and its recorded demand, ``--net`` + ``--routes``, e.g. the Athens period
-nets: 50 % of the recorded vehicles, drivers aiming at 60 % of their usual desired speed, so
-that SUMO's kinematics match the real pNEUMA sample's; 2 days x 2 x 5 min at 0.4 s frames),
+nets: at most 17,500 recorded vehicles/h, about half, and drivers aiming at 60 % of their
+usual desired speed, so that SUMO's kinematics match the real pNEUMA sample's; 2 days x 2 x
+5 min at 0.4 s frames),
 and any SUMO net with ``--net`` (pNEUMA's 0.04 s frames by default). Without ``--routes``
 the demand is random origin/destination trips with pNEUMA's type mix.
 """

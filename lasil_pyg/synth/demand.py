@@ -90,7 +90,8 @@ _FREE_LANES = {"free", "random", "allowed", "first", "random_free"}
 
 
 def prepare_routes(src: Path, dst: Path, keep_share: float = 1.0,
-                   rng: np.random.Generator | None = None) -> dict:
+                   rng: np.random.Generator | None = None,
+                   max_per_hour: float | None = None) -> dict:
     """Copy a SUMO route file to ``dst`` with sound insertion attributes; returns a summary.
 
     Every ``vehicle`` / ``trip`` / ``flow`` keeps its ``depart``, ``departPos``, route and
@@ -106,11 +107,16 @@ def prepare_routes(src: Path, dst: Path, keep_share: float = 1.0,
 
     ``keep_share`` < 1 keeps each ``vehicle`` / ``trip`` with that probability (``rng``,
     seeded by the caller; flows are kept): a thinned copy of recorded demand for networks
-    whose simulated junctions pass less traffic than the real ones. Reads plain or gzipped
+    whose simulated junctions pass less traffic than the real ones. ``max_per_hour`` caps
+    the kept rate instead of (or besides) a fixed share: the share becomes at most
+    ``max_per_hour`` over the file's rate (vehicles and trips per hour between its first
+    and last ``depart``), so a denser recording is thinned more. Reads plain or gzipped
     XML; ``src`` is not modified.
     """
     if not 0.0 < keep_share <= 1.0:
         raise ValueError(f"keep_share must be in (0, 1] (got {keep_share})")
+    if max_per_hour is not None and not max_per_hour > 0:
+        raise ValueError(f"max_per_hour must be positive (got {max_per_hour})")
     import gzip
     import xml.etree.ElementTree as ET
 
@@ -122,6 +128,17 @@ def prepare_routes(src: Path, dst: Path, keep_share: float = 1.0,
     except ET.ParseError as err:
         raise ValueError(f"{src}: not a readable SUMO route file ({err})") from None
     n = lanes = speeds = dropped = 0
+    if max_per_hour is not None:
+        departs = []
+        for el in root:
+            if el.tag in ("vehicle", "trip"):
+                try:
+                    departs.append(float(el.get("depart", "")))
+                except ValueError:
+                    pass
+        span = max(departs) - min(departs) if len(departs) > 1 else 0.0
+        if span > 0:
+            keep_share = min(keep_share, max_per_hour * span / 3600.0 / len(departs))
     if keep_share < 1.0:
         rng = rng or np.random.default_rng(0)
         for el in list(root):

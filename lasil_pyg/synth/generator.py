@@ -223,7 +223,8 @@ def run_synth(cfg: SynthConfig) -> Path:
             routes = out / "sumo" / "routes.rou.xml"
             if day == 1:  # the same demand every day (each day has its own SUMO seed)
                 demand = prepare_routes(cfg.routes, routes, float(r["demand_share"]),
-                                        np.random.default_rng([cfg.seed, 4]))
+                                        np.random.default_rng([cfg.seed, 4]),
+                                        r["demand_max_per_hour"])
                 departures = read_departures(routes)
         else:
             routes = out / "sumo" / f"trips_day{day}.rou.xml"

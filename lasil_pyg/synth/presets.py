@@ -52,6 +52,8 @@ class Preset:
     type_mix: dict[str, float] = field(default_factory=lambda: dict(PNEUMA_TYPE_MIX))
     demand_share: float = 1.0
     """Share of the vehicles of given demand (``--routes``) kept (seeded thinning)."""
+    demand_max_per_hour: float | None = None
+    """Cap on the kept rate of given demand (vehicles/h): a denser recording keeps less."""
     speed_scale: float = 1.0
     """Scale of every driver's desired-speed factor (see ``drivers.sample_population``)."""
 
@@ -87,11 +89,11 @@ PRESETS: dict[str, Preset] = {
     # ../shared/data/athens/15.net.xml.gz + routes15.rou.xml.gz): 2 days (train, test) of
     # 2 x 5 min after 60 s of filling, 0.4 s frames (--frame-dt 0.04 for pNEUMA's, 10x the
     # size). SUMO's junctions pass less than Athens drivers do, so the recorded demand is
-    # thinned (demand_share) and drivers aim below the limit (speed_scale); see README's
-    # realism table.
+    # thinned to at most 17,500 vehicles/h (half of period 15's) and drivers aim below the
+    # limit (speed_scale); see README's realism table.
     "downtown": Preset(name="downtown", grid=None, days=2, periods_per_day=2,
                        period_minutes=5.0, warmup_s=60.0, step_length=0.4, frame_dt=0.4,
-                       demand_share=0.5, speed_scale=0.6),
+                       demand_max_per_hour=17500.0, speed_scale=0.6),
     # A user network (--net) with generated or given (--routes) demand: pNEUMA frames.
     "net": Preset(name="net", grid=None, days=4, periods_per_day=2, period_minutes=5.0,
                   warmup_s=180.0, step_length=0.2, frame_dt=0.04, veh_per_hour=3000.0),
