@@ -39,6 +39,7 @@ SEARCH_GRID: dict[str, list] = {
     "min_passes": [10, 15, 20, 30], "pass_weight": [3.0, 6.0, 10.0], "tol": [1.0, 1.5, 2.0],
     "miss_weight": [0.15, 0.25, 0.5], "pass_lag": [0.0, 1.0, 2.0], "clearance": [4.0, 5.0],
     "gap": [4.0, 5.0, 6.0], "sparse_passes": [1, 3],
+    "event_kw": [{"near_stop_line": 25.0}, {"near_stop_line": 60.0}, {"min_stop": 5.0}],
 }
 
 

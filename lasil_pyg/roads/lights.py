@@ -47,12 +47,13 @@ first phase at simulation time ``offset``, so the cycle position at SUMO time ``
    (``provenance`` says which edges got one). Only with ``neighbour_fill=False`` are
    approaches left ``unknown`` in the schedule (never a silent "no light").
 
-Defaults (``v_stop`` 1 m/s, ``min_stop`` 3 s, ``gap`` 5 s, ``tol`` 1.5 s, ``miss_weight``
-0.25, ``clearance`` 5 s, ``min_passes`` 20, ``pass_near`` 0.15, ``pass_weight`` 6: the cycle
-of a junction is chosen by its onset fit plus ``pass_weight`` times the red-gap share of its
-crossings) were tuned on synthetic Athens periods 15, 16, 18 and 19 (seeds 0, 1, 7, 5; two
-5-minute files each) and are reported on period 17 with seed 3, a period and seed they
-were not tuned on: ``benchmarks/bench_lights.py``.
+Defaults (``v_stop`` 1 m/s, ``min_stop`` 3 s, ``near_stop_line`` 25 m, ``gap`` 5 s, ``tol``
+1.5 s, ``miss_weight`` 0.25, ``clearance`` 5 s, ``min_passes`` 20, ``pass_near`` 0.15,
+``pass_weight`` 6: the cycle of a junction is chosen by its onset fit plus ``pass_weight``
+times the red-gap share of its crossings) were tuned on synthetic Athens periods 15, 16, 18
+and 19 (seeds 0, 1, 7, 5) and 16 (seed 11), two 5-minute files each, and are reported on
+period 17 with seed 3, a period and seed they were not tuned on:
+``benchmarks/bench_lights.py --search``.
 """
 
 from __future__ import annotations
@@ -165,7 +166,7 @@ class LightEvents:
 def detect_events(network, t: np.ndarray, pos: np.ndarray, speed: np.ndarray,
                   edge: np.ndarray, offsets: np.ndarray, v_stop: float = 1.0,
                   v_start: float = 1.5, min_stop: float = 3.0,
-                  near_stop_line: float = 40.0) -> LightEvents:
+                  near_stop_line: float = 25.0) -> LightEvents:
     """Start and stop events of all tracks on signalised edges near their stop line.
 
     Args:
