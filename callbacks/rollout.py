@@ -39,20 +39,34 @@ def learner_rollout(pl_module, period, surface, start_step: int, n_steps: int, s
                     sim_cfg=None):
     """Roll ``pl_module.policy`` out on ``period`` and return the simulator's ``Rollout``
     (with ``scenes`` recorded). The module is put in eval mode and restored afterwards."""
+    return learner_rollouts(pl_module, [(period, start_step)], surface, n_steps, seed,
+                            sim_cfg)[0]
+
+
+def learner_rollouts(pl_module, jobs, surface, n_steps: int, seed: int, sim_cfg=None,
+                     batched: bool = True) -> list:
+    """The learner rollouts of ``jobs`` = ``[(period, start), ...]`` (seeds ``seed + r``),
+    in eval mode; with ``batched`` stepped together with one policy forward per step
+    (:func:`lasil_pyg.sim.batched.run_batched`; same results as one at a time)."""
+    from lasil_pyg.sim.batched import run_batched
     from lasil_pyg.sim.policies import LearnedPolicy
     from lasil_pyg.sim.simulator import Simulator
 
-    cfg = replace(sim_cfg if sim_cfg is not None else pl_module.sim_cfg, seed=int(seed),
-                  device=str(pl_module.device), record_scenes=True)
+    base = replace(sim_cfg if sim_cfg is not None else pl_module.sim_cfg,
+                   device=str(pl_module.device), record_scenes=True)
     was_training = pl_module.training
     pl_module.eval()
     try:
-        # generator None: the policy samples from the simulator's generator (seeded by cfg.seed)
-        policy = LearnedPolicy(pl_module.policy, pl_module.scene_cfg, sample=cfg.sample,
+        # generator None: the policy samples from each simulator's generator (its cfg.seed)
+        policy = LearnedPolicy(pl_module.policy, pl_module.scene_cfg, sample=base.sample,
                                device=pl_module.device)
-        sim = Simulator(period, surface, policy, cfg, pl_module.scene_cfg)
+        sims = [Simulator(period, surface, policy, replace(base, seed=int(seed) + r),
+                          pl_module.scene_cfg) for r, (period, _) in enumerate(jobs)]
+        starts = [int(s) for _, s in jobs]
+        if batched and len(sims) > 1:
+            return run_batched(sims, policy, starts, int(n_steps))
         with torch.inference_mode():
-            return sim.run(int(start_step), int(n_steps))
+            return [sim.run(s, int(n_steps)) for sim, s in zip(sims, starts)]
     finally:
         pl_module.train(was_training)
 
@@ -83,18 +97,21 @@ class LearnerRolloutCallback(Callback):
         every_n_steps: refill period in optimiser steps (50 in the paper's schedule).
         rollout_steps: simulation steps per rollout (50 in the paper's schedule).
         n_rollouts: rollouts per refill (per rank), each from its own random start.
+        batched: step a refill's rollouts together, one policy forward per step for all of
+            them (same results as one at a time).
         seed: base seed of the start choice and the simulator.
         min_start_step: earliest start step (the simulator needs a recorded past).
     """
 
     def __init__(self, every_n_steps: int = 50, rollout_steps: int = 50, n_rollouts: int = 1,
-                 seed: int = 0, min_start_step: int | None = None):
+                 seed: int = 0, min_start_step: int | None = None, batched: bool = True):
         if every_n_steps < 1 or rollout_steps < 1 or n_rollouts < 1:
             raise ValueError("LearnerRolloutCallback: every_n_steps, rollout_steps and "
                              "n_rollouts must be >= 1")
         self.every_n_steps = int(every_n_steps)
         self.rollout_steps = int(rollout_steps)
         self.n_rollouts = int(n_rollouts)
+        self.batched = bool(batched)
         self.seed = int(seed)
         self.min_start_step = min_start_step
         self.rollout_seconds = 0.0
@@ -162,10 +179,11 @@ class LearnerRolloutCallback(Callback):
         scenes = []
         n_agents = 0
         cross, reached = [], []
-        for r in range(self.n_rollouts):
-            period, start = self._pick_start(rng, periods, pl_module.scene_cfg.n_past)
-            out = learner_rollout(pl_module, period, dm.surface, start, self.rollout_steps,
-                                  seed + r)
+        jobs = [self._pick_start(rng, periods, pl_module.scene_cfg.n_past)
+                for _ in range(self.n_rollouts)]
+        outs = learner_rollouts(pl_module, jobs, dm.surface, self.rollout_steps, seed,
+                                batched=self.batched)
+        for out in outs:
             scenes.extend(out.scenes or [])
             n_agents += int(out.counters.get("agent_steps", 0))
             cross.append(out.cross_track)

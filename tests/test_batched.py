@@ -52,3 +52,48 @@ def test_batched_handles_different_windows_and_empty_steps(toy):
     assert len(got) == 2
     np.testing.assert_allclose(got[0].pos, ref.pos, atol=1e-3, equal_nan=True)
     assert got[0].n_steps == 16
+
+
+def test_learner_rollouts_batched_match_one_at_a_time(toy):
+    """The training refill's rollouts stepped together give the learner scenes (and
+    positions) of the one-at-a-time rollouts."""
+    from lasil_pyg.callbacks.rollout import learner_rollout, learner_rollouts
+    from lasil_pyg.models.lasil_module import LASILModule
+
+    period, road = toy
+    torch.manual_seed(2)
+    m = LASILModule(variant="lasil", hidden=16)
+    jobs = [(period, 30), (period, 60)]
+    one = [learner_rollout(m, p, road, s, 8, 11 + r) for r, (p, s) in enumerate(jobs)]
+    together = learner_rollouts(m, jobs, road, 8, 11, batched=True)
+    assert m.training  # restored after the eval-mode rollouts
+    for a, b in zip(one, together):
+        np.testing.assert_allclose(b.pos, a.pos, atol=1e-3, equal_nan=True)
+        assert len(a.scenes) == len(b.scenes) > 0
+        for sa, sb in zip(a.scenes, b.scenes):
+            torch.testing.assert_close(sb.past, sa.past, atol=1e-3, rtol=0)
+            torch.testing.assert_close(sb.ctx, sa.ctx, atol=1e-3, rtol=0)
+
+
+def test_rollout_callback_refills_with_batched_rollouts(tmp_path):
+    import lightning.pytorch as pl
+
+    from lasil_pyg.callbacks import LearnerRolloutCallback
+    from lasil_pyg.datamodules.pneuma import PneumaDataModule, make_toy_cache
+    from lasil_pyg.models.lasil_module import LASILModule
+
+    cache = make_toy_cache(tmp_path / "cache", n_train=2, n_test=1, n_vehicles=16,
+                           n_total_steps=90)
+    sizes = {}
+    for batched in (True, False):
+        pl.seed_everything(0)
+        m = LASILModule(variant="lasil", hidden=16, buffer_capacity=100, learner_batch_size=2)
+        cb = LearnerRolloutCallback(every_n_steps=2, rollout_steps=5, n_rollouts=3,
+                                    batched=batched)
+        dm = PneumaDataModule(str(cache), batch_size=2, crop_radius=30.0, max_agents=8,
+                              val_max_scenes=2)
+        pl.Trainer(max_steps=1, accelerator="cpu", logger=False, callbacks=[cb],
+                   enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0,
+                   default_root_dir=str(tmp_path)).fit(m, dm)
+        sizes[batched] = [s.num_nodes for s in m.learner_buffer._scenes]
+    assert sizes[True] == sizes[False] and len(sizes[True]) > 5  # three rollouts' scenes

@@ -22,7 +22,7 @@ from lasil_pyg.sim.policies import LearnedPolicy
 from lasil_pyg.sim.simulator import Rollout, Simulator
 
 
-def run_batched(sims: list[Simulator], policy: LearnedPolicy, start_step: int,
+def run_batched(sims: list[Simulator], policy: LearnedPolicy, start_step: int | list[int],
                 n_steps: int) -> list[Rollout]:
     """Run every simulator in ``sims`` from ``start_step`` for ``n_steps`` steps, the
     learned ``policy`` planning for all of them in one forward per step.
@@ -31,12 +31,17 @@ def run_batched(sims: list[Simulator], policy: LearnedPolicy, start_step: int,
         sims: simulators (any periods; typically one period and different seeds), each
             built with ``policy`` as its policy so their post-processing switches apply.
         policy: the :class:`LearnedPolicy` (network, scene config, sampling, device).
+        start_step: one start for all, or one per simulator.
 
     Returns:
         one :class:`Rollout` per simulator, as :meth:`Simulator.run` returns it.
     """
     cfg = policy.scene_cfg
-    states = [sim.reset(int(start_step), int(n_steps)) for sim in sims]
+    starts = ([int(start_step)] * len(sims) if isinstance(start_step, int)
+              else [int(s) for s in start_step])
+    if len(starts) != len(sims):
+        raise ValueError(f"run_batched: {len(starts)} start steps for {len(sims)} simulators")
+    states = [sim.reset(s, int(n_steps)) for sim, s in zip(sims, starts)]
     net = policy.policy
     while not all(st.done for st in states):
         acting = [i for i, st in enumerate(states) if not st.done and st.obs is not None]
