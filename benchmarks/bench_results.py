@@ -165,6 +165,16 @@ def _curves(runs: Path, kind: str, seeds: list[int], key: str) -> dict[int, list
     return dict(sorted(out.items()))
 
 
+def _save(fig, title: str, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def plot_curves(runs: Path, seeds: list[int], path: Path) -> dict:
     """Learning curves of LASIL vs w/o Augmentation (the ``bc`` runs validate with
     projection and LQR); returns the plotted numbers."""
@@ -199,11 +209,7 @@ def plot_curves(runs: Path, seeds: list[int], path: Path) -> dict:
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("training step")
         ax.legend(fontsize=8)
-    fig.suptitle("SYNTHETIC bench preset; mean ± std over seeds", fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, "SYNTHETIC bench preset; mean ± std over seeds", path)
     return data
 
 
@@ -233,11 +239,7 @@ def plot_rl_curves(runs: Path, seeds: list[int], kinds: list[str], path: Path) -
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("training step")
         ax.legend(fontsize=7)
-    fig.suptitle("RL baselines, SYNTHETIC bench preset; mean over seeds", fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, "RL baselines, SYNTHETIC bench preset; mean over seeds", path)
     return data
 
 

@@ -53,13 +53,6 @@ class _CallerPlans:
         raise RuntimeError("collect_episode passes every plan to Simulator.step")
 
 
-def _offroad(surface, pos: torch.Tensor, threshold: float) -> torch.Tensor:
-    if surface is None or pos.shape[0] == 0:
-        return torch.zeros(pos.shape[0], dtype=torch.bool, device=pos.device)
-    d = np.asarray(surface.distance_to_road(pos.detach().cpu().numpy()))
-    return torch.as_tensor(d > threshold, device=pos.device)
-
-
 @torch.no_grad()
 def collect_episode(pl_module, period, surface, start_step: int, n_steps: int, seed: int
                     ) -> tuple[list, dict[str, float]]:
@@ -116,7 +109,9 @@ def collect_episode(pl_module, period, surface, start_step: int, n_steps: int, s
             plan[:, 0] = action
             nxt = sim.step(state, frame_to_world(plan, scene.origin, scene.heading))
             pos = nxt.position[slots]
-            off = _offroad(surface, pos, cfg.offroad_distance)
+            # the simulator's own off-road test of this move (no second surface query)
+            off = (nxt.offroad[slots] if nxt.offroad is not None
+                   else torch.zeros_like(slots, dtype=torch.bool))
             exited = nxt.exited[slots]
             goal = exited & ((pos - state.obs.dest).norm(dim=1) <= cfg.goal_threshold)
             terms = {"displacement": displacement_reward(pos, recorded[slots, k + 1],

@@ -46,7 +46,7 @@ import torch
 from torch import Tensor
 from torch_geometric.data import Batch
 
-from lasil_pyg.features import POS_SCALE_M, FeatureLayout
+from lasil_pyg.constants import POS_SCALE_M
 from lasil_pyg.rl.buffer import RolloutBuffer
 from lasil_pyg.rl.rewards import RewardWeights, discriminator_loss
 
@@ -195,8 +195,7 @@ class RLModule(pl.LightningModule):
                                      origin_noise_std=float(origin_noise_std),
                                      edge_heading=edge_heading)
         self.expert_scene_cfg = replace(self.scene_cfg, origin_noise_std=0.0)
-        self.layout = FeatureLayout(n_past=n_past, n_future=n_future, n_waypoints=n_waypoints,
-                                    edge_heading=edge_heading)
+        self.layout = self.scene_cfg.layout
         kw = {k: v for k, v in (sim_kwargs or {}).items() if k not in ("project", "lqr")}
         self.sim_cfg = SimConfig(project=False, lqr=False, sample=True, **kw)
         lay = self.layout

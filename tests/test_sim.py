@@ -354,16 +354,20 @@ def test_reset_step_drive_the_simulator_like_run(toy):
     state = sim.reset(30, 25)
     n_exit = 0
     positions = [state.position.clone()]
+    off_any = torch.zeros_like(state.offroad)
     while not state.done:
         plan = policy.plan(state.obs) if state.obs is not None else None
         state = sim.step(state, plan)
         positions.append(state.position.clone())
+        off_any |= state.offroad
         n_exit += int(state.exited.sum())
         assert state.obs is None or state.obs.n == state.slots.numel()
     got = sim.rollout()
     np.testing.assert_array_equal(got.pos, ref.pos)
     # SimState.position is the recorded position of every window vehicle at that step
     np.testing.assert_array_equal(torch.stack(positions).numpy(), got.pos)
+    # SimState.offroad is the per-step off-road test the rollout accumulates
+    np.testing.assert_array_equal(off_any.numpy(), got.offroad)
     np.testing.assert_array_equal(got.removal_code, ref.removal_code)
     assert n_exit == int((ref.removal_code > 0).sum())
     with pytest.raises(RuntimeError, match="episode is over"):

@@ -152,6 +152,8 @@ class SimState:
         position: [V_w, 2] position of every window vehicle at this step (NaN for vehicles
             not yet entered or already removed before this step; a vehicle removed at this
             step keeps its last position).
+        offroad: [V_w] bool, the vehicle's move into this step ended farther than
+            ``SimConfig.offroad_distance`` from every road (None without a surface).
         info: counts of this step (active, entered, exited).
     """
 
@@ -162,6 +164,7 @@ class SimState:
     exited: torch.Tensor
     done: bool
     position: torch.Tensor | None = None
+    offroad: torch.Tensor | None = None
     info: dict = field(default_factory=dict)
 
 
@@ -355,6 +358,7 @@ class Simulator:
         self._removal_code = torch.zeros(v, dtype=torch.int8, device=dev)
         self._stuck_any = torch.zeros(v, dtype=torch.bool, device=dev)
         self._off_any = torch.zeros(v, dtype=torch.bool, device=dev)
+        self._off_step = torch.zeros(v, dtype=torch.bool, device=dev)
         self._counters = {"entries": 0, "initial": 0, "nan_guard": 0, "stuck": 0, "offroad": 0,
                           "agent_steps": 0}
         self._scenes: list = []
@@ -377,6 +381,7 @@ class Simulator:
             raise RuntimeError("Simulator.step: the episode is over (state.done); reset first")
         if state.step != self._start + self._k:
             raise RuntimeError("Simulator.step: state is not the simulator's current state")
+        self._off_step.zero_()
         if state.slots.numel():
             self._move(state.slots, state.step, state.obs, plan)
         self._k += 1
@@ -480,6 +485,7 @@ class Simulator:
         obs = self.observe(idx, s, self._gen) if (idx.numel() and not over) else None
         return SimState(step=int(s), slots=idx, obs=obs, entered=entering, exited=exited,
                         done=bool(over), position=self._pos_out[k],
+                        offroad=None if self.surface is None else self._off_step.clone(),
                         info={"active": int(idx.numel()), "entered": n_enter,
                               "exited": int(exited.sum())})
 
@@ -565,6 +571,7 @@ class Simulator:
             off = torch.as_tensor(np.asarray(d) > cfg.offroad_distance, device=self.device)
             counters["offroad"] += int(off.sum())
             self._off_any[idx] |= off
+            self._off_step[idx] = off
         if cfg.record_scenes and obs.has_scene:
             with torch.inference_mode(False):
                 self._scenes.append(obs._scene.clone().to("cpu"))
