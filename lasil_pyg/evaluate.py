@@ -108,9 +108,9 @@ def learned_method(ckpt: str | Path, net, device: str = "cpu", project: bool | N
 def policy_method(policy, net, sim_cfg) -> RolloutFn:
     """Rollouts of a :class:`~lasil_pyg.sim.policies.LearnedPolicy` on ``net`` with
     ``sim_cfg`` (its seed replaced per rollout). The function has a ``many(period, start,
-    n_steps, seeds)`` attribute that steps the rollouts of several seeds together, one policy
-    forward per step (:func:`lasil_pyg.sim.batched.run_batched`; same results)."""
-    from lasil_pyg.sim.batched import run_batched
+    n_steps, seeds)`` attribute that runs the rollouts of several seeds as replicas of one
+    simulator state, one disjoint batch per step (:meth:`~lasil_pyg.sim.simulator.Simulator.
+    run_replicas`; same results as one at a time up to floating-point summation order)."""
     from lasil_pyg.sim.simulator import Simulator
 
     def rollout(period, start_step: int, n_steps: int, seed: int):
@@ -118,9 +118,8 @@ def policy_method(policy, net, sim_cfg) -> RolloutFn:
         return sim.run(start_step, n_steps)
 
     def many(period, start_step: int, n_steps: int, seeds: list[int]):
-        sims = [Simulator(period, net, policy, replace(sim_cfg, seed=int(s)), policy.scene_cfg)
-                for s in seeds]
-        return run_batched(sims, policy, start_step, n_steps)
+        sim = Simulator(period, net, policy, sim_cfg, policy.scene_cfg)
+        return sim.run_replicas(start_step, n_steps, [int(s) for s in seeds])
 
     rollout.many = many
     return rollout

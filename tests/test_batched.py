@@ -13,12 +13,11 @@ from lasil_pyg.sim.policies import LearnedPolicy
 from lasil_pyg.sim.simulator import SimConfig, Simulator
 
 
-@pytest.mark.parametrize("sample", [True, False])
-def test_batched_rollouts_match_one_at_a_time(toy, sample):
+def _noisy_policy_and_reference(period, road, sample: bool):
+    """A small policy with origin noise, three seeds and their one-at-a-time rollouts."""
     from lasil_pyg.features import FeatureLayout
     from lasil_pyg.models.policy import GaussianPolicy
 
-    period, road = toy
     torch.manual_seed(0)
     scene_cfg = SceneConfig(origin_noise_std=1.0)
     net = GaussianPolicy(16, layout=FeatureLayout(), cv_residual=True)
@@ -26,6 +25,13 @@ def test_batched_rollouts_match_one_at_a_time(toy, sample):
     seeds = [3, 4, 5]
     ref = [Simulator(period, road, policy, SimConfig(seed=s), scene_cfg).run(30, 20)
            for s in seeds]
+    return policy, scene_cfg, seeds, ref
+
+
+@pytest.mark.parametrize("sample", [True, False])
+def test_batched_rollouts_match_one_at_a_time(toy, sample):
+    period, road = toy
+    policy, scene_cfg, seeds, ref = _noisy_policy_and_reference(period, road, sample)
     sims = [Simulator(period, road, policy, SimConfig(seed=s), scene_cfg) for s in seeds]
     got = run_batched(sims, policy, 30, 20)
     for r, g in zip(ref, got):
@@ -97,3 +103,52 @@ def test_rollout_callback_refills_with_batched_rollouts(tmp_path):
                    default_root_dir=str(tmp_path)).fit(m, dm)
         sizes[batched] = [s.num_nodes for s in m.learner_buffer._scenes]
     assert sizes[True] == sizes[False] and len(sizes[True]) > 5  # three rollouts' scenes
+
+
+@pytest.mark.parametrize("sample", [True, False])
+def test_replicas_match_one_at_a_time(toy, sample):
+    """Simulator.run_replicas: the rollouts of several seeds as one simulator state (one
+    scene graph per step, no edge between replicas) reproduce the one-replica runs: the
+    same activity, exits, counters and (up to float rounding) positions."""
+    period, road = toy
+    policy, scene_cfg, seeds, ref = _noisy_policy_and_reference(period, road, sample)
+    got = Simulator(period, road, policy, SimConfig(), scene_cfg).run_replicas(30, 20, seeds)
+    assert len(got) == 3
+    for r, g in zip(ref, got):
+        np.testing.assert_array_equal(g.agents, r.agents)
+        np.testing.assert_array_equal(g.active, r.active)
+        np.testing.assert_allclose(g.pos, r.pos, atol=1e-3, equal_nan=True)
+        np.testing.assert_array_equal(g.removal_code, r.removal_code)
+        np.testing.assert_array_equal(g.entry_step, r.entry_step)
+        assert g.counters == r.counters
+        np.testing.assert_allclose(g.cross_track, r.cross_track, atol=1e-3)
+    if sample:  # different seeds really differ
+        assert not np.allclose(got[0].pos, got[1].pos, equal_nan=True)
+
+
+def test_replicas_never_see_each_other(toy):
+    """Every edge of a multi-replica scene joins two agents of the same replica, and the
+    recorded learner scenes split into each replica's own scenes."""
+    from lasil_pyg.models.policy import GaussianPolicy
+
+    period, road = toy
+    torch.manual_seed(1)
+    scene_cfg = SceneConfig()
+    policy = LearnedPolicy(GaussianPolicy(8), scene_cfg, sample=False)
+    sim = Simulator(period, road, policy, SimConfig(record_scenes=True), scene_cfg)
+    state = sim.reset(30, 3, seeds=[0, 1])
+    scene = state.obs.scene(scene_cfg)
+    src, dst = scene.edge_index
+    assert bool((state.obs.batch[src] == state.obs.batch[dst]).all())
+    assert scene.edge_index.shape[1] > scene.num_nodes  # there are neighbour edges
+    while not state.done:
+        state = sim.step(state)
+    one = Simulator(period, road, policy, SimConfig(record_scenes=True, seed=1),
+                    scene_cfg).run(30, 3)
+    two = sim.rollouts()
+    assert len(two[1].scenes) == len(one.scenes) == 3
+    for a, b in zip(one.scenes, two[1].scenes):
+        torch.testing.assert_close(b.past, a.past, atol=1e-4, rtol=0)
+        assert torch.equal(b.edge_index, a.edge_index)
+    with pytest.raises(RuntimeError, match="replicas"):
+        sim.rollout()

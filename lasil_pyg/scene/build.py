@@ -56,7 +56,7 @@ def _frame_features(*, layout: FeatureLayout, past_w, past_mask, vtype, dest_w, 
 
 def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypoint_width,
                 light_state, cfg: SceneConfig, future_world=None, future_mask=None, agent=None,
-                generator: torch.Generator | None = None) -> Data:
+                generator=None, batch: Tensor | None = None) -> Data:
     """Build one scene graph from world-frame arrays (numpy or torch), vectorised over agents.
 
     Args:
@@ -71,7 +71,11 @@ def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypo
         future_world: [N, F, 2] targets (experts) or None (zeros, mask False).
         future_mask: [N, F] bool; default all True when ``future_world`` is given.
         agent: [N] vehicle indices (default ``arange(N)``).
-        generator: torch generator for the origin noise (on the inputs' device).
+        generator: torch generator for the origin noise (on the inputs' device), or, for
+            a scene of several independent groups (``batch``), a list of ``(generator, lo,
+            hi)``: rows ``lo:hi`` draw their noise from that group's generator.
+        batch: [N] long group of each agent (e.g. the simulator's replicas); agents of
+            different groups are never linked.
 
     Returns:
         ``Data`` with the attributes of :mod:`lasil_pyg.scene.layout`, float32, on the inputs'
@@ -126,10 +130,13 @@ def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypo
 
     origin = past_w[:, -1].clone()
     if cfg.origin_noise_std > 0 and n:
-        noise = torch.randn(n, 2, generator=generator, device=device, dtype=torch.float32)
+        groups = generator if isinstance(generator, list) else [(generator, 0, n)]
+        noise = torch.cat([torch.randn(hi - lo, 2, generator=g, device=device,
+                                       dtype=torch.float32) for g, lo, hi in groups])
         origin = origin + cfg.origin_noise_std * noise.to(f64)
     heading = _headings(origin, dest_w, past_w, pmask)
-    edge_index = _graph.neighbour_graph(origin, cfg.radius, cfg.max_neighbors, cfg.self_loop)
+    edge_index = _graph.neighbour_graph(origin, cfg.radius, cfg.max_neighbors, cfg.self_loop,
+                                        batch=batch)
     feats = _frame_features(layout=cfg.layout, past_w=past_w, past_mask=pmask, vtype=vt,
                             dest_w=dest_w, wp_w=wp_w, wp_width=wp_width,
                             light6=light_block(light), fut_w=fut_w, fut_mask=fmask,

@@ -1,7 +1,9 @@
 """Several closed-loop rollouts stepped together, with ONE policy forward per step.
 
-The evaluation runs ``n_rollouts`` independent rollouts of the same scene (different seeds),
-and training rolls out several starts per refill. Each :class:`Simulator` keeps its own state
+Training rolls out several starts (of any periods) per refill. Rollouts of the SAME start
+with different seeds (the evaluation's ``n_rollouts`` per scene) are cheaper still as
+replicas of one simulator state (:meth:`Simulator.run_replicas`: one scene graph,
+projection and LQR per step as well). Here each :class:`Simulator` keeps its own state
 and random generator; at every step the scenes of all unfinished simulators are joined into
 one disjoint :class:`torch_geometric.data.Batch`, the policy network runs once on it, and each
 simulator gets its slice of the output back. Sampling draws from each simulator's own

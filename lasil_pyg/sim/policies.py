@@ -39,6 +39,11 @@ class Observation:
         speed: [N] current speed (m/s): the last displacement over ``dt`` where two past
             positions exist, else the recorded speed at entry (a freshly entered vehicle
             has no history but did have a speed); None if unknown.
+        batch: [N] long, ascending: the replica of each agent when the simulator steps
+            several independent replicas of an episode together
+            (:meth:`~lasil_pyg.sim.simulator.Simulator.run_replicas`); None for one.
+        generators: with ``batch``, one seeded generator per replica; a stochastic policy
+            draws replica ``r``'s numbers from ``generators[r]`` (:meth:`groups`).
     """
 
     step: int
@@ -54,6 +59,8 @@ class Observation:
     sample: bool = True
     generator: torch.Generator | None = None
     speed: torch.Tensor | None = None
+    batch: torch.Tensor | None = None
+    generators: list | None = None
     _scene: Any = field(default=None, repr=False)
     _scene_cfg: Any = field(default=None, repr=False)
 
@@ -64,6 +71,19 @@ class Observation:
     @property
     def device(self) -> torch.device:
         return self.past_world.device
+
+    def groups(self) -> list[tuple[torch.Generator | None, int, int]]:
+        """``(generator, lo, hi)`` per replica with agents here: rows ``lo:hi`` belong to
+        the replica that draws from ``generator`` (one group for a one-replica episode)."""
+        if self.batch is None:
+            return [(self.generator, 0, self.n)]
+        counts = torch.bincount(self.batch, minlength=len(self.generators)).tolist()
+        out, lo = [], 0
+        for gen, c in zip(self.generators, counts):
+            if c:
+                out.append((gen, lo, lo + c))
+            lo += c
+        return out
 
     @property
     def current(self) -> torch.Tensor:
@@ -85,7 +105,8 @@ class Observation:
                 self._scene = build_scene(
                     self.past_world, self.past_mask, self.vtype, self.dest, self.waypoints,
                     self.waypoint_width, self.light, cfg, agent=self.agents,
-                    generator=self.generator)
+                    generator=self.generator if self.batch is None else self.groups(),
+                    batch=self.batch)
             self._scene_cfg = cfg
         return self._scene
 
@@ -109,6 +130,18 @@ class Policy(Protocol):
     postprocess: bool
 
     def plan(self, obs: Observation) -> torch.Tensor: ...
+
+
+def sample_plans(net_cls, mean: torch.Tensor, scale_tril: torch.Tensor, obs: Observation,
+                 generator: torch.Generator | None = None) -> torch.Tensor:
+    """One sampled future per agent, [N, F, 2], from ``net_cls.sample`` (the network class's
+    Gaussian sampler): drawn from ``generator`` when given, else from each replica's own
+    generator (:meth:`Observation.groups`), so a replica draws what it would draw alone."""
+    if generator is not None or obs.batch is None:
+        gen = generator if generator is not None else obs.generator
+        return net_cls.sample(mean, scale_tril, 1, gen)[0]
+    return torch.cat([net_cls.sample(mean[lo:hi], scale_tril[lo:hi], 1, g)[0]
+                      for g, lo, hi in obs.groups()])
 
 
 class LearnedPolicy:
@@ -140,13 +173,10 @@ class LearnedPolicy:
         data = obs.scene(self.scene_cfg)
         data_dev = data.to(self.device) if obs.device != self.device else data
         sample = obs.sample if self.sample is None else self.sample
-        gen = self.generator if self.generator is not None else obs.generator
         with torch.inference_mode():
             mean, scale_tril = self.policy(data_dev)
-            if sample:
-                xy = type(self.policy).sample(mean, scale_tril, 1, gen)[0]
-            else:
-                xy = mean
+            xy = (sample_plans(type(self.policy), mean, scale_tril, obs, self.generator)
+                  if sample else mean)
             world = frame_to_world(xy, data_dev.origin, data_dev.heading)
         # Leave inference mode: the simulator writes the result into its state.
         return world.clone().to(obs.device)

@@ -30,6 +30,13 @@ One :meth:`Simulator.run` step at period step ``s``, for all active vehicles at 
    :meth:`~lasil_pyg.scene.gathers.RouteArrays.advance`), stuck and off-road bookkeeping.
 
 No per-vehicle Python loop runs inside a step.
+
+**Replicas.** :meth:`Simulator.run_replicas` (and ``reset(..., seeds=[...])``) runs one
+independent copy of the episode per seed in this one state: the window's vehicles are tiled
+once per replica, each step builds ONE scene graph of all replicas (no edge between two
+replicas), runs the policy, the projection and the LQR once, and each replica draws its
+random numbers from its own generator in the order a one-replica run of its seed does. This
+is how the evaluation runs its ``n_rollouts`` rollouts of a scene.
 """
 
 from __future__ import annotations
@@ -55,6 +62,8 @@ from lasil_pyg.sim_config import SimConfig
 REASONS = ("not_removed", "goal", "end_of_route", "end_of_log")
 """Removal reason codes: ``Rollout.removal_code`` indexes this tuple."""
 STAGES = ("scene", "neighbours", "policy", "projection", "lqr", "bookkeeping")
+COUNTERS = ("entries", "initial", "nan_guard", "stuck", "offroad", "agent_steps")
+"""Event counts of a rollout (``Rollout.counters``), per replica."""
 
 
 @dataclass
@@ -181,6 +190,17 @@ def _rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def _split_scenes(recorded: list, n_replicas: int) -> list[list]:
+    """Per replica, the recorded ``(scene, replica of each node)`` pairs of a multi-replica
+    episode cut into that replica's own scenes (no edge joins two replicas), skipping steps
+    where the replica had nobody active, as its one-replica run records them."""
+    out: list[list] = [[] for _ in range(n_replicas)]
+    for scene, batch in recorded:
+        for r in torch.unique(batch).tolist():
+            out[r].append(scene.subgraph(batch == r))
+    return out
+
+
 @contextlib.contextmanager
 def _time_neighbours():
     """Measure the time spent in ``lasil_pyg.scene.graph.neighbour_graph`` (the neighbour
@@ -254,6 +274,8 @@ class Simulator:
         self.n_past = int(self.scene_cfg.n_past)
         self.n_wp = int(self.scene_cfg.n_waypoints)
         self._lights = LightArrays.of(period.lights, self.device)
+        self._gens: list[torch.Generator] = []  # one per replica, seeded by reset()
+        self._gen: torch.Generator | None = None
 
     # ----------------------------------------------------------------- helpers
     @property
@@ -267,8 +289,12 @@ class Simulator:
         light_state`, as :meth:`LightSchedule.state`)."""
         return self._lights.state(edge, t)
 
-    def _setup(self, start: int, n_steps: int) -> None:
-        """Gather the window's vehicles and their route arrays onto the device."""
+    def _setup(self, start: int, n_steps: int, n_replicas: int = 1) -> None:
+        """Gather the window's vehicles and their route arrays onto the device.
+
+        With ``n_replicas`` R > 1 every per-vehicle state tensor holds R copies of the window
+        (slot ``r * V_w + i`` = vehicle ``i`` in replica ``r``); the route arrays are stored
+        once and addressed through ``self._row`` (slot -> route row)."""
         p, dev = self.period, self.device
         pt = period_tensors(p)
         end = start + n_steps
@@ -280,17 +306,27 @@ class Simulator:
         # Recorded history up to each vehicle's entry step (masked where not recorded).
         past, past_mask, _, _ = pt.window(veh_t, enter, self.n_past, 0)
         here = pt.table[:, 0].index_select(0, veh_t) + enter
-        self.agents = veh_t.to(dev)
-        self.enter_step = enter.to(dev)
-        self.vtype = pt.vtype[veh_t].to(dev)
-        self.dest = pt.destination(veh_t).to(dev)
-        self.hist = past.to(dev)
-        self.hist_mask = past_mask.to(dev)
-        self.prog = pt.prog[here].long().to(dev)
-        self.entry_speed = pt.speed[here].to(dev)
-        # Compact route arrays of the window vehicles (slot i = row i).
+        r = int(n_replicas)
+
+        def tile(t: torch.Tensor) -> torch.Tensor:
+            t = t.to(dev)
+            return t if r == 1 else t.repeat(r, *([1] * (t.dim() - 1)))
+
+        self.agents = tile(veh_t)
+        self.enter_step = tile(enter)
+        self.vtype = tile(pt.vtype[veh_t])
+        self.dest = tile(pt.destination(veh_t))
+        self.hist = tile(past)
+        self.hist_mask = tile(past_mask)
+        self.prog = tile(pt.prog[here].long())
+        self.entry_speed = tile(pt.speed[here])
+        # Compact route arrays of the window vehicles (vehicle i = row i), once for all
+        # replicas; slot -> row and slot -> replica maps.
         self.routes = pt.routes.select(veh_t).to(dev)
-        v = len(veh)
+        self._row = tile(torch.arange(len(veh)))
+        self.replica = torch.arange(r, device=dev).repeat_interleave(len(veh))
+        self.n_replicas = r
+        v = len(veh) * r
         self.state = torch.zeros(v, dtype=torch.int8, device=dev)  # 0 pending 1 active 2 gone
         self.still_s = torch.zeros(v, dtype=torch.float32, device=dev)
 
@@ -305,20 +341,20 @@ class Simulator:
 
         Returns ``xy [N, W, 2]``, ``width [N, W]``, ``edge [N]`` (edge at the progress).
         """
-        return self.routes.waypoints(idx, self.prog[idx], self.n_wp, self.wp_step)
+        return self.routes.waypoints(self._row[idx], self.prog[idx], self.n_wp, self.wp_step)
 
     def _update_progress(self, idx: torch.Tensor, pos: torch.Tensor, moved: torch.Tensor
                          ) -> None:
         """Advance the route progress of slots ``idx`` [N] to their new positions ``pos``
         (``moved`` [N] = distance driven this step, m) by the rule that made the cache's
         ``prog`` (:meth:`~lasil_pyg.scene.gathers.RouteArrays.advance`)."""
-        self.prog[idx] = self.routes.advance(idx, self.prog[idx], pos, moved,
+        self.prog[idx] = self.routes.advance(self._row[idx], self.prog[idx], pos, moved,
                                              float(self.period.route_ds),
                                              int(self.cfg.progress_window))
 
     def _past_route_end(self, idx: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
         """[N] bool: progress at the last route point and past it along the final direction."""
-        return self.routes.past_end(idx, self.prog[idx], pos)
+        return self.routes.past_end(self._row[idx], self.prog[idx], pos)
 
     def corridor(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Route corridor of window slots ``idx`` [N] around their route progress.
@@ -333,25 +369,40 @@ class Simulator:
         back = int(math.ceil(cfg.corridor_back_m / ds / step))
         ahead = int(math.ceil(cfg.corridor_ahead_m / ds / step))
         k = torch.arange(-back, ahead + 1, device=idx.device) * step
-        return self.routes.points(idx, self.prog[idx], k)
+        return self.routes.points(self._row[idx], self.prog[idx], k)
 
     # --------------------------------------------------------------------- run
-    def reset(self, start_step: int, n_steps: int) -> SimState:
+    def reset(self, start_step: int, n_steps: int, seeds: list[int] | None = None
+              ) -> SimState:
         """Start an episode of at most ``n_steps`` steps from period step ``start_step``.
 
         Vehicles recorded at ``start_step`` start from their recorded state; the returned
         :class:`SimState` holds the observation of the active vehicles for the policy.
+
+        ``seeds``: run one independent **replica** of the episode per seed, all in this one
+        state (default: one replica seeded with ``SimConfig.seed``). Replica ``r`` holds
+        slots ``r * V_w .. (r + 1) * V_w - 1``; its vehicles never see another replica's
+        (the scene graph links only agents of the same replica) and it draws its random
+        numbers from its own generator, in the order a one-replica run of that seed draws
+        them, so it reproduces that run up to floating-point summation order.
         """
         if n_steps < 0 or start_step < 0:
             raise ValueError(f"Simulator.run: start_step {start_step} and n_steps {n_steps} "
                              f"must be >= 0")
+        seeds = [int(self.cfg.seed)] if seeds is None else [int(x) for x in seeds]
+        if not seeds:
+            raise ValueError("Simulator.reset: seeds must name at least one replica")
         dev = self.device
-        self._setup(start_step, n_steps)
-        v = len(self.veh_np)
+        self._setup(start_step, n_steps, len(seeds))
+        v = len(self.veh_np) * len(seeds)
         T = n_steps + 1
         self._start, self._n_steps, self._k = int(start_step), int(n_steps), 0
-        self._gen = torch.Generator(device=dev)
-        self._gen.manual_seed(int(self.cfg.seed))
+        self._gens = []
+        for seed in seeds:
+            gen = torch.Generator(device=dev)
+            gen.manual_seed(seed)
+            self._gens.append(gen)
+        self._gen = self._gens[0]
         self._pos_out = torch.full((T, v, 2), float("nan"), device=dev)
         self._act_out = torch.zeros(T, v, dtype=torch.bool, device=dev)
         self._removal_step = torch.full((v,), -1, dtype=torch.long, device=dev)
@@ -359,11 +410,11 @@ class Simulator:
         self._stuck_any = torch.zeros(v, dtype=torch.bool, device=dev)
         self._off_any = torch.zeros(v, dtype=torch.bool, device=dev)
         self._off_step = torch.zeros(v, dtype=torch.bool, device=dev)
-        self._counters = {"entries": 0, "initial": 0, "nan_guard": 0, "stuck": 0, "offroad": 0,
-                          "agent_steps": 0}
+        self._counters = {k: [0] * len(seeds) for k in COUNTERS}
         self._scenes: list = []
         self._memory: list = []
         self._cross: list[torch.Tensor] = []
+        self._cross_slot: list[torch.Tensor] = []
         self._timer = _Timer(dev)
         return self._arrive(0)
 
@@ -388,32 +439,63 @@ class Simulator:
         return self._arrive(self._k)
 
     def rollout(self) -> Rollout:
-        """The :class:`Rollout` of the episode since :meth:`reset` (steps simulated so far)."""
+        """The :class:`Rollout` of the episode since :meth:`reset` (steps simulated so far);
+        with several replicas use :meth:`rollouts`."""
+        if self.n_replicas != 1:
+            raise RuntimeError(f"Simulator.rollout: the episode has {self.n_replicas} "
+                               f"replicas; use rollouts()")
+        return self.rollouts()[0]
+
+    def rollouts(self) -> list[Rollout]:
+        """One :class:`Rollout` per replica of the episode since :meth:`reset`.
+
+        The stage timings of a multi-replica episode are shared: each replica's
+        ``timings`` are the episode's divided by the number of replicas (its share of the
+        wall time)."""
         T = self._k + 1
-        cfg = self.cfg
+        cfg, R, V = self.cfg, self.n_replicas, len(self.veh_np)
         if cfg.memory_every:
             self._memory.append((int(self._start + self._k), round(_rss_mb(), 1)))
-        enter = self.enter_step.cpu().numpy()
         end = self._start + self._k
-        return Rollout(
-            start_step=int(self._start),
-            steps=np.arange(self._start, self._start + T, dtype=np.int64),
-            agents=self.veh_np.copy(),
-            pos=self._pos_out[:T].cpu().numpy(),
-            active=self._act_out[:T].cpu().numpy(),
-            removal_step=self._removal_step.cpu().numpy(),
-            removal_code=self._removal_code.cpu().numpy(),
-            entry_step=np.where(enter <= end, enter, -1),
-            stuck=self._stuck_any.cpu().numpy(),
-            offroad=self._off_any.cpu().numpy(),
-            counters=dict(self._counters),
-            timings=dict(self._timer.total),
-            memory_mb=list(self._memory),
-            scenes=self._scenes,
-            dt=float(self.period.dt),
-            cross_track=(torch.cat(self._cross).cpu().numpy() if self._cross
-                         else np.zeros(0, np.float32)),
-        )
+        pos = self._pos_out[:T].cpu().numpy()
+        act = self._act_out[:T].cpu().numpy()
+        enter = self.enter_step.cpu().numpy()
+        rstep, rcode = self._removal_step.cpu().numpy(), self._removal_code.cpu().numpy()
+        stuck, off = self._stuck_any.cpu().numpy(), self._off_any.cpu().numpy()
+        cross = torch.cat(self._cross).cpu().numpy() if self._cross else np.zeros(0, np.float32)
+        if R > 1 and self._cross:
+            cross_rep = self.replica[torch.cat(self._cross_slot)].cpu().numpy()
+        scenes = self._scenes if R == 1 else _split_scenes(self._scenes, R)
+        out = []
+        for r in range(R):
+            sl = slice(r * V, (r + 1) * V)
+            out.append(Rollout(
+                start_step=int(self._start),
+                steps=np.arange(self._start, self._start + T, dtype=np.int64),
+                agents=self.veh_np.copy(),
+                pos=np.ascontiguousarray(pos[:, sl]),
+                active=np.ascontiguousarray(act[:, sl]),
+                removal_step=rstep[sl], removal_code=rcode[sl],
+                entry_step=np.where(enter[sl] <= end, enter[sl], -1),
+                stuck=stuck[sl], offroad=off[sl],
+                counters={k: v[r] for k, v in self._counters.items()},
+                timings={k: v / R for k, v in self._timer.total.items()},
+                memory_mb=list(self._memory),
+                scenes=scenes[r] if R > 1 else scenes,
+                dt=float(self.period.dt),
+                cross_track=cross if R == 1 or not self._cross else cross[cross_rep == r],
+            ))
+        return out
+
+    def _count(self, name: str, slots: torch.Tensor) -> None:
+        """Add one event per slot in ``slots`` [n] to counter ``name`` of its replica."""
+        c = self._counters[name]
+        if self.n_replicas == 1:
+            c[0] += int(slots.numel())
+        elif slots.numel():
+            per = torch.bincount(self.replica[slots], minlength=self.n_replicas).tolist()
+            for r, n in enumerate(per):
+                c[r] += n
 
     def run(self, start_step: int, n_steps: int, progress: bool = False,
             callback: Callable[[int, Simulator], None] | None = None) -> Rollout:
@@ -422,7 +504,21 @@ class Simulator:
 
         ``callback(step, simulator)`` (optional) runs after each step, e.g. for a live view.
         """
-        state = self.reset(start_step, n_steps)
+        self._run(start_step, n_steps, None, progress, callback)
+        return self.rollout()
+
+    def run_replicas(self, start_step: int, n_steps: int, seeds: list[int],
+                     progress: bool = False) -> list[Rollout]:
+        """:meth:`run` once per seed, all replicas stepped together as one batch (one scene
+        graph, one policy forward, one projection and LQR call per step; see :meth:`reset`).
+        Returns one :class:`Rollout` per seed, as one :meth:`run` with ``SimConfig.seed`` =
+        that seed returns it (up to floating-point summation order)."""
+        self._run(start_step, n_steps, seeds, progress, None)
+        return self.rollouts()
+
+    def _run(self, start_step: int, n_steps: int, seeds: list[int] | None, progress: bool,
+             callback: Callable[[int, Simulator], None] | None) -> None:
+        state = self.reset(start_step, n_steps, seeds)
         bar = None
         if progress:
             from tqdm import tqdm
@@ -441,19 +537,17 @@ class Simulator:
             self._timer.lap("bookkeeping")
         if bar is not None:
             bar.close()
-        return self.rollout()
 
     def _arrive(self, k: int) -> SimState:
         """Entries, recording and exits at episode step ``k``; the state there."""
         cfg, dev = self.cfg, self.device
         s = self._start + k
-        counters = self._counters
         # 1. entries
         entering = (self.state == 0) & (self.enter_step == s)
         n_enter = int(entering.sum())
         if n_enter:
             self.state[entering] = 1
-            counters["initial" if k == 0 else "entries"] += n_enter
+            self._count("initial" if k == 0 else "entries", torch.nonzero(entering).squeeze(1))
         active = self.state == 1
         # 2. record
         cur = self.hist[:, -1]
@@ -482,16 +576,16 @@ class Simulator:
                 idx = idx[~done]
         self._timer.lap("bookkeeping")
         over = k >= self._n_steps
-        obs = self.observe(idx, s, self._gen) if (idx.numel() and not over) else None
+        obs = self.observe(idx, s) if (idx.numel() and not over) else None
         return SimState(step=int(s), slots=idx, obs=obs, entered=entering, exited=exited,
                         done=bool(over), position=self._pos_out[k],
                         offroad=None if self.surface is None else self._off_step.clone(),
                         info={"active": int(idx.numel()), "entered": n_enter,
                               "exited": int(exited.sum())})
 
-    def observe(self, idx: torch.Tensor, s: int, gen: torch.Generator | None = None
-                ) -> Observation:
-        """Observation of window slots ``idx`` [N] at period step ``s``."""
+    def observe(self, idx: torch.Tensor, s: int) -> Observation:
+        """Observation of window slots ``idx`` [N] (ascending) at period step ``s``, with the
+        replicas' generators (and, for several replicas, each agent's replica)."""
         wp, width, edge = self.waypoints(idx)
         past, mask = self.hist[idx], self.hist_mask[idx]
         has_prev = mask[:, -2]
@@ -501,12 +595,14 @@ class Simulator:
             step=int(s), agents=self.agents[idx], past_world=past, past_mask=mask,
             vtype=self.vtype[idx], dest=self.dest[idx],
             waypoints=wp, waypoint_width=width, light=self.light_state(edge, s * self.period.dt),
-            dt=float(self.period.dt), sample=self.cfg.sample, generator=gen, speed=speed)
+            dt=float(self.period.dt), sample=self.cfg.sample, generator=self._gen, speed=speed,
+            **({} if self.n_replicas == 1 else
+               {"batch": self.replica[idx], "generators": self._gens}))
 
     def _move(self, idx: torch.Tensor, s: int, obs: Observation,
               plan: torch.Tensor | None) -> None:
         """Plan (unless given), guard, post-process and move the active slots ``idx``."""
-        cfg, dt, timer, counters = self.cfg, float(self.period.dt), self._timer, self._counters
+        cfg, dt, timer = self.cfg, float(self.period.dt), self._timer
         post = bool(getattr(self.policy, "postprocess", True))
         cur = obs.current
         timer.lap("bookkeeping")
@@ -549,32 +645,38 @@ class Simulator:
             bad2 = torch.zeros(new.shape[0], dtype=torch.bool, device=new.device)
         if bool(bad2.any()):  # e.g. the surface or a non-finite velocity produced NaN
             new = torch.where(bad2[:, None], cur, new)
-            n_bad += int((bad2 & ~bad).sum())
-        counters["nan_guard"] += n_bad
-        counters["agent_steps"] += int(idx.numel())
+            bad = bad | bad2
+            n_bad = 1
+        if n_bad:
+            self._count("nan_guard", idx[bad])
+        self._count("agent_steps", idx)
         # move: shift the history, append the new position
         self.hist[idx] = torch.cat([self.hist[idx, 1:], new[:, None]], dim=1)
         self.hist_mask[idx] = torch.cat(
             [self.hist_mask[idx, 1:], torch.ones_like(self.hist_mask[idx, :1])], dim=1)
         moved = (new - cur).norm(dim=1)
         self._update_progress(idx, new, moved)
-        self._cross.append((new - self.routes.point_at(idx, self.prog[idx])).norm(dim=1))
+        self._cross.append(
+            (new - self.routes.point_at(self._row[idx], self.prog[idx])).norm(dim=1))
+        if self.n_replicas > 1:
+            self._cross_slot.append(idx)
         speed = moved / dt
         still = torch.where(speed < cfg.stuck_speed, self.still_s[idx] + dt,
                             torch.zeros_like(speed))
         self.still_s[idx] = still
         is_stuck = still >= cfg.stuck_after_s - 1e-6
-        counters["stuck"] += int(is_stuck.sum())
+        self._count("stuck", idx[is_stuck])
         self._stuck_any[idx] |= is_stuck
         if self.surface is not None:
             d = self.surface.distance_to_road(new.detach().cpu().numpy())
             off = torch.as_tensor(np.asarray(d) > cfg.offroad_distance, device=self.device)
-            counters["offroad"] += int(off.sum())
+            self._count("offroad", idx[off])
             self._off_any[idx] |= off
             self._off_step[idx] = off
         if cfg.record_scenes and obs.has_scene:
             with torch.inference_mode(False):
-                self._scenes.append(obs._scene.clone().to("cpu"))
+                scene = obs._scene.clone().to("cpu")
+                self._scenes.append(scene if self.n_replicas == 1 else (scene, obs.batch.cpu()))
         timer.lap("bookkeeping")
 
 
