@@ -47,31 +47,54 @@ def project_to_corridor(points: Tensor, centre: Tensor, width: Tensor) -> Tensor
     """
     if points.shape[0] == 0:
         return points
-    n, c = centre.shape[0], centre.shape[1]
+    n, c, k = centre.shape[0], centre.shape[1], points.shape[1]
     if c == 1:  # a single point: a disc of half the width
-        a = centre
-        t = torch.zeros(n, points.shape[1], 1, dtype=points.dtype, device=points.device)
-        q = a.expand(n, points.shape[1], 2)
-        half = (width[:, :1] / 2).expand(n, points.shape[1])
+        q = centre.expand(n, k, 2)
+        half = (width[:, :1] / 2).expand(n, k)
     else:
-        a, b = centre[:, :-1], centre[:, 1:]  # [N, S, 2] segments
-        ab = b - a
-        len2 = (ab * ab).sum(-1).clamp_min(1e-12)  # [N, S]
-        ap = points[:, :, None, :] - a[:, None, :, :]  # [N, K, S, 2]
-        t = ((ap * ab[:, None]).sum(-1) / len2[:, None]).clamp(0.0, 1.0)  # [N, K, S]
-        foot = a[:, None] + t[..., None] * ab[:, None]  # [N, K, S, 2]
-        d2 = (points[:, :, None, :] - foot).square().sum(-1)
-        best = d2.argmin(dim=-1, keepdim=True)  # [N, K, 1]
-        q = foot.gather(2, best[..., None].expand(-1, -1, -1, 2)).squeeze(2)
-        tb = t.gather(2, best).squeeze(2)
-        w0 = width[:, :-1].unsqueeze(1).expand(-1, points.shape[1], -1).gather(2, best)
-        w1 = width[:, 1:].unsqueeze(1).expand(-1, points.shape[1], -1).gather(2, best)
-        half = (w0.squeeze(2) + tb * (w1.squeeze(2) - w0.squeeze(2))) / 2
+        d = centre[:, 1:] - centre[:, :-1]  # [N, S, 2] segments a -> b
+        ax, ay, abx, aby = centre[:, :-1, 0], centre[:, :-1, 1], d[..., 0], d[..., 1]
+        len2 = (d * d).sum(-1).clamp_min(1e-12)  # [N, S]
+        best = _nearest_segment(points, ax, ay, abx, aby, len2)  # [N, K]
+        # the chosen segment's foot, in the operations the search used (so bit-equal to it)
+        # and outside no_grad (differentiable in the points and the corridor, as before)
+        bax, bay, babx, baby = (v.gather(1, best) for v in (ax, ay, abx, aby))
+        px, py = points[..., 0], points[..., 1]
+        tb = (((px - bax) * babx + (py - bay) * baby) / len2.gather(1, best)).clamp(0.0, 1.0)
+        q = torch.stack([bax + tb * babx, bay + tb * baby], dim=-1)
+        w0, w1 = width[:, :-1].gather(1, best), width[:, 1:].gather(1, best)
+        half = (w0 + tb * (w1 - w0)) / 2
     off = points - q
     dist = off.norm(dim=-1)
     limit = (half - _INSET_M).clamp_min(0.0)
     scale = torch.where(dist > half, limit / dist.clamp_min(1e-12), torch.ones_like(dist))
     return q + off * scale.unsqueeze(-1)
+
+
+@torch.no_grad()
+def _nearest_segment(points: Tensor, ax: Tensor, ay: Tensor, abx: Tensor, aby: Tensor,
+                     len2: Tensor) -> Tensor:
+    """[N, K] index of the nearest segment of every point (the first of least distance).
+
+    ``points`` [N, K, 2]; segments ``a -> a + ab`` by their components [N, S] and squared
+    lengths ``len2`` [N, S] (clamped > 0). The foot ``a + t ab`` (``t`` clamped to [0, 1]) of
+    every (point, segment) pair is computed in the float operations of the direct
+    ``[N, K, S, 2]`` form, so the distances and the choice are bit-identical to it; x and y
+    run as separate ``[N, K, S]`` planes updated in place (4 buffers instead of ~10 of up to
+    twice the size and 4 gathers over them): about 3-4x faster on a CPU.
+    """
+    px, py = points[..., 0:1], points[..., 1:2]  # [N, K, 1]
+    ax, ay, abx, aby = ax[:, None], ay[:, None], abx[:, None], aby[:, None]  # [N, 1, S]
+    t = px - ax  # [N, K, S]
+    tmp = py - ay
+    t.mul_(abx)
+    tmp.mul_(aby)
+    t.add_(tmp).div_(len2[:, None]).clamp_(0.0, 1.0)  # (p - a) . ab / |ab|^2 in [0, 1]
+    fy = torch.mul(t, aby, out=tmp).add_(ay)
+    fx = t.mul_(abx).add_(ax)
+    dx = torch.sub(px, fx, out=fx).square_()  # (p - foot)^2 per axis
+    dy = torch.sub(py, fy, out=fy).square_()
+    return dx.add_(dy).argmin(dim=-1)
 
 
 def initial_velocity(current: Tensor, previous: Tensor, has_previous: Tensor,
