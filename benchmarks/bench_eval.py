@@ -1,13 +1,22 @@
-"""Evaluation speed: the short-term protocol of a learned method (batched and one rollout at a
-time) next to the SUMO baseline's, measured in one run on the same scenes.
+"""Evaluation speed: the short-term protocol of a learned method next to the SUMO baseline's,
+measured in one run on the same scenes.
+
+The learned method runs three ways: as replicas of one simulator state (the default in
+``evaluate``: one scene graph, policy forward, projection and LQR per step for all rollouts of
+a scene, :meth:`~lasil_pyg.sim.simulator.Simulator.run_replicas`), as separate simulators
+with one joint policy forward per step (:func:`lasil_pyg.sim.batched.run_batched`), and one
+rollout at a time.
 
 Usage::
 
     python benchmarks/bench_eval.py --cache data/bench_cache \\
         --ckpt runs/demo_lasil/checkpoints/last.ckpt --scenes 8 --rollouts 20
 
-Prints the wall time of each and the ratios; one torch thread (as ``lasil-pyg evaluate``).
-SUMO is calibrated on the cache's training periods first (not timed).
+Prints the wall time and process CPU time of each, the ratios to SUMO and the load average;
+one torch thread (as ``lasil-pyg evaluate``). SUMO is calibrated on the cache's training
+periods first (not timed). ``--skip-one-at-a-time`` drops the slowest variant.
+``--long-seconds S`` also times the long-term protocol (one S-second rollout per test
+period, metrics included) of SUMO and the learned method (800 = the paper's protocol).
 """
 
 from __future__ import annotations
@@ -26,7 +35,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rollouts", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="bench_eval_out", help="calibration output folder")
+    ap.add_argument("--skip-one-at-a-time", action="store_true")
+    ap.add_argument("--long-seconds", type=float, default=0.0,
+                    help="also time the long-term protocol with rollouts this long (0: no)")
     a = ap.parse_args(argv)
+    import os
+
     import torch
 
     torch.set_num_threads(1)
@@ -39,21 +53,62 @@ def main(argv: list[str] | None = None) -> int:
     net = RoadNetwork.load(cache.network_path)
     cfg = ev.EvalConfig(n_scenes=a.scenes, n_rollouts=a.rollouts)
     learned = ev.learned_method(a.ckpt, net)
+    separate = _separate_simulators(learned)
     cal = calibrate_cache(cache, Path(a.out))
     sumo = ev.sumo_method(net, cache.network_path, cal)
+    runs = [("SUMO", sumo, cfg), ("learned, replicas", learned, cfg),
+            ("learned, separate sims", separate, cfg)]
+    if not a.skip_one_at_a_time:
+        runs.append(("learned, one at a time", learned, replace(cfg, batched=False)))
     times = {}
-    for name, fn, c in (("SUMO", sumo, cfg), ("learned, batched", learned, cfg),
-                        ("learned, one at a time", learned, replace(cfg, batched=False))):
-        t0 = time.perf_counter()
+    print(f"load average before: {os.getloadavg()[0]:.2f}", flush=True)
+    for name, fn, c in runs:
+        t0, c0 = time.perf_counter(), time.process_time()
         ev.evaluate_short(cache, fn, c, a.seed, net, log=None)
-        times[name] = time.perf_counter() - t0
-        print(f"{name:>24}: {times[name]:7.1f} s  ({a.scenes} scenes x {a.rollouts} rollouts "
-              f"of {cfg.short_s:g} s)", flush=True)
-    s = times["SUMO"]
-    print(f"learned batched / SUMO: {times['learned, batched'] / s:.2f}x the time; "
-          f"one at a time / SUMO: {times['learned, one at a time'] / s:.2f}x; batching "
-          f"speed-up {times['learned, one at a time'] / times['learned, batched']:.2f}x")
+        times[name] = (time.perf_counter() - t0, time.process_time() - c0)
+        print(f"{name:>24}: {times[name][0]:7.1f} s wall, {times[name][1]:7.1f} s CPU "
+              f"({a.scenes} scenes x {a.rollouts} rollouts of {cfg.short_s:g} s; load "
+              f"{os.getloadavg()[0]:.2f})", flush=True)
+    _ratios(times, "SUMO")
+    if a.long_seconds > 0:
+        lcfg = replace(cfg, long_s=float(a.long_seconds))
+        long_times = {}
+        for name, fn in (("SUMO, long term", sumo), ("learned, long term", learned)):
+            t0, c0 = time.perf_counter(), time.process_time()
+            ev.evaluate_long(cache, fn, lcfg, a.seed, net, ev.MethodResult(), log=None)
+            long_times[name] = (time.perf_counter() - t0, time.process_time() - c0)
+            print(f"{name:>24}: {long_times[name][0]:7.1f} s wall, {long_times[name][1]:7.1f} "
+                  f"s CPU (one {a.long_seconds:g} s rollout per test period; load "
+                  f"{os.getloadavg()[0]:.2f})", flush=True)
+        _ratios(long_times, "SUMO, long term")
     return 0
+
+
+def _ratios(times: dict, base: str) -> None:
+    w, c = times[base]
+    for name, (tw, tc) in times.items():
+        if name != base:
+            print(f"{name} / {base}: {tw / w:.2f}x the wall time, {tc / c:.2f}x the CPU time")
+
+
+def _separate_simulators(learned):
+    """The learned method with ``many`` = one simulator per seed stepped by ``run_batched``
+    (one joint policy forward per step; scene, projection and LQR per simulator)."""
+    from lasil_pyg.sim.batched import run_batched
+    from lasil_pyg.sim.simulator import Simulator
+
+    policy, net, sim_cfg = learned.parts
+
+    def many(period, start_step, n_steps, seeds):
+        sims = [Simulator(period, net, policy, replace(sim_cfg, seed=int(s)), policy.scene_cfg)
+                for s in seeds]
+        return run_batched(sims, policy, start_step, n_steps)
+
+    def rollout(period, start_step, n_steps, seed):
+        return learned(period, start_step, n_steps, seed)
+
+    rollout.many = many
+    return rollout
 
 
 if __name__ == "__main__":

@@ -110,7 +110,8 @@ def policy_method(policy, net, sim_cfg) -> RolloutFn:
     ``sim_cfg`` (its seed replaced per rollout). The function has a ``many(period, start,
     n_steps, seeds)`` attribute that runs the rollouts of several seeds as replicas of one
     simulator state, one disjoint batch per step (:meth:`~lasil_pyg.sim.simulator.Simulator.
-    run_replicas`; same results as one at a time up to floating-point summation order)."""
+    run_replicas`; same results as one at a time up to floating-point summation order), and
+    ``parts`` = ``(policy, net, sim_cfg)``."""
     from lasil_pyg.sim.simulator import Simulator
 
     def rollout(period, start_step: int, n_steps: int, seed: int):
@@ -122,6 +123,7 @@ def policy_method(policy, net, sim_cfg) -> RolloutFn:
         return sim.run_replicas(start_step, n_steps, [int(s) for s in seeds])
 
     rollout.many = many
+    rollout.parts = (policy, net, sim_cfg)
     return rollout
 
 
