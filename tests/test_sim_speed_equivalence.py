@@ -92,3 +92,21 @@ def test_project_to_corridor_on_corridor_points_and_gradients():
     # (coordinates ~5 km in float32: the squared loss's gradients are ~1e4)
     torch.testing.assert_close(p1.grad, p2.grad, rtol=1e-4, atol=1e-3)
     torch.testing.assert_close(c1.grad, c2.grad, rtol=1e-4, atol=1e-3)
+
+
+def test_project_to_corridor_chunked_search_equal(monkeypatch):
+    """The nearest-segment search runs in agent chunks over reused buffers: any chunking
+    (here ~40 chunks, the last one short) gives the same result."""
+    from lasil_pyg.sim import postprocess
+
+    g = torch.Generator().manual_seed(5)
+    pts, centre, width = _random_corridors(g, 2)
+    want = _project_to_corridor_reference(pts, centre, width)
+    n, k, c = pts.shape[0], pts.shape[1], centre.shape[1]
+    monkeypatch.setattr(postprocess, "_CHUNK_ELEMENTS", max(1, (n // 40) * k * (c - 1)))
+    assert torch.equal(project_to_corridor(pts, centre, width), want)
+    with torch.inference_mode():  # the kept buffers work in and out of inference mode
+        assert torch.equal(project_to_corridor(pts, centre, width), want)
+    assert torch.equal(project_to_corridor(pts.double(), centre.double(), width.double()),
+                       _project_to_corridor_reference(pts.double(), centre.double(),
+                                                      width.double()))
