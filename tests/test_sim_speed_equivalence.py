@@ -110,3 +110,150 @@ def test_project_to_corridor_chunked_search_equal(monkeypatch):
     assert torch.equal(project_to_corridor(pts.double(), centre.double(), width.double()),
                        _project_to_corridor_reference(pts.double(), centre.double(),
                                                       width.double()))
+
+
+# ------------------------------------------------------------------ neighbour graph
+def _select_edges_reference(idx_t, dist_t, radius, max_neighbors, self_loop):
+    """neighbour_graph's edge selection from KD-tree candidates before issue 14 (torch)."""
+    n = idx_t.shape[0]
+    targets = torch.arange(n).unsqueeze(1).expand_as(idx_t)
+    keep = (idx_t >= 0) & (idx_t != targets) & (dist_t <= radius)
+    keep &= torch.cumsum(keep.long(), dim=1) <= int(max_neighbors)
+    src, dst = idx_t[keep], targets[keep]
+    if self_loop:
+        loops = torch.arange(n)
+        src = torch.cat([loops.unsqueeze(1), idx_t.masked_fill(~keep, -1)], dim=1)
+        dst = torch.cat([loops.unsqueeze(1), targets], dim=1)
+        m = src >= 0
+        src, dst = src[m], dst[m]
+    return torch.stack([src, dst]).long()
+
+
+def test_neighbour_graph_equal_to_torch_selection():
+    from lasil_pyg.scene import graph
+
+    if graph.torch_cluster is not None:
+        pytest.skip("torch_cluster installed: the KD-tree path does not run")
+    g = torch.Generator().manual_seed(1)
+    for trial in range(60):
+        n = int(torch.randint(0, 300, (1,), generator=g))
+        if trial % 3 == 0:  # a coarse grid: exact ties and coincident vehicles
+            origin = torch.randint(0, 8, (n, 2), generator=g).double() * 5.0
+        else:
+            origin = torch.rand(n, 2, generator=g, dtype=torch.float64) * 250.0
+        batch = (torch.sort(torch.randint(0, 3, (n,), generator=g)).values
+                 if trial % 4 == 0 else None)
+        radius = float(torch.rand(1, generator=g)) * 30.0
+        max_nb = int(torch.randint(0, 9, (1,), generator=g))
+        loop = bool(trial % 2)
+        i_np, d_np = graph._kdtree_candidates(
+            origin.numpy(), None if batch is None else batch.numpy(), max_nb + 1, radius)
+        want = _select_edges_reference(torch.from_numpy(i_np), torch.from_numpy(d_np),
+                                       radius, max_nb, loop)
+        got = graph.neighbour_graph(origin, radius, max_nb, loop, batch)
+        assert got.dtype == torch.long and torch.equal(got, want), trial
+
+
+# ------------------------------------------------------------------ frames
+def _world_to_frame_reference(xy, origin, heading):
+    xy, origin, heading = (torch.as_tensor(a) for a in (xy, origin, heading))
+    o, h = (origin, heading) if xy.dim() == 2 else (origin.unsqueeze(-2), heading.unsqueeze(-2))
+    d = xy - o
+    c, s = h[..., 0], h[..., 1]
+    return torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], dim=-1)
+
+
+def _frame_to_world_reference(xy, origin, heading):
+    xy, origin, heading = (torch.as_tensor(a) for a in (xy, origin, heading))
+    o, h = (origin, heading) if xy.dim() == 2 else (origin.unsqueeze(-2), heading.unsqueeze(-2))
+    c, s = h[..., 0], h[..., 1]
+    return torch.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]],
+                       dim=-1) + o
+
+
+@pytest.mark.parametrize("shape", [(40, 2), (40, 7, 2), (3, 40, 7, 2)])
+@pytest.mark.parametrize("dtypes", [(torch.float32,) * 2, (torch.float64,) * 2,
+                                    (torch.float32, torch.float64),
+                                    (torch.float64, torch.float32)])
+def test_frame_transforms_bit_equal(shape, dtypes):
+    from lasil_pyg.scene.frames import frame_to_world, world_to_frame
+
+    g = torch.Generator().manual_seed(2)
+    xy = torch.rand(*shape, generator=g, dtype=dtypes[0]) * 4000.0
+    origin = torch.rand(40, 2, generator=g, dtype=dtypes[1]) * 4000.0
+    a = torch.rand(40, generator=g, dtype=dtypes[1]) * 6.3
+    heading = torch.stack([a.cos(), a.sin()], -1)
+    for fn, ref in ((world_to_frame, _world_to_frame_reference),
+                    (frame_to_world, _frame_to_world_reference)):
+        want = ref(xy, origin, heading)
+        for got in (fn(xy, origin, heading), fn(xy.numpy(), origin.numpy(), heading.numpy())):
+            assert got.dtype == want.dtype and torch.equal(got, want)
+        with torch.inference_mode():
+            assert torch.equal(fn(xy, origin, heading), want)
+        # with autograd the plain expression runs (the in-place form has no backward)
+        x = xy.clone().requires_grad_(True)
+        out = fn(x, origin, heading)
+        assert torch.equal(out.detach(), want)
+        out.sum().backward()
+        assert x.grad is not None
+
+
+def _headings_reference(origin, dest, past, past_mask):
+    d = dest - origin
+    norm = d.norm(dim=-1, keepdim=True)
+    to_dest = d / norm.clamp_min(1e-9)
+    disp = past[:, -1:, :] - past[:, :-1, :]
+    dn = disp.norm(dim=-1)
+    ok = past_mask[:, :-1] & (dn >= 0.05)
+    rank = torch.where(ok, torch.arange(ok.shape[1]), -1)
+    best = rank.argmax(dim=1) if ok.shape[1] else torch.zeros(len(d), dtype=torch.long)
+    has = ok.any(dim=1, keepdim=True)
+    pick = disp[torch.arange(len(d)), best]
+    pick = pick / pick.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    unit_x = torch.zeros_like(d)
+    unit_x[:, 0] = 1.0
+    return torch.where(norm > 1.0, to_dest, torch.where(has, pick, unit_x))
+
+
+def test_headings_equal():
+    from lasil_pyg.scene.frames import _headings
+
+    g = torch.Generator().manual_seed(4)
+    for p in (2, 3, 10):
+        n = 300
+        past = torch.cumsum(torch.randn(n, p, 2, generator=g, dtype=torch.float64) * 0.05, 1)
+        mask = torch.rand(n, p, generator=g) > 0.3
+        mask[:, -1] = True
+        origin = past[:, -1]
+        dest = origin + torch.randn(n, 2, generator=g, dtype=torch.float64) * 1.2
+        assert torch.equal(_headings(origin, dest, past, mask),
+                           _headings_reference(origin, dest, past, mask))
+
+
+# ------------------------------------------------------------------ route progress
+def test_route_advance_equal_to_argmin_form():
+    import math
+
+    from lasil_pyg.scene.gathers import RouteArrays
+
+    g = torch.Generator().manual_seed(6)
+    lengths = torch.randint(1, 80, (200,), generator=g)
+    xy = torch.cumsum(torch.randn(int(lengths.sum()), 2, generator=g), 0)
+    start = torch.cumsum(lengths, 0) - lengths
+    routes = RouteArrays(xy, torch.ones(len(xy)), torch.zeros(len(xy), dtype=torch.long),
+                         start, lengths)
+    rows = torch.randint(0, 200, (500,), generator=g)
+    prog = (torch.rand(500, generator=g) * lengths[rows]).long()
+    pos = xy[start[rows] + prog] + torch.randn(500, 2, generator=g) * 3.0
+    moved = torch.rand(500, generator=g) * 8.0
+    pos[0] = float("nan")
+    got = routes.advance(rows, prog, pos, moved, 1.0, 20)
+    # the rule written with argmin (before issue 14)
+    k = torch.arange(0, 21)
+    cand = torch.minimum(prog[:, None] + k[None, :], lengths[rows][:, None] - 1)
+    pts = xy.index_select(0, (start[rows][:, None] + cand).flatten())
+    d = (pts.view(*cand.shape, 2) - pos[:, None, :]).square().sum(-1)
+    reach = torch.ceil(moved / 1.0) + 3.0
+    d = torch.where(k[None, :].to(d.dtype) <= reach[:, None], d, torch.full_like(d, math.inf))
+    want = cand.gather(1, d.argmin(dim=1, keepdim=True)).squeeze(1)
+    assert torch.equal(got, want)

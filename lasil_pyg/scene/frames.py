@@ -30,6 +30,11 @@ def _expand(t: Tensor, xy: Tensor) -> Tensor:
     return t.unsqueeze(-2)
 
 
+def _plain(*ts: Tensor) -> bool:
+    """No autograd through these tensors: the ``out=`` forms below may be used."""
+    return not (torch.is_grad_enabled() and any(t.requires_grad for t in ts))
+
+
 def world_to_frame(xy: Tensor, origin: Tensor, heading: Tensor) -> Tensor:
     """World points -> agent frames: ``R^T (p - o)``.
 
@@ -41,6 +46,11 @@ def world_to_frame(xy: Tensor, origin: Tensor, heading: Tensor) -> Tensor:
     o, h = _expand(origin, xy), _expand(heading, xy)
     d = xy - o
     c, s = _rot(h)
+    if _plain(d, h):  # the same products and sums written in place (no stack): ~1.5x faster
+        out = torch.empty_like(d)
+        torch.mul(c, d[..., 0], out=out[..., 0]).add_(s * d[..., 1])
+        torch.mul(c, d[..., 1], out=out[..., 1]).sub_(s * d[..., 0])
+        return out
     return torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], dim=-1)
 
 
@@ -49,6 +59,13 @@ def frame_to_world(xy: Tensor, origin: Tensor, heading: Tensor) -> Tensor:
     xy, origin, heading = (torch.as_tensor(a) for a in (xy, origin, heading))
     o, h = _expand(origin, xy), _expand(heading, xy)
     c, s = _rot(h)
+    if _plain(xy, o, h):
+        out = torch.empty(torch.broadcast_shapes(xy.shape, o.shape),
+                          dtype=torch.promote_types(torch.result_type(c, xy), o.dtype),
+                          device=xy.device)
+        torch.mul(c, xy[..., 0], out=out[..., 0]).sub_(s * xy[..., 1])
+        torch.mul(s, xy[..., 0], out=out[..., 1]).add_(c * xy[..., 1])
+        return out.add_(o)
     return torch.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]],
                        dim=-1) + o
 
@@ -63,7 +80,9 @@ def _headings(origin: Tensor, dest: Tensor, past: Tensor, past_mask: Tensor) -> 
     dn = disp.norm(dim=-1)
     ok = past_mask[:, :-1] & (dn >= _MIN_DISPLACEMENT_M)
     rank = torch.where(ok, torch.arange(ok.shape[1], device=ok.device), -1)
-    best = rank.argmax(dim=1) if ok.shape[1] else torch.zeros(len(d), dtype=torch.long)
+    # max(dim).indices = argmax's first greatest index, much cheaper on CPU
+    best = (rank.max(dim=1).indices if ok.shape[1]
+            else torch.zeros(len(d), dtype=torch.long, device=d.device))
     has = ok.any(dim=1, keepdim=True)
     pick = disp[torch.arange(len(d), device=d.device), best]
     pick = pick / pick.norm(dim=-1, keepdim=True).clamp_min(1e-9)

@@ -206,7 +206,8 @@ class RouteArrays:
         d = (pts.view(*cand.shape, 2) - pos[:, None, :]).square().sum(-1)
         reach = torch.ceil(moved / float(route_ds)) + 3.0
         d = torch.where(k[None, :].to(d.dtype) <= reach[:, None], d, torch.full_like(d, math.inf))
-        return cand.gather(1, d.argmin(dim=1, keepdim=True)).squeeze(1)
+        # min(dim).indices = argmin's first least index (NaN as least), much cheaper on CPU
+        return cand.gather(1, d.min(dim=1, keepdim=True).indices).squeeze(1)
 
     def follow(self, pos: Tensor, point_row: Tensor, first: Tensor, prog0: Tensor,
                route_ds: float, window: int) -> Tensor:

@@ -85,14 +85,14 @@ def neighbour_graph(origin: Tensor, radius: float = 20.0, max_neighbors: int = 6
     device = origin.device
     n = origin.shape[0]
     k = int(max_neighbors) + 1  # + the agent itself
-    if torch_cluster is not None:
-        idx, dist = _cluster_candidates(origin.detach().float(), batch, k)
-        idx_t, dist_t = idx, dist
-    else:
+    if torch_cluster is None:
+        # the KD-tree's answer is on the CPU: select the edges there too (NumPy's per-call
+        # cost on these [N, k] arrays is a fraction of torch's), in the same order
         b = None if batch is None else batch.detach().cpu().numpy()
         i_np, d_np = _kdtree_candidates(origin.detach().cpu().numpy(), b, k, float(radius))
-        idx_t = torch.from_numpy(i_np).to(device)
-        dist_t = torch.from_numpy(d_np).to(device)
+        return torch.from_numpy(_select_edges(i_np, d_np, float(radius), int(max_neighbors),
+                                              self_loop)).to(device)
+    idx_t, dist_t = _cluster_candidates(origin.detach().float(), batch, k)
     targets = torch.arange(n, device=device).unsqueeze(1).expand_as(idx_t)
     keep = (idx_t >= 0) & (idx_t != targets) & (dist_t <= radius)
     keep &= torch.cumsum(keep.long(), dim=1) <= int(max_neighbors)
@@ -104,6 +104,22 @@ def neighbour_graph(origin: Tensor, radius: float = 20.0, max_neighbors: int = 6
         m = src >= 0
         src, dst = src[m], dst[m]
     return torch.stack([src, dst]).long()
+
+
+def _select_edges(idx: np.ndarray, dist: np.ndarray, radius: float, max_neighbors: int,
+                  self_loop: bool) -> np.ndarray:
+    """[2, E] int64 edges from candidates ``idx`` / ``dist`` [N, k] (-1 = none): per target
+    (row, in order) its self loop, then the first ``max_neighbors`` other candidates within
+    ``radius`` (the rule of the torch path of :func:`neighbour_graph`)."""
+    n, k = idx.shape
+    targets = np.broadcast_to(np.arange(n, dtype=np.int64)[:, None], (n, k))
+    keep = (idx >= 0) & (idx != targets) & (dist <= radius)
+    keep &= np.cumsum(keep, axis=1) <= max_neighbors
+    if self_loop:
+        keep = np.concatenate([np.ones((n, 1), bool), keep], axis=1)
+        idx = np.concatenate([np.arange(n, dtype=np.int64)[:, None], idx], axis=1)
+        targets = np.broadcast_to(np.arange(n, dtype=np.int64)[:, None], (n, k + 1))
+    return np.stack([idx[keep], targets[keep]]).astype(np.int64, copy=False)
 
 
 def edge_features(origin: Tensor, heading: Tensor, edge_index: Tensor, with_heading: bool
