@@ -227,6 +227,14 @@ def _exact_frames(path) -> list[np.ndarray]:
     return [_parse_line(ln)[4] for ln in lines if ln.strip()]
 
 
+def _numpy_tiers(monkeypatch):
+    """Tests of the numpy decoders' own tiers: the compiled kernel off (it would take their
+    lines first; tests/test_pneuma_kernel.py compares both)."""
+    from lasil_pyg.data.pneuma import PURE_READER_ENV
+
+    monkeypatch.setenv(PURE_READER_ENV, "1")
+
+
 def _assert_bits_equal(tr: PneumaTracks, frames: list[np.ndarray]):
     ref = np.concatenate(frames)
     got = np.stack([getattr(tr, n) for n in HEADER[4:]], axis=1)
@@ -254,6 +262,7 @@ def _tricky_values(rng, n):
 def test_fast_path_bit_identical_to_exact_parser(tmp_path, monkeypatch):
     import lasil_pyg.data.pneuma as pn
 
+    _numpy_tiers(monkeypatch)
     monkeypatch.setattr(pn, "_BATCH_BYTES", 2000)  # many batches, lines across their edges
     slow = []
     exact = pn._parse_line
@@ -354,6 +363,7 @@ def _canon_counts(monkeypatch):
     """Count the lines the canonical decoder takes and those it leaves to the other tiers."""
     import lasil_pyg.data.pneuma as pn
 
+    _numpy_tiers(monkeypatch)
     seen = {"taken": 0, "left": 0}
     real = pn._canon_line
 

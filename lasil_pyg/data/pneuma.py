@@ -41,13 +41,17 @@ Reading rules (:func:`read_pneuma_csv`):
   (reason ``not_utf8`` when not strict; on the first line, always raised).
 - Numbers are parsed exactly (correctly rounded to float64, no truncation of times).
 
-Speed: a plain-ASCII file is read through a memory map by vectorised decoders, a
-dot-anchored one for the canonical layout of real files (``"; "`` separators, frame fields
-with at most 4 integer digits and 6 decimals) and a general fixed-point one for other plain
-decimals; lines neither takes, and files with other characters, go through an exact
-per-line parser. All give the same float64 bits and the same errors (see the comments
-above :func:`_canon_batch`; ``benchmarks/bench_pneuma_parse.py`` measures the speed). Each
-canonical line's columns are stored and checked (times, ranges, gaps) while they are still in
+Speed: a plain-ASCII file is read through a memory map. Where the optional C extension
+``lasil_pyg.data._pneuma_kernel`` is built (``setup.py``; see :func:`reader_kernel`), it
+decodes the frame fields of every line of plain numbers, correctly rounded; otherwise
+vectorised numpy decoders do: a dot-anchored one for the canonical layout of real files
+(``"; "`` separators, frame fields with at most 4 integer digits and 6 decimals). Other
+plain decimals go through a general fixed-point numpy decoder; lines none takes, and files
+with other characters, go through an exact per-line parser, which also names every error.
+All give the same float64 bits and the same errors (see the comments above
+:func:`_canon_batch` and in ``_pneuma_kernel.c``; ``benchmarks/bench_pneuma_parse.py``
+measures the speed; ``LASIL_PYG_PURE_READER=1`` or ``kernel=False`` turns the kernel off).
+Each line's columns are stored and checked (times, ranges, gaps) while they are still in
 cache, so no pass over the whole output follows when nothing is wrong.
 
 Writing (:func:`write_pneuma_csv`) uses the decimals of real pNEUMA files by default
@@ -60,6 +64,7 @@ written with given decimals reads back to values that write to the same text, so
 from __future__ import annotations
 
 import math
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,6 +73,11 @@ from typing import NamedTuple
 import numpy as np
 
 from lasil_pyg.constants import PNEUMA_TYPE_NAMES, VEHICLE_TYPES
+
+try:  # the optional compiled first tier of the reader (setup.py builds it where it can)
+    from lasil_pyg.data import _pneuma_kernel as _KERNEL
+except ImportError:  # not built (no C compiler at install time): the numpy decoders
+    _KERNEL = None
 
 HEADER: tuple[str, ...] = (
     "track_id", "type", "traveled_d", "avg_speed",
@@ -660,16 +670,10 @@ class _GeneralPath:
         data = self.data
         if self.tried >= 16 and 10 * self.taken < self.tried:  # the numbers are not plain
             return  # decimals (e.g. 17-digit reprs): leave every line to the exact parser
-        i = s - 1
-        for _ in range(4):
-            i = data.find(b";", i + 1, e)
-            if i < 0:
-                return
-        tid_s, type_s, dist_s, avg_s = data[s:i].decode("ascii").split(";")
-        try:
-            tid, dist, avg = _parse_fixed(tid_s, dist_s, avg_s)
-        except _LineError:
+        head = _fixed_fields(data, s, e)
+        if head is None:
             return
+        i, tid, type_s, dist, avg = head
         # Same trimming as _parse_tail: strip, one trailing ';', strip.
         s = i + 1
         while s < e and data[s] in _BLANK:
@@ -683,7 +687,7 @@ class _GeneralPath:
         if e <= s:
             return
         self.tails.append(self.view[s:e])
-        self.pending.append(_Pending(entry, tid, type_s.strip(), dist, avg))
+        self.pending.append(_Pending(entry, tid, type_s, dist, avg))
         self.n_bytes += e - s
         if self.n_bytes >= _BATCH_BYTES:
             self.flush()
@@ -841,13 +845,10 @@ def _canon_line(data: bytearray, buf: np.ndarray, dots: tuple, s: int,
     fields share their separator, the first starts at p4 and the last ends at q. Then no
     byte of ``p4..q`` is outside a checked field: no field was skipped or misread.
     """
-    p4 = s - 1
-    for _ in range(4):
-        p4 = data.find(b";", p4 + 1, e)
-        if p4 < 0:
-            return None
-    if _NOT_PLAIN.search(data, s, p4) is not None:  # the rest is plain once checked
+    head = _fixed_fields(data, s, e)
+    if head is None:
         return None
+    p4 = head[0]
     q = data.rfind(b";", p4, e)
     if _BLANKS.fullmatch(data, q + 1, e) is None:
         return None
@@ -856,12 +857,26 @@ def _canon_line(data: bytearray, buf: np.ndarray, dots: tuple, s: int,
     n = b - a
     if n == 0 or n % 6 or not ok[a:b].all() or np.count_nonzero(buf[p4:q + 1] == 59) != n + 1:
         return None
+    return (*head[1:], (a, b))
+
+
+def _fixed_fields(data, s: int, e: int) -> tuple[int, int, str, float, float] | None:
+    """Line bytes ``s..e`` -> (byte offset of its 4th ';', track id, type, traveled_d,
+    avg_speed), or ``None`` if the fixed fields are not plain ASCII or do not parse (the
+    line is left to the exact parser, which names the error)."""
+    p4 = s - 1
+    for _ in range(4):
+        p4 = data.find(b";", p4 + 1, e)
+        if p4 < 0:
+            return None
+    if _NOT_PLAIN.search(data, s, p4) is not None:  # the rest is plain once checked
+        return None
     tid_s, type_s, dist_s, avg_s = data[s:p4].decode("ascii").split(";")
     try:
         tid, dist, avg = _parse_fixed(tid_s, dist_s, avg_s)
     except _LineError:
         return None
-    return tid, type_s.strip(), dist, avg, (a, b)
+    return p4, tid, type_s.strip(), dist, avg
 
 
 def _read_padded(path: Path) -> tuple[bytearray, np.ndarray, int, int] | None:
@@ -930,11 +945,12 @@ def _group_dots(buf: np.ndarray, words: np.ndarray, lo: int,
 
 
 def _byte_entries(data, buf: np.ndarray, start: int, end: int, where: str,
-                  store: _FrameStore) -> list[list] | None:
+                  store: _FrameStore, kernel=None) -> list[list] | None:
     """Raw file in its padded buffer -> ``[lineno, parsed or None, span]`` per data line.
 
-    ``parsed`` is what :func:`_parse_line` returns, from the canonical decoder or the
-    second tier; lines neither takes keep ``parsed=None`` and their ``(start, end)`` byte
+    ``parsed`` is what :func:`_parse_line` returns, from the first tier (the compiled
+    ``kernel`` if given, else the canonical decoder) or the second tier; lines neither
+    takes keep ``parsed=None`` and their ``(start, end)`` byte
     span for the exact parser. ``None`` unless every line is plain ASCII broken by '\\n' or
     '\\r\\n' only: otherwise ``str.splitlines`` could break lines differently, and the file
     is read by the text path instead. Bytes inside canonical fields are plain by
@@ -975,13 +991,19 @@ def _byte_entries(data, buf: np.ndarray, start: int, end: int, where: str,
             g0 = s
     general = _GeneralPath(data)
     for g0, g1, group in groups:
-        dots = _group_dots(buf, words, g0, g1)
+        dots = None if kernel is not None else _group_dots(buf, words, g0, g1)
         for entry in group:
             a, b = entry[2]
-            parsed = _canon_line(data, buf, dots, a, b)
-            block = None if parsed is None else store.put_dots(dots[1], *parsed[4])
-            if block is not None:
-                entry[1] = (*parsed[:4], block)
+            if kernel is not None:
+                head = _fixed_fields(data, a, b)
+                block = None if head is None else store.put_text(kernel, data, head[0] + 1, b)
+                parsed = None if block is None else (*head[1:], block)
+            else:
+                head = _canon_line(data, buf, dots, a, b)
+                block = None if head is None else store.put_dots(dots[1], *head[4])
+                parsed = None if block is None else (*head[:4], block)
+            if parsed is not None:
+                entry[1] = parsed
                 entry[2] = None
                 continue
             if _NOT_PLAIN.search(data, a, b) is not None:
@@ -1072,6 +1094,24 @@ class _FrameStore:
         self.out = np.empty((6, size // 32 + 1), dtype=np.float64)
         self.at = 0
         self.limits, self.gap_limit = limits, gap_limit
+        # what the compiled kernel checks: [lo..., hi...] per column, and the gap limit
+        self.bounds = None if limits is None else np.concatenate([limits.lo, limits.hi])
+        self.gap_value = math.inf if gap_limit is None else float(gap_limit)
+
+    def put_text(self, kernel, data, s: int, e: int) -> _Block | None:
+        """Frame fields in bytes ``s..e`` of ``data`` (a line after its 4th ';') -> a block,
+        through the compiled kernel, or None when it declines the line (see
+        ``_pneuma_kernel.c``: anything but plain numbers in groups of 6 with increasing
+        times, or no room): the line goes to the other tiers, which name any error. The
+        same checks as :meth:`put_dots` (times, ranges, gaps) run as the values are stored.
+        """
+        got = kernel.decode_frames(data, s, e, self.out, self.at, self.bounds, self.gap_value)
+        if got is None:
+            return None
+        n, bad, gap = got
+        block = _Block(self.at, n, bad, gap)
+        self.at += n
+        return block
 
     def put_dots(self, vals: np.ndarray, a: int, b: int) -> _Block | None:
         """Frame-major values ``vals[a:b]`` of a canonical line -> a block of columns, or None
@@ -1122,15 +1162,38 @@ class _FrameStore:
         return out
 
 
+PURE_READER_ENV = "LASIL_PYG_PURE_READER"
+"""Set to ``1`` to make :func:`read_pneuma_csv` use its numpy decoders, not the compiled one."""
+
+
+def reader_kernel(kernel: bool | None = None):
+    """The compiled decoder :func:`read_pneuma_csv` uses for ``kernel``, or None (numpy).
+
+    ``None``: the compiled module when it is built, unless the environment variable
+    :data:`PURE_READER_ENV` is set (to anything but ``""`` or ``"0"``); ``False``: none;
+    ``True``: the compiled module, ``ImportError`` when it was not built.
+    """
+    if kernel is None:
+        return None if os.environ.get(PURE_READER_ENV, "") not in ("", "0") else _KERNEL
+    if not kernel:
+        return None
+    if _KERNEL is None:
+        raise ImportError("lasil_pyg.data._pneuma_kernel is not built (no C compiler when "
+                          "the package was installed?); reinstall with one, or "
+                          "python setup.py build_ext --inplace")
+    return _KERNEL
+
+
 def read_pneuma_csv(path: str | Path, strict: bool = True, max_gap: float | None = MAX_GAP_S,
-                    check_ranges: bool = True) -> PneumaTracks:
+                    check_ranges: bool = True, kernel: bool | None = None) -> PneumaTracks:
     """Read one raw pNEUMA file (see the module docstring for the rules).
 
-    Plain-ASCII files go through vectorised decoders: canonical lines (``"; "`` separators,
-    at most 4 integer digits and 6 decimals per frame field, as in the real files) through
-    one that finds fields by their dot, other lines through a general fixed-point decoder;
-    lines neither takes, and files with other characters, use the exact per-line parser.
-    All give the same values bit for bit and the same errors.
+    Plain-ASCII files go through fast decoders: the compiled kernel when it is built
+    (``_pneuma_kernel.c``: every line of plain numbers), else a vectorised one for
+    canonical lines (``"; "`` separators, at most 4 integer digits and 6 decimals per frame
+    field, as in the real files) that finds fields by their dot; other lines through a
+    general fixed-point decoder; lines none takes, and files with other characters, use
+    the exact per-line parser. All give the same values bit for bit and the same errors.
 
     Args:
         path: the raw CSV file.
@@ -1140,10 +1203,14 @@ def read_pneuma_csv(path: str | Path, strict: bool = True, max_gap: float | None
         check_ranges: check the value ranges the format implies (default); ``False`` only
             for files that are not recordings (e.g. parser tests with arbitrary numbers);
             track ids must fit int64 either way.
+        kernel: use the compiled decoder (see :func:`reader_kernel`): ``None`` (default)
+            when it is built and :data:`PURE_READER_ENV` is not set, ``False`` never (the
+            numpy decoders), ``True`` always (``ImportError`` when it is not built).
 
     Returns:
         the file's :class:`PneumaTracks` (tracks in file order).
     """
+    compiled = reader_kernel(kernel)
     path = Path(path)
     where = str(path)
     limits = _Limits(path)
@@ -1157,7 +1224,7 @@ def read_pneuma_csv(path: str | Path, strict: bool = True, max_gap: float | None
         raw = None  # the memory map can only be closed once nothing views it
         store = _FrameStore(end - start, limits if check_ranges else None, gap_limit)
         try:
-            entries = _byte_entries(data, buf, start, end, where, store)
+            entries = _byte_entries(data, buf, start, end, where, store, compiled)
         finally:
             del buf
         if entries is None:
