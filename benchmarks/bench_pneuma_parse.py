@@ -1,13 +1,17 @@
 """Raw pNEUMA parsing speed: ``read_pneuma_csv`` vs a plain ``str.split`` + ``float`` loop.
 
 Writes a synthetic raw file of about ``--mb`` MB with :func:`write_pneuma_csv` (the decimals
-of the real files) in a temporary folder, then times both readers on it in the same
-process, alternating ``--repeats`` times so that load from other processes hits both alike,
-and prints MB/s, the ratio (median and per pair, wall clock and CPU time) and the load
-average. The values are checked bit for bit against the exact per-line parser on the first
-``--verify-mb`` MB of lines. With ``--sample PATH`` (the 6-vehicle long-format sample, e.g.
+of the real files) in a temporary folder, then times on it, in the same process and
+alternating ``--repeats`` times (the order rotating) so that load from other processes hits
+all alike: the plain loop, ``read_pneuma_csv`` with its numpy decoders (``kernel=False``,
+the fallback) and with the compiled kernel (``kernel=True``, when it is built). It prints
+MB/s, ns per field (all fields of the data lines), the ratios to the plain loop (median and
+per round, wall clock and CPU time) and the load average. Both readers' values are checked
+bit for bit against the exact per-line parser on the first ``--verify-mb`` MB of lines
+(``--verify-mb 1e9``: the whole file) and against each other on the whole file. With
+``--sample PATH`` (the 6-vehicle long-format sample, e.g.
 ``../shared/data/pneuma_sample/sample_long.csv``) it also converts the sample to the raw
-format, reads it back and checks the values are identical.
+format, reads it back with both readers and checks the values are identical.
 
     python benchmarks/bench_pneuma_parse.py --mb 400 --repeats 3 \
         --sample ../shared/data/pneuma_sample/sample_long.csv
@@ -33,9 +37,16 @@ from lasil_pyg.data.pneuma import (
     PneumaTracks,
     _parse_line,
     read_pneuma_csv,
+    reader_kernel,
     vehicle_type_code,
     write_pneuma_csv,
 )
+
+READERS = {  # name -> (label, kernel argument of read_pneuma_csv; None: the plain loop)
+    "plain": ("str.split + float loop", None),
+    "numpy": ("read_pneuma_csv, numpy decoders (kernel=False)", False),
+    "kernel": ("read_pneuma_csv, compiled kernel (kernel=True)", True),
+}
 
 
 def synthetic_tracks(target_mb: float, seed: int = 0) -> PneumaTracks:
@@ -77,7 +88,8 @@ def plain_loop(path: Path) -> int:
 
 
 def verify_exact(path: Path, tracks: PneumaTracks, max_mb: float) -> int:
-    """Bit-compare ``tracks`` with the exact per-line parser on the first ``max_mb`` MB."""
+    """Bit-compare ``tracks`` with the exact per-line parser on the first ``max_mb`` MB
+    (returns the number of frames compared)."""
     ref = []
     size = 0
     with open(path, encoding="utf-8", newline="") as fh:
@@ -108,14 +120,31 @@ def sample_check(sample: Path, tmp: Path) -> None:
         lat_acc=data["a_y"], time=data["frame"],
     )
     raw = write_pneuma_csv(tmp / "sample_raw.csv", tr)
-    back = read_pneuma_csv(raw)
-    same = {n: bool(np.array_equal(getattr(back, n), getattr(tr, n)))
-            for n in ("lat", "lon", "speed", "lon_acc", "lat_acc", "time", "offsets")}
-    again = read_pneuma_csv(write_pneuma_csv(tmp / "sample_raw2.csv", back))
-    n_exact = verify_exact(raw, back, max_mb=1e9)
-    print(f"sample: {len(uniq)} vehicles, {len(ids)} frames; raw round trip identical per "
-          f"field: {same}; read(write(read)) == read: {again.equals(back)}; "
-          f"bit-identical to the exact parser: {n_exact} frames")
+    for kernel in [False, True] if _built() else [False]:
+        back = read_pneuma_csv(raw, kernel=kernel)
+        same = {n: bool(np.array_equal(getattr(back, n).view(np.int64),
+                                       getattr(tr, n).view(np.int64)))
+                for n in ("lat", "lon", "speed", "lon_acc", "lat_acc", "time")}
+        same["offsets"] = bool(np.array_equal(back.offsets, tr.offsets))
+        again = read_pneuma_csv(write_pneuma_csv(tmp / "sample_raw2.csv", back), kernel=kernel)
+        n_exact = verify_exact(raw, back, max_mb=1e9)
+        print(f"sample ({'kernel' if kernel else 'numpy'} reader): {len(uniq)} vehicles, "
+              f"{len(ids)} frames; raw round trip bit-identical per field: {same}; "
+              f"read(write(read)) == read: {again.equals(back)}; bit-identical to the exact "
+              f"parser: {n_exact} frames")
+
+
+def _built() -> bool:
+    """Whether the compiled kernel is built (else only the numpy decoders are run)."""
+    try:
+        reader_kernel(True)
+    except ImportError:
+        return False
+    return True
+
+
+def _rounds(num: list[float], den: list[float]) -> str:
+    return ", ".join(f"{a / b:.2f}" for a, b in zip(num, den))
 
 
 def main() -> None:
@@ -136,35 +165,49 @@ def main() -> None:
         mb = path.stat().st_size / 1e6
         print(f"file: {mb:.1f} MB (written in {t_write:.1f} s); load average before: "
               f"{os.getloadavg()[0]:.2f}")
-        walls: dict[str, list[float]] = {"ours": [], "plain": []}
-        cpus: dict[str, list[float]] = {"ours": [], "plain": []}
-        back = None
-        for _ in range(args.repeats):
-            for name in ("ours", "plain"):
+        names = ["plain", "numpy"] + (["kernel"] if _built() else [])
+        if "kernel" not in names:
+            print("compiled kernel not built: timing the numpy decoders only")
+        walls: dict[str, list[float]] = {n: [] for n in names}
+        cpus: dict[str, list[float]] = {n: [] for n in names}
+        back: dict[str, PneumaTracks | None] = {}
+        n = 0
+        for r in range(args.repeats):
+            for name in names[r % len(names):] + names[:r % len(names)]:
+                back[name] = None  # the previous result's memory is free before timing
                 t, c = time.perf_counter(), time.process_time()
-                if name == "ours":
-                    back = None
-                    back = read_pneuma_csv(path)
-                else:
+                if name == "plain":
                     n = plain_loop(path)
+                else:
+                    back[name] = read_pneuma_csv(path, kernel=READERS[name][1])
                 walls[name].append(time.perf_counter() - t)
                 cpus[name].append(time.process_time() - c)
-        assert back is not None and n == back.n_points
-        n_checked = verify_exact(path, back, args.verify_mb)
-        print(f"{len(back)} tracks, {back.n_points} frames; first {n_checked} frames "
-              f"bit-identical to the exact parser")
-        for name, label in (("ours", "read_pneuma_csv"), ("plain", "str.split + float loop")):
+        ref = back["numpy"]
+        assert ref is not None and n == ref.n_points
+        n_fields = 6 * ref.n_points + 4 * len(ref)
+        for name in names[1:]:
+            n_checked = verify_exact(path, back[name], args.verify_mb)
+            note = ""
+            if name != "numpy":
+                if not (back[name].equals(ref) and all(np.array_equal(
+                        getattr(back[name], c).view(np.int64), getattr(ref, c).view(np.int64))
+                        for c in HEADER[4:])):
+                    raise SystemExit(f"MISMATCH: the {name} reader differs from the numpy one")
+                note = f"; all {ref.n_points} frames bit-identical to the numpy reader's"
+            print(f"{name}: {len(ref)} tracks, {ref.n_points} frames; first {n_checked} frames "
+                  f"bit-identical to the exact parser{note}")
+        for name in names:
             w = statistics.median(walls[name])
-            print(f"{label}: {w:.2f} s = {mb / w:.1f} MB/s (median of {args.repeats}; "
-                  f"CPU {statistics.median(cpus[name]):.2f} s)")
-        pairs = [p / o for p, o in zip(walls["plain"], walls["ours"])]
-        cpu_pairs = [p / o for p, o in zip(cpus["plain"], cpus["ours"])]
-        ratio = statistics.median(walls["plain"]) / statistics.median(walls["ours"])
-        pair_s = ", ".join(f"{r:.2f}" for r in pairs)
-        print(f"ratio vs plain loop: {ratio:.2f}x wall (pairs {pair_s}), "
-              f"{statistics.median(cpu_pairs):.2f}x CPU time "
-              f"(pairs {', '.join(f'{r:.2f}' for r in cpu_pairs)})")
-        print(f"load average after: {os.getloadavg()[0]:.2f} (1 min), "
+            print(f"{READERS[name][0]}: {w:.2f} s = {mb / w:.1f} MB/s = "
+                  f"{w * 1e9 / n_fields:.1f} ns/field (median of {args.repeats}; CPU "
+                  f"{statistics.median(cpus[name]):.2f} s)")
+        for name in names[1:]:  # wall: ratio of the medians; CPU: median of the rounds
+            ratio = statistics.median(walls["plain"]) / statistics.median(walls[name])
+            cpu = statistics.median(a / b for a, b in zip(cpus["plain"], cpus[name]))
+            print(f"{name} vs plain loop: {ratio:.2f}x wall (rounds "
+                  f"{_rounds(walls['plain'], walls[name])}), {cpu:.2f}x CPU time (rounds "
+                  f"{_rounds(cpus['plain'], cpus[name])})")
+        print(f"{n_fields} fields; load average after: {os.getloadavg()[0]:.2f} (1 min), "
               f"{os.getloadavg()[1]:.2f} (5 min) on {os.cpu_count()} CPUs")
         if args.sample is not None:
             sample_check(args.sample, tmp)
