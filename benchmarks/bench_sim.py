@@ -18,7 +18,14 @@ the full post-processing (sampling, projection, LQR). Per-step wall time is spli
 simulator's stages (scene, neighbours, policy, projection, lqr, bookkeeping); the first
 ``--warmup`` steps are discarded. A linear fit ``ms/step = a + b N`` shows the scaling.
 Process CPU time per step is reported next to wall time (on a shared machine wall time
-includes waiting for a core; with one torch thread CPU time is the step's own cost).
+includes waiting for a core; with one torch thread CPU time is the step's own cost), and the
+stage table is given in both clocks (``stage_ms`` wall, ``stage_cpu_ms`` the main thread's
+CPU time, summed by the same stage laps).
+
+Projection: the simulator's default, ``'route'``: each vehicle's period route (here the
+lane it was placed on, from 9 steps behind its start to the lane's end, 1 m points) gives its
+corridor, exactly as in a run on prepared data; the run prints the mode and the corridor's
+mean number of distinct centre-line points as a check that the corridors are real.
 
 ``--plans``: ``random`` hands the random-init network's plans to the simulator (many far
 off-road points: the projection worst case); ``cv`` runs the same network (its cost is
@@ -29,12 +36,14 @@ trained policy's plans (Athens only). ``--compare-unfused`` also times EGATConv'
 SUMO: libsumo runs the Athens network with the real test-day demand (``routes15``) at
 0.4 s steps for ``--sumo-seconds``; vehicle-steps per second of ``simulationStep`` wall time
 and the mean number of simultaneous vehicles are reported, and compared with the learned
-simulator's agent-steps per second at the closest N on the same network.
+simulator's agent-steps per second at the closest N on the same network (wall and CPU time:
+libsumo steps in this process, so the thread's CPU time is SUMO's own cost too).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import time
@@ -45,6 +54,7 @@ import torch
 
 from lasil_pyg.data.cache import PeriodData
 from lasil_pyg.roads.schedule import LightSchedule
+from lasil_pyg.sim import simulator as _simulator
 from lasil_pyg.sim.policies import ConstantVelocityPolicy, LearnedPolicy
 from lasil_pyg.sim.simulator import STAGES, SimConfig, Simulator
 
@@ -158,6 +168,50 @@ class CVPlanLearnedPolicy(LearnedPolicy):
         return ConstantVelocityPolicy(self.policy.layout.n_future, obs.dt).plan(obs)
 
 
+class StageClock(_simulator._Timer):
+    """The simulator's stage timer, also summing the thread's CPU time per stage
+    (``cpu_total``) at the same laps; the neighbour search's CPU time (``neighbour_cpu``,
+    added by :func:`timed_neighbours`) moves from the scene stage to its own, as the
+    simulator does with the wall time."""
+
+    def __init__(self, device: torch.device):
+        super().__init__(device)
+        self.cpu_total = dict.fromkeys(STAGES, 0.0)
+        self.neighbour_cpu = 0.0
+        self._c = time.thread_time()
+
+    def lap(self, stage: str) -> None:
+        super().lap(stage)
+        now = time.thread_time()
+        self.cpu_total[stage] += now - self._c
+        self._c = now
+        if stage == "scene":
+            self.cpu_total["scene"] -= self.neighbour_cpu
+            self.cpu_total["neighbours"] += self.neighbour_cpu
+            self.neighbour_cpu = 0.0
+
+
+@contextlib.contextmanager
+def timed_neighbours(sim: Simulator):
+    """CPU-time the neighbour search into ``sim._timer.neighbour_cpu`` (a StageClock)."""
+    from lasil_pyg.scene import graph
+
+    orig = graph.neighbour_graph
+
+    def timed(*args, **kwargs):
+        c = time.thread_time()
+        try:
+            return orig(*args, **kwargs)
+        finally:
+            sim._timer.neighbour_cpu += time.thread_time() - c
+
+    graph.neighbour_graph = timed
+    try:
+        yield
+    finally:
+        graph.neighbour_graph = orig
+
+
 def set_fused(module: torch.nn.Module, fused: bool) -> None:
     """Switch every EGATConv between the fused aggregation and PyG's propagate/message."""
     from lasil_pyg.models.egat import EGATConv
@@ -180,17 +234,28 @@ def bench_one(period, surface, hidden: int, steps: int, warmup: int, seed: int =
     pol = cls(net, scfg)
     cfg = SimConfig(memory_every=0, goal_threshold=-1.0, seed=seed)  # nobody exits by goal
     sim = Simulator(period, surface, pol, cfg, scfg)
-    # warm-up run (allocator, first-call overheads), then the measured run
-    sim.run(N_HIST - 1, warmup)
-    t0, c0 = time.perf_counter(), time.process_time()
-    ro = sim.run(N_HIST - 1, steps)
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    timer_cls, _simulator._Timer = _simulator._Timer, StageClock
+    with timed_neighbours(sim):
+        try:
+            # warm-up run (allocator, first-call overheads), then the measured run
+            sim.run(N_HIST - 1, warmup)
+            t0, c0 = time.perf_counter(), time.process_time()
+            ro = sim.run(N_HIST - 1, steps)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        finally:
+            _simulator._Timer = timer_cls
     agents = ro.counters["agent_steps"] / max(steps, 1)
     stage_ms = {k: 1e3 * v / steps for k, v in ro.timings.items()}
+    stage_cpu_ms = {k: 1e3 * v / steps for k, v in sim._timer.cpu_total.items()}
+    centre, _ = sim.corridor(torch.arange(len(sim.veh_np)))
+    distinct = 1 + ((centre[:, 1:] - centre[:, :-1]).abs().sum(-1) > 0).sum(1).double()
     return {"hidden": hidden, "n": int(period.n_vehicles), "mean_active": agents,
             "plans": plans, "fused": fused,
             "ms_per_step": 1e3 * wall / steps, "cpu_ms_per_step": 1e3 * cpu / steps,
-            "stage_ms": stage_ms,
+            "stage_ms": stage_ms, "stage_cpu_ms": stage_cpu_ms,
+            "projection": cfg.projection if cfg.project else "off",
+            "corridor_points": int(centre.shape[1]),
+            "corridor_distinct_mean": float(distinct.mean()),
             "agent_steps_per_s": ro.counters["agent_steps"] / wall,
             "agent_steps_per_cpu_s": ro.counters["agent_steps"] / max(cpu, 1e-9),
             "nan_guard": ro.counters["nan_guard"], "offroad": ro.counters["offroad"]}
@@ -208,12 +273,13 @@ def bench_sumo(seconds: float, period_routes: str = "routes15.rou.xml.gz") -> di
     libsumo.start(args)
     load_s = time.perf_counter() - t0
     n_steps = int(round(seconds / 0.4))
-    veh_steps, step_wall, counts = 0, 0.0, []
+    veh_steps, step_wall, step_cpu, counts = 0, 0.0, 0.0, []
     inserted = arrived = teleports = 0
     for _ in range(n_steps):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         libsumo.simulationStep()
         step_wall += time.perf_counter() - t
+        step_cpu += time.thread_time() - c
         c = libsumo.vehicle.getIDCount()
         veh_steps += c
         counts.append(c)
@@ -223,7 +289,10 @@ def bench_sumo(seconds: float, period_routes: str = "routes15.rou.xml.gz") -> di
     pending = libsumo.simulation.getMinExpectedNumber() - libsumo.vehicle.getIDCount()
     libsumo.close()
     return {"seconds": seconds, "steps": n_steps, "load_s": load_s, "step_wall_s": step_wall,
-            "vehicle_steps": veh_steps, "vehicle_steps_per_s": veh_steps / step_wall,
+            "step_cpu_s": step_cpu, "vehicle_steps": veh_steps,
+            "vehicle_steps_per_s": veh_steps / step_wall,
+            "vehicle_steps_per_cpu_s": veh_steps / max(step_cpu, 1e-9),
+            "cpu_ms_per_step": 1e3 * step_cpu / n_steps,
             "mean_vehicles": float(np.mean(counts)), "max_vehicles": int(np.max(counts)),
             "ms_per_step": 1e3 * step_wall / n_steps, "inserted": inserted, "arrived": arrived,
             "teleports": teleports, "pending_insertion": int(pending)}
@@ -340,11 +409,16 @@ def main() -> int:
                         r["network"] = network
                         results.append(r)
                         st = " ".join(f"{k}={v:.1f}" for k, v in r["stage_ms"].items())
+                        sc = " ".join(f"{k}={v:.1f}" for k, v in r["stage_cpu_ms"].items())
                         tag = f"{plans}{'' if fused else ',unfused'}"
                         print(f"{network:8s} hidden={hidden:4d} plans={tag:14s} N={n:5d} "
                               f"active={r['mean_active']:7.1f} {r['ms_per_step']:8.1f} ms/step "
                               f"(cpu {r['cpu_ms_per_step']:7.1f}) "
-                              f"{r['agent_steps_per_s']:9.0f} agent-steps/s | {st}", flush=True)
+                              f"{r['agent_steps_per_s']:9.0f} agent-steps/s "
+                              f"({r['agent_steps_per_cpu_s']:.0f} per cpu-s) | wall: {st} | "
+                              f"cpu: {sc} | projection {r['projection']}, corridor "
+                              f"{r['corridor_distinct_mean']:.1f}/{r['corridor_points']} "
+                              f"distinct points", flush=True)
     fits = {}
     for key in sorted({_key(r) for r in results}):
         rs = sorted((r for r in results if _key(r) == key), key=lambda r: r["n"])
@@ -358,8 +432,10 @@ def main() -> int:
     if not args.no_sumo and (ATHENS / "routes15.rou.xml.gz").is_file():
         sumo = bench_sumo(args.sumo_seconds)
         print(f"SUMO libsumo Athens routes15, {args.sumo_seconds:.0f} s at 0.4 s: "
-              f"{sumo['vehicle_steps_per_s']:.0f} vehicle-steps/s, {sumo['ms_per_step']:.2f} "
-              f"ms/step, mean {sumo['mean_vehicles']:.0f} (max {sumo['max_vehicles']}) vehicles, "
+              f"{sumo['vehicle_steps_per_s']:.0f} vehicle-steps/s "
+              f"({sumo['vehicle_steps_per_cpu_s']:.0f} per cpu-s), {sumo['ms_per_step']:.2f} "
+              f"ms/step (cpu {sumo['cpu_ms_per_step']:.2f}), mean {sumo['mean_vehicles']:.0f} "
+              f"(max {sumo['max_vehicles']}) vehicles, "
               f"inserted {sumo['inserted']}, arrived {sumo['arrived']}, teleports "
               f"{sumo['teleports']}, waiting for insertion {sumo['pending_insertion']} "
               f"(load {sumo['load_s']:.1f} s)")
@@ -371,10 +447,13 @@ def main() -> int:
                     continue
                 r = min(cands, key=lambda r: abs(r["mean_active"] - sumo["mean_vehicles"]))
                 ratio = sumo["vehicle_steps_per_s"] / r["agent_steps_per_s"]
+                ratio_cpu = sumo["vehicle_steps_per_cpu_s"] / r["agent_steps_per_cpu_s"]
                 print(f"  vs learned (athens, hidden {hidden}, plans {plans}, N={r['n']}): "
                       f"{r['agent_steps_per_s']:.0f} agent-steps/s -> SUMO/learned = "
-                      f"{ratio:.2f} ({'SUMO' if ratio > 1 else 'learned'} faster)")
+                      f"{ratio:.2f} ({'SUMO' if ratio > 1 else 'learned'} faster); "
+                      f"by CPU time {ratio_cpu:.2f}")
                 sumo[f"ratio_sumo_over_learned_h{hidden}_{plans}"] = ratio
+                sumo[f"cpu_ratio_sumo_over_learned_h{hidden}_{plans}"] = ratio_cpu
     plot(results, out / "bench_sim.png", sumo)
     (out / "bench_sim.json").write_text(json.dumps(
         {"results": results, "fits": fits, "sumo": sumo,
