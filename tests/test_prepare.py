@@ -172,3 +172,35 @@ def test_jump_rule_and_splits(tiny, tmp_path):
     assert s["20181024_d2_0830_0900"][1] == "excluded"
     assert s["20181024_d1_0900_0930"][1] == "train"
     assert s["20181029_d1_0830_0900"][1] == "test"
+
+
+def test_follow_routes_runs_on_one_thread_and_restores_the_setting(monkeypatch):
+    """The progress rule's many tiny tensor steps run on one intra-op thread (threads only
+    spin on them), and the caller's thread setting comes back afterwards."""
+    import torch
+
+    from lasil_pyg.data.prepare import PrepareRules, _follow_routes
+    from lasil_pyg.scene.gathers import RouteArrays
+
+    seen = []
+    follow = RouteArrays.follow
+
+    def spy(self, *args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return follow(self, *args, **kwargs)
+
+    monkeypatch.setattr(RouteArrays, "follow", spy)
+
+    route_xy = np.stack([np.arange(50, dtype=np.float32), np.zeros(50, np.float32)], 1)
+    pos = np.array([[0.0, 0.5], [4.0, 0.5], [9.0, -0.5]], np.float32)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        prog = _follow_routes(pos, np.array([0]), np.array([0, 50]), route_xy,
+                              np.full(50, 3.0, np.float32), np.zeros(50, np.int64),
+                              np.array([0]), PrepareRules())
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    np.testing.assert_array_equal(prog, [0, 4, 9])
+    assert seen == [1]

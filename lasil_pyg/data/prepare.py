@@ -190,11 +190,19 @@ def _follow_routes(pos: np.ndarray, offset: np.ndarray, route_offset: np.ndarray
     ro = as_tensor(route_offset.astype(np.int64))
     routes = RouteArrays(as_tensor(route_xy), as_tensor(route_width),
                          as_tensor(route_edge.astype(np.int64)), ro[:-1], ro[1:] - ro[:-1])
-    with torch.inference_mode():
-        prog = routes.follow(as_tensor(pos), torch.arange(len(offset)),
-                             as_tensor(offset.astype(np.int64)),
-                             as_tensor(prog0.astype(np.int64)), rules.route_ds,
-                             rules.progress_window)
+    # The rule runs one small tensor step per 0.4 s of the longest track: intra-op threads
+    # only spin on such steps (measured: 2 threads took prepare from 1.8 to 3.7 ms CPU per
+    # track), so it runs on one; the caller's setting is restored.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.inference_mode():
+            prog = routes.follow(as_tensor(pos), torch.arange(len(offset)),
+                                 as_tensor(offset.astype(np.int64)),
+                                 as_tensor(prog0.astype(np.int64)), rules.route_ds,
+                                 rules.progress_window)
+    finally:
+        torch.set_num_threads(threads)
     return prog.numpy().astype(np.int32)
 
 
