@@ -59,9 +59,9 @@ def frame_to_world(xy: Tensor, origin: Tensor, heading: Tensor) -> Tensor:
     xy, origin, heading = (torch.as_tensor(a) for a in (xy, origin, heading))
     o, h = _expand(origin, xy), _expand(heading, xy)
     c, s = _rot(h)
-    if _plain(xy, o, h):
-        out = torch.empty(torch.broadcast_shapes(xy.shape, o.shape),
-                          dtype=torch.promote_types(torch.result_type(c, xy), o.dtype),
+    if _plain(xy, o, h) and xy.dim() >= o.dim() and all(
+            b in (1, a) for a, b in zip(xy.shape[::-1], o.shape[::-1])):  # output: xy's shape
+        out = torch.empty(xy.shape, dtype=torch.promote_types(torch.result_type(c, xy), o.dtype),
                           device=xy.device)
         torch.mul(c, xy[..., 0], out=out[..., 0]).sub_(s * xy[..., 1])
         torch.mul(s, xy[..., 0], out=out[..., 1]).add_(c * xy[..., 1])
