@@ -12,6 +12,12 @@ share (by id), and a JSON with the numbers. A modified net that shares no edge i
 cache's is refused before any rollout; ``flags`` in the JSON (also printed) lists what makes
 the result suspect: few shared edges, no rebuilt route, the NaN guard, agents faster than
 40 m/s, no vehicle entered.
+
+``--seeds K`` runs K rollouts per net and period (seeds ``--seed .. --seed + K - 1``, as
+replicas of one simulator state: :meth:`~lasil_pyg.sim.simulator.Simulator.run_replicas`).
+Seed ``k`` on the modified net is compared with seed ``k`` on the base net (common random
+numbers), the maps are the mean change over seeds, and the JSON adds the change per seed and
+its spread, so a change smaller than the seed-to-seed spread is visible as such.
 """
 
 from __future__ import annotations
@@ -91,9 +97,7 @@ def mean_maps(rollout, net) -> dict[str, np.ndarray]:
     lane = np.asarray(net.edge_lane_length, dtype=np.float64)
     dens = M.edge_density(e, lane).mean(0)
     spd, _ = M.edge_mean_speed(e, M.speeds(pos), n_edges=net.n_edges)
-    with np.errstate(invalid="ignore"):
-        sp = np.nanmean(spd, axis=0) if np.isfinite(spd).any() else np.full(net.n_edges, np.nan)
-    return {"density": dens, "speed": sp}
+    return {"density": dens, "speed": _nanmean_rows(spd)}
 
 
 def rollout_flags(rollout, label: str) -> list[str]:
@@ -112,6 +116,20 @@ def rollout_flags(rollout, label: str) -> list[str]:
     if not M.present(pos).any():
         flags.append(f"{label}: no vehicle entered")
     return flags
+
+
+def _rollouts(fn, period, start: int, n: int, seeds: list[int]) -> list:
+    """One rollout per seed: as replicas of one simulator state when ``fn`` offers it."""
+    if len(seeds) > 1 and hasattr(fn, "many"):
+        return fn.many(period, start, n, seeds)
+    return [fn(period, start, n, s) for s in seeds]
+
+
+def _nanmean_rows(d: np.ndarray) -> np.ndarray:
+    """[K, E] -> [E] mean over rows ignoring NaN (NaN where a column has no value)."""
+    with np.errstate(invalid="ignore"):
+        cnt = np.isfinite(d).sum(0)
+        return np.where(cnt > 0, np.nansum(d, 0) / np.maximum(cnt, 1), np.nan)
 
 
 def shared_edges(net_old, net_new, new_path: str | Path = "--net") -> np.ndarray:
@@ -136,6 +154,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--net", required=True, help="the modified SUMO network (.net.xml)")
     parser.add_argument("--seconds", type=V.sim_seconds, default=800.0)
     parser.add_argument("--seed", type=V.seed, default=0)
+    parser.add_argument("--seeds", type=V.positive_int, default=1,
+                        help="rollouts per net and period (seeds --seed .. --seed + K - 1)")
     parser.add_argument("--out", default="results/whatif")
     parser.add_argument("--device", type=V.device, default="cpu")
 
@@ -158,7 +178,8 @@ def run(args: argparse.Namespace) -> int:
     old_fn = learned_method(args.ckpt, net_old, args.device)
     new_fn = learned_method(args.ckpt, net_new, args.device)
     horizon = int(round(args.seconds / 0.4))
-    maps_old, maps_new = [], []
+    seeds = [int(args.seed) + k for k in range(int(args.seeds))]
+    maps_old, maps_new = [], []  # [period][seed] -> maps
     for pid in cache.period_ids("test"):
         period = cache.period(pid)
         start = int(np.min(period.first_step))
@@ -170,21 +191,26 @@ def run(args: argparse.Namespace) -> int:
               f"the modified net")
         if n_rerouted == 0 and period.n_vehicles:
             flags.append(f"period {pid}: no route could be rebuilt on the modified net")
-        ro_old, ro_new = old_fn(period, start, n, args.seed), new_fn(moved, start, n, args.seed)
-        flags += rollout_flags(ro_old, f"period {pid}, base net")
-        flags += rollout_flags(ro_new, f"period {pid}, modified net")
-        maps_old.append(mean_maps(ro_old, net_old))
-        maps_new.append(mean_maps(ro_new, net_new))
+        ros_old = _rollouts(old_fn, period, start, n, seeds)
+        ros_new = _rollouts(new_fn, moved, start, n, seeds)
+        for seed, ro_old, ro_new in zip(seeds, ros_old, ros_new):
+            tag = f"period {pid}" + (f", seed {seed}" if len(seeds) > 1 else "")
+            flags += rollout_flags(ro_old, f"{tag}, base net")
+            flags += rollout_flags(ro_new, f"{tag}, modified net")
+        maps_old.append([mean_maps(r, net_old) for r in ros_old])
+        maps_new.append([mean_maps(r, net_new) for r in ros_new])
     if not maps_old:
         raise SystemExit(f"{cache.root}: no test period long enough")
-    delta = {}
+    per_seed = {}  # key -> [K, E] change of seed k (mean over periods)
     with np.errstate(invalid="ignore"):
         for key in ("density", "speed"):
-            old = np.nanmean([m[key] for m in maps_old], axis=0)
-            new = np.nanmean([m[key] for m in maps_new], axis=0)
-            d = np.full(net_new.n_edges, np.nan)
-            d[shared] = new[shared] - old[idx[shared]]
-            delta[key] = d
+            d = np.full((len(seeds), net_new.n_edges), np.nan)
+            for k in range(len(seeds)):
+                old = _nanmean_rows(np.stack([m[k][key] for m in maps_old]))
+                new = _nanmean_rows(np.stack([m[k][key] for m in maps_new]))
+                d[k, shared] = new[shared] - old[idx[shared]]
+            per_seed[key] = d
+    delta = {key: _nanmean_rows(d) for key, d in per_seed.items()}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     png = change_maps(delta["density"], delta["speed"], net_new, out / "whatif_change.png",
@@ -196,7 +222,15 @@ def run(args: argparse.Namespace) -> int:
               "largest_density_changes": {ids[i]: float(delta["density"][i]) for i in order},
               "mean_abs_density_change": float(np.nanmean(np.abs(delta["density"]))),
               "mean_abs_speed_change": float(np.nanmean(np.abs(delta["speed"]))),
+              "seeds": seeds,
+              "mean_abs_density_change_per_seed": [
+                  float(np.nanmean(np.abs(d))) for d in per_seed["density"]],
+              "mean_abs_speed_change_per_seed": [
+                  float(np.nanmean(np.abs(d))) for d in per_seed["speed"]],
               "flags": flags}
+    if len(seeds) > 1:  # seed-to-seed spread of the change on the edges reported above
+        spread = np.nanstd(per_seed["density"], axis=0, ddof=1)
+        report["largest_density_changes_std"] = {ids[i]: float(spread[i]) for i in order}
     (out / "whatif.json").write_text(json.dumps(report, indent=1))
     print(json.dumps(report, indent=1))
     for flag in flags:

@@ -104,3 +104,16 @@ def test_non_default_layout_fit_simulate_evaluate(tmp_path, capsys):
     row = next(v for k, v in res.items() if "LASIL" in k)
     assert np.isfinite(row["short"]["pos_rmse"]["mean"])
     assert np.isfinite(row["long"]["density_rmse"]["mean"])
+
+    # what-if on an unchanged copy of the network, two seeds as replicas: seed k is compared
+    # with seed k (common random numbers), so the change is ~0 for every seed
+    same = tmp_path / "same.net.xml"
+    shutil.copy(cache / "network.net.xml", same)
+    wi = tmp_path / "whatif"
+    assert cli_main(["whatif", "--ckpt", str(ckpt), "--cache", str(cache), "--net", str(same),
+                     "--seconds", "8", "--seeds", "2", "--out", str(wi)]) in (0, None)
+    rep = json.loads((wi / "whatif.json").read_text())
+    assert rep["seeds"] == [0, 1] and len(rep["mean_abs_density_change_per_seed"]) == 2
+    assert max(rep["mean_abs_density_change_per_seed"]) < 1e-3
+    assert set(rep["largest_density_changes_std"]) == set(rep["largest_density_changes"])
+    assert (wi / "whatif_change.png").is_file()
