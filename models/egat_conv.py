@@ -277,9 +277,10 @@ class EGATConv(MessagePassing):
             hc = H * C
             weight = torch.cat([self.lin_src.weight, self.lin_dst.weight,
                                 self.att_src.view(H, -1), self.att_dst.view(H, -1)], dim=0)
-            y = F.linear(x_src, weight)
-            h_src, h_dst = y[:, :hc].view(-1, H, C), y[:, hc:2 * hc].view(-1, H, C)
-            a_src, a_dst = y[:, 2 * hc:2 * hc + H], y[:, 2 * hc + H:]
+            # one split, not four slices: its backward writes one [N, 2HC + 2H] gradient
+            # (a slice's backward zero-fills and adds a full-width one per slice)
+            y_src, y_dst, a_src, a_dst = F.linear(x_src, weight).split([hc, hc, H, H], dim=1)
+            h_src, h_dst = y_src.view(-1, H, C), y_dst.view(-1, H, C)
         else:
             # per-node attention logits  a_t . x_i  and  a_s . x_j  -> [N, H]
             a_dst = (x_dst.unsqueeze(1) * self.att_dst).sum(dim=-1)

@@ -154,6 +154,24 @@ def clip_per_network(networks: dict[str, torch.nn.Module], max_norm: float | Non
     return out
 
 
+def _fused_adam_applies(params: list[torch.Tensor], trainer=None) -> bool:
+    """Whether Adam runs its fused kernel (one pass over each parameter, gradient and moment
+    per step instead of ~10 element-wise ops; the same update up to float rounding): floating
+    parameters on the CPU or a CUDA device, and no gradient scaler (fp16 AMP), which a fused
+    Adam would let unscale the gradients only inside its step, after the per-network
+    clipping (:meth:`LASILModule.configure_gradient_clipping`) has seen them scaled."""
+    if not params or any(p.device.type not in ("cpu", "cuda") or not p.is_floating_point()
+                         for p in params):
+        return False
+    plugin = getattr(trainer, "precision_plugin", None) if trainer is not None else None
+    return getattr(plugin, "scaler", None) is None
+
+
+def _keep_fused(optimizer: torch.optim.Optimizer) -> None:
+    for group in optimizer.param_groups:
+        group["fused"], group["foreach"] = True, None
+
+
 def check_scene_matches(data_cfg, model_cfg) -> None:
     """Raise ``ValueError`` when the data module's scene config (``data_cfg``; ``None``: not
     known, nothing to check) builds scenes other than the model's (``model_cfg``); the origin
@@ -512,8 +530,14 @@ class LASILModule(pl.LightningModule):
         self.log_dict({f"clip_factor/{k}": v for k, v in factors.items()}, batch_size=1)
 
     def configure_optimizers(self):
-        return torch.optim.Adam(self.parameters(), lr=float(self.hparams.lr),
-                                weight_decay=float(self.hparams.weight_decay))
+        params = list(self.parameters())
+        fused = _fused_adam_applies(params, self._trainer)
+        opt = torch.optim.Adam(params, lr=float(self.hparams.lr),
+                               weight_decay=float(self.hparams.weight_decay), fused=fused)
+        if fused:
+            # an optimizer state saved without the flag (older checkpoints) keeps the kernel
+            opt.register_load_state_dict_post_hook(_keep_fused)
+        return opt
 
     # ------------------------------------------------------------------ checkpoints
     def on_save_checkpoint(self, checkpoint: dict) -> None:

@@ -103,8 +103,10 @@ class _PastVAE(torch.nn.Module):
         exist (a vehicle that entered 1.2 s ago has 3): it is an input, not a target."""
         out = self._decode_raw(z, data, data.past_mask if past_mask is None else past_mask)
         P = self.layout.n_past
-        mean = out[:, : 2 * P].view(-1, P, 2)
-        log_std = out[:, 2 * P: 4 * P].view(-1, P, 2).clamp(_LOG_STD_MIN, _LOG_STD_MAX)
+        # one split (one gradient write in backward), not a slice per block
+        mean, log_std, _ = out.split([2 * P, 2 * P, out.shape[1] - 4 * P], dim=1)
+        mean = mean.view(-1, P, 2)
+        log_std = log_std.view(-1, P, 2).clamp(_LOG_STD_MIN, _LOG_STD_MAX)
         return mean * POS_SCALE_M, log_std + math.log(POS_SCALE_M)
 
     def _past_nll(self, mean_m: Tensor, log_std_m: Tensor, past: Tensor,
