@@ -4,7 +4,9 @@ Writes a synthetic raw file of about ``--mb`` MB with :func:`write_pneuma_csv` (
 of the real files) in a temporary folder, then times on it, in the same process and
 alternating ``--repeats`` times (the order rotating) so that load from other processes hits
 all alike: the plain loop, ``read_pneuma_csv`` with its numpy decoders (``kernel=False``,
-the fallback) and with the compiled kernel (``kernel=True``, when it is built). It prints
+the fallback) and with the compiled kernel (``kernel=True``, when it is built), after one
+untimed round of each (``--warmup``: otherwise whichever reader first grows the process to
+hold two results pays the system's page zeroing for it, up to a second). It prints
 MB/s, ns per field (all fields of the data lines), the ratios to the plain loop (median and
 per round, wall clock and CPU time) and the load average. Both readers' values are checked
 bit for bit against the exact per-line parser on the first ``--verify-mb`` MB of lines
@@ -152,6 +154,7 @@ def main() -> None:
     ap.add_argument("--mb", type=float, default=100.0)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--verify-mb", type=float, default=20.0)
+    ap.add_argument("--warmup", type=int, default=1, help="untimed rounds first")
     ap.add_argument("--sample", type=Path, default=None)
     ap.add_argument("--tmp", type=Path, default=None, help="folder for the file (default /tmp)")
     args = ap.parse_args()
@@ -172,7 +175,7 @@ def main() -> None:
         cpus: dict[str, list[float]] = {n: [] for n in names}
         back: dict[str, PneumaTracks | None] = {}
         n = 0
-        for r in range(args.repeats):
+        for r in range(-args.warmup, args.repeats):
             for name in names[r % len(names):] + names[:r % len(names)]:
                 back[name] = None  # the previous result's memory is free before timing
                 t, c = time.perf_counter(), time.process_time()
@@ -180,8 +183,9 @@ def main() -> None:
                     n = plain_loop(path)
                 else:
                     back[name] = read_pneuma_csv(path, kernel=READERS[name][1])
-                walls[name].append(time.perf_counter() - t)
-                cpus[name].append(time.process_time() - c)
+                if r >= 0:
+                    walls[name].append(time.perf_counter() - t)
+                    cpus[name].append(time.process_time() - c)
         ref = back["numpy"]
         assert ref is not None and n == ref.n_points
         n_fields = 6 * ref.n_points + 4 * len(ref)
@@ -199,8 +203,8 @@ def main() -> None:
         for name in names:
             w = statistics.median(walls[name])
             print(f"{READERS[name][0]}: {w:.2f} s = {mb / w:.1f} MB/s = "
-                  f"{w * 1e9 / n_fields:.1f} ns/field (median of {args.repeats}; CPU "
-                  f"{statistics.median(cpus[name]):.2f} s)")
+                  f"{w * 1e9 / n_fields:.1f} ns/field (median of {args.repeats} after "
+                  f"{args.warmup} untimed; CPU {statistics.median(cpus[name]):.2f} s)")
         for name in names[1:]:  # wall: ratio of the medians; CPU: median of the rounds
             ratio = statistics.median(walls["plain"]) / statistics.median(walls[name])
             cpu = statistics.median(a / b for a, b in zip(cpus["plain"], cpus[name]))
