@@ -423,11 +423,13 @@ def main() -> int:
     for key in sorted({_key(r) for r in results}):
         rs = sorted((r for r in results if _key(r) == key), key=lambda r: r["n"])
         if len(rs) >= 2:
-            f = linear_fit([r["mean_active"] for r in rs], [r["ms_per_step"] for r in rs])
-            fits["/".join(map(str, key))] = f
-            print(f"linear fit {'/'.join(map(str, key))}: {f['intercept_ms']:.2f} ms + "
-                  f"{1e3 * f['ms_per_agent']:.2f} us/agent, R^2 = {f['r2']:.4f}, per-agent cost "
-                  f"largest/mid N = {f['per_agent_ms_largest_vs_mid']:.2f}")
+            for clock, col in (("wall", "ms_per_step"), ("cpu", "cpu_ms_per_step")):
+                f = linear_fit([r["mean_active"] for r in rs], [r[col] for r in rs])
+                fits["/".join(map(str, key)) + ("" if clock == "wall" else "/cpu")] = f
+                print(f"linear fit {'/'.join(map(str, key))} ({clock}): "
+                      f"{f['intercept_ms']:.2f} ms + {1e3 * f['ms_per_agent']:.2f} us/agent, "
+                      f"R^2 = {f['r2']:.4f}, per-agent cost largest/mid N = "
+                      f"{f['per_agent_ms_largest_vs_mid']:.2f}")
     sumo = None
     if not args.no_sumo and (ATHENS / "routes15.rou.xml.gz").is_file():
         sumo = bench_sumo(args.sumo_seconds)

@@ -247,6 +247,7 @@ def test_route_advance_equal_to_argmin_form():
     pos = xy[start[rows] + prog] + torch.randn(500, 2, generator=g) * 3.0
     moved = torch.rand(500, generator=g) * 8.0
     pos[0] = float("nan")
+    moved[1] = float("nan")
     got = routes.advance(rows, prog, pos, moved, 1.0, 20)
     # the rule written with argmin (before issue 14)
     k = torch.arange(0, 21)

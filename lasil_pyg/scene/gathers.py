@@ -200,12 +200,15 @@ class RouteArrays:
         the progress from jumping to a later part of the route that passes close by (a
         U-turn, a loop round a block); it never goes back. Ties: the nearer index.
         """
+        start, length = self._rows(rows)
         k = torch.arange(0, int(window) + 1, device=prog.device)
-        cand = torch.minimum(prog[:, None] + k[None, :], self.length[rows][:, None] - 1)
-        pts = self.xy.index_select(0, (self.start[rows][:, None] + cand).flatten())
-        d = (pts.view(*cand.shape, 2) - pos[:, None, :]).square().sum(-1)
+        cand = torch.minimum(prog[:, None] + k[None, :], (length - 1)[:, None])
+        pts = self.xy.index_select(0, (start[:, None] + cand).flatten()).view(*cand.shape, 2)
+        # squared distance per axis, in place (the floats of (pts - pos)^2 summed over x, y)
+        dx = (pts[..., 0] - pos[:, 0:1]).square_()
+        d = dx.add_((pts[..., 1] - pos[:, 1:2]).square_())
         reach = torch.ceil(moved / float(route_ds)) + 3.0
-        d = torch.where(k[None, :].to(d.dtype) <= reach[:, None], d, torch.full_like(d, math.inf))
+        d.masked_fill_(~(k[None, :].to(d.dtype) <= reach[:, None]), math.inf)
         # min(dim).indices = argmin's first least index (NaN as least), much cheaper on CPU
         return cand.gather(1, d.min(dim=1, keepdim=True).indices).squeeze(1)
 
