@@ -379,9 +379,12 @@ class EGATConv(MessagePassing):
         n_dst = h_dst.size(0)
         w = alpha.unsqueeze(-1)  # [E, H, 1]
         # node-level terms first: (sum_j alpha_ij) W_t x_i  [+ W_e sum_j alpha_ij e_ij]
-        wsum = torch.zeros(n_dst, H, dtype=alpha.dtype, device=alpha.device)
-        wsum = wsum.index_add_(0, dst, alpha)
-        base = h_dst * wsum.unsqueeze(-1)  # [N_t, H, C]
+        if not torch.jit.is_scripting() and self._weights_sum_to_one(dst, n_dst):
+            base = h_dst  # sum_j alpha_ij = 1 (see _weights_sum_to_one)
+        else:
+            wsum = torch.zeros(n_dst, H, dtype=alpha.dtype, device=alpha.device)
+            wsum = wsum.index_add_(0, dst, alpha)
+            base = h_dst * wsum.unsqueeze(-1)  # [N_t, H, C]
         if self.lin_edge is not None and edge_attr is not None:
             D = edge_attr.size(-1)
             we = (edge_attr.unsqueeze(1) * w).view(-1, H * D)  # [E, H * D]
@@ -401,6 +404,20 @@ class EGATConv(MessagePassing):
             return out.view(n_dst, 1, C)
         msg = (h_src.index_select(0, src) * w).view(-1, H * C)
         return base.view(n_dst, H * C).index_add(0, dst, msg).view(n_dst, H, C)
+
+    def _weights_sum_to_one(self, dst: Tensor, n_dst: int) -> bool:
+        """Whether every target's attention weights sum to 1: each target has an in-edge
+        (scene graphs have self loops) and no attention dropout runs (PyG's softmax gives
+        ``S / (S + 1e-16)`` with ``S >= 1``, i.e. 1 in float32/64). Then ``(sum_j alpha_ij)
+        W_t x_i`` is ``W_t x_i``, in value and in gradient (the sum does not depend on the
+        logits; the product's gradient to them is zero up to rounding), and the product and
+        its backward (three passes over an ``[N, H, C]`` tensor) are skipped. Eager mode only
+        (the test reads the data)."""
+        if (self.training and self.dropout > 0) or dst.numel() < n_dst:
+            return False
+        if torch.compiler.is_compiling():
+            return False
+        return bool((torch.bincount(dst, minlength=n_dst) > 0).all())
 
     def _csr_applies(self, dst: Tensor, h_src: Tensor, alpha: Tensor) -> bool:
         """Whether the CSR product (:class:`_CSRAggregate`) may run: ``csr``, one head,
@@ -524,6 +541,8 @@ class _CSRAggregate(torch.autograd.Function):
                 base: Tensor) -> Tensor:
         n_dst, n_src = base.size(0), h.size(0)
         ptr = _row_ptr(dst, n_dst)
+        if ctx.needs_input_grad[2]:
+            h = h.contiguous()  # the backward's sampled product would copy it each time
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             out = torch.addmm(base, _csr(ptr, src, alpha, (n_dst, n_src)), h)
@@ -542,6 +561,8 @@ class _CSRAggregate(torch.autograd.Function):
                 g_alpha = torch.sparse.sampled_addmm(pattern, grad, h.t(), beta=0.0).values()
             if ctx.needs_input_grad[3]:
                 perm = torch.argsort(src, stable=True)
-                g_h = _csr(_row_ptr(src, n_src), dst[perm], alpha[perm], (n_src, n_dst)) @ grad
+                at = _csr(_row_ptr(src, n_src), dst[perm], alpha[perm], (n_src, n_dst))
+                # beta=0 ignores the uninitialised output (`at @ grad` zero-fills, then copies)
+                g_h = grad.new_empty(n_src, grad.size(1)).addmm_(at, grad, beta=0.0)
         g_base = grad if ctx.needs_input_grad[4] else None
         return None, None, g_alpha, g_h, g_base

@@ -5,6 +5,9 @@
   scenes, augmentation, policy) and every parameter's gradient equal those of the same
   module with every convolution on PyG's literal ``propagate``/``message`` path and a
   decoder whose output is sliced block by block;
+- ``EGATConv`` skips the product by the attention-weight sum when every target has an
+  in-edge (the sum is 1) and keeps it otherwise; its CSR backward writes into uninitialised
+  outputs (``beta=0``);
 - Adam runs its fused kernel: the same parameters as the single-tensor Adam after a few
   steps, the flag survives an optimizer state saved without it, and it is off under a
   gradient scaler (fp16 AMP).
@@ -121,3 +124,32 @@ def test_fused_flag_survives_an_old_optimizer_state_and_not_under_a_scaler():
     scaled = SimpleNamespace(precision_plugin=SimpleNamespace(scaler=object()))
     assert not _fused_adam_applies(params, scaled)
     assert not _fused_adam_applies([torch.zeros(2, dtype=torch.long)])
+
+
+@pytest.mark.parametrize("self_loops", [True, False])
+def test_target_term_without_the_weight_sum_matches_propagate(self_loops):
+    """With an in-edge at every target the fused path skips ``(sum_j alpha_ij) W_t x_i``'s
+    product (the sum is 1); a target without in-edges takes the weighted path (its sum is 0).
+    Both equal PyG's propagate, gradients included."""
+    torch.manual_seed(0)
+    n, e = 30, 90
+    ei = torch.randint(0, n - 3, (2, e))  # the last 3 nodes have no in-edge ...
+    if self_loops:  # ... unless every node gets its self loop
+        ei = torch.cat([ei, torch.arange(n).repeat(2, 1)], dim=1)
+    ei = ei[:, torch.argsort(ei[1], stable=True)]
+    conv = EGATConv(8, 8, edge_dim=3)
+    assert conv._weights_sum_to_one(ei[1], n) == self_loops
+    x = torch.randn(n, 8, requires_grad=True)
+    ea = torch.randn(ei.shape[1], 3)
+    out = conv(x, ei, ea)
+    grads = torch.autograd.grad(out.square().sum(), [x, *conv.parameters()])
+    conv.fused = False
+    ref = conv(x, ei, ea)
+    ref_grads = torch.autograd.grad(ref.square().sum(), [x, *conv.parameters()])
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+    for g, r in zip(grads, ref_grads):
+        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5)
+    drop = EGATConv(8, 8, edge_dim=3, dropout=0.5).eval()
+    assert drop._weights_sum_to_one(ei[1], n) == self_loops  # eval: no dropout
+    drop.train()
+    assert not drop._weights_sum_to_one(ei[1], n)
