@@ -148,7 +148,8 @@ class Rollout:
 @dataclass
 class SimState:
     """The simulator's state at one period step, as :meth:`Simulator.reset` /
-    :meth:`Simulator.step` return it (``V_w`` window vehicles, ``N`` active ones).
+    :meth:`Simulator.step` return it (``V_w`` window vehicles, ``N`` active ones; with R
+    replicas every ``[V_w]`` below is ``[R * V_w]``, replica-major).
 
     Attributes:
         step: period step of this state.
