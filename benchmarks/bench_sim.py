@@ -43,7 +43,6 @@ libsumo steps in this process, so the thread's CPU time is SUMO's own cost too).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import time
@@ -54,7 +53,6 @@ import torch
 
 from lasil_pyg.data.cache import PeriodData
 from lasil_pyg.roads.schedule import LightSchedule
-from lasil_pyg.sim import simulator as _simulator
 from lasil_pyg.sim.policies import ConstantVelocityPolicy, LearnedPolicy
 from lasil_pyg.sim.simulator import STAGES, SimConfig, Simulator
 
@@ -168,50 +166,6 @@ class CVPlanLearnedPolicy(LearnedPolicy):
         return ConstantVelocityPolicy(self.policy.layout.n_future, obs.dt).plan(obs)
 
 
-class StageClock(_simulator._Timer):
-    """The simulator's stage timer, also summing the thread's CPU time per stage
-    (``cpu_total``) at the same laps; the neighbour search's CPU time (``neighbour_cpu``,
-    added by :func:`timed_neighbours`) moves from the scene stage to its own, as the
-    simulator does with the wall time."""
-
-    def __init__(self, device: torch.device):
-        super().__init__(device)
-        self.cpu_total = dict.fromkeys(STAGES, 0.0)
-        self.neighbour_cpu = 0.0
-        self._c = time.thread_time()
-
-    def lap(self, stage: str) -> None:
-        super().lap(stage)
-        now = time.thread_time()
-        self.cpu_total[stage] += now - self._c
-        self._c = now
-        if stage == "scene":
-            self.cpu_total["scene"] -= self.neighbour_cpu
-            self.cpu_total["neighbours"] += self.neighbour_cpu
-            self.neighbour_cpu = 0.0
-
-
-@contextlib.contextmanager
-def timed_neighbours(sim: Simulator):
-    """CPU-time the neighbour search into ``sim._timer.neighbour_cpu`` (a StageClock)."""
-    from lasil_pyg.scene import graph
-
-    orig = graph.neighbour_graph
-
-    def timed(*args, **kwargs):
-        c = time.thread_time()
-        try:
-            return orig(*args, **kwargs)
-        finally:
-            sim._timer.neighbour_cpu += time.thread_time() - c
-
-    graph.neighbour_graph = timed
-    try:
-        yield
-    finally:
-        graph.neighbour_graph = orig
-
-
 def set_fused(module: torch.nn.Module, fused: bool) -> None:
     """Switch every EGATConv between the fused aggregation and PyG's propagate/message."""
     from lasil_pyg.models.egat import EGATConv
@@ -234,19 +188,14 @@ def bench_one(period, surface, hidden: int, steps: int, warmup: int, seed: int =
     pol = cls(net, scfg)
     cfg = SimConfig(memory_every=0, goal_threshold=-1.0, seed=seed)  # nobody exits by goal
     sim = Simulator(period, surface, pol, cfg, scfg)
-    timer_cls, _simulator._Timer = _simulator._Timer, StageClock
-    with timed_neighbours(sim):
-        try:
-            # warm-up run (allocator, first-call overheads), then the measured run
-            sim.run(N_HIST - 1, warmup)
-            t0, c0 = time.perf_counter(), time.process_time()
-            ro = sim.run(N_HIST - 1, steps)
-            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-        finally:
-            _simulator._Timer = timer_cls
+    # warm-up run (allocator, first-call overheads), then the measured run
+    sim.run(N_HIST - 1, warmup)
+    t0, c0 = time.perf_counter(), time.process_time()
+    ro = sim.run(N_HIST - 1, steps)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     agents = ro.counters["agent_steps"] / max(steps, 1)
     stage_ms = {k: 1e3 * v / steps for k, v in ro.timings.items()}
-    stage_cpu_ms = {k: 1e3 * v / steps for k, v in sim._timer.cpu_total.items()}
+    stage_cpu_ms = {k: 1e3 * v / steps for k, v in ro.cpu_timings.items()}
     centre, _ = sim.corridor(torch.arange(len(sim.veh_np)))
     distinct = 1 + ((centre[:, 1:] - centre[:, :-1]).abs().sum(-1) > 0).sum(1).double()
     return {"hidden": hidden, "n": int(period.n_vehicles), "mean_active": agents,

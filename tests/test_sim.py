@@ -234,6 +234,9 @@ def test_learned_policy_wrapper_scenes_and_reproducible(toy_mod):
     assert not ro_inf.scenes[0].past.is_inference()
     net(ro_inf.scenes[0])[0].sum().backward()
     assert ro.timings["policy"] > 0 and ro.timings["neighbours"] > 0
+    # the thread's CPU time per stage, the neighbour search split out of the scene stage
+    assert ro.cpu_timings.keys() == ro.timings.keys()
+    assert ro.cpu_timings["policy"] > 0 and ro.cpu_timings["neighbours"] > 0
     ro2 = Simulator(period, road, LearnedPolicy(net, scfg), cfg, scfg).run(20, 15)
     np.testing.assert_array_equal(ro.pos, ro2.pos)
     mean = Simulator(period, road, LearnedPolicy(net, scfg), SimConfig(sample=False), scfg)

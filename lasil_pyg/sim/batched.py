@@ -20,7 +20,7 @@ import torch
 from torch_geometric.data import Batch
 
 from lasil_pyg.scene import frame_to_world
-from lasil_pyg.sim.policies import LearnedPolicy
+from lasil_pyg.sim.policies import LearnedPolicy, sample_plans
 from lasil_pyg.sim.simulator import Rollout, Simulator
 
 
@@ -58,10 +58,9 @@ def run_batched(sims: list[Simulator], policy: LearnedPolicy, start_step: int | 
                 obs = states[i].obs
                 lo, hi = bounds[j], bounds[j + 1]
                 sample = obs.sample if policy.sample is None else policy.sample
-                gen = policy.generator if policy.generator is not None else obs.generator
                 with torch.inference_mode():
                     m, tril = mean[lo:hi], scale_tril[lo:hi]
-                    xy = type(net).sample(m, tril, 1, gen)[0] if sample else m
+                    xy = sample_plans(type(net), m, tril, obs, policy.generator) if sample else m
                     world = frame_to_world(xy, batch.origin[lo:hi], batch.heading[lo:hi])
                 plans[i] = world.clone().to(obs.device)
         for i, st in enumerate(states):

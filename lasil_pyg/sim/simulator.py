@@ -86,6 +86,9 @@ class Rollout:
     offroad: np.ndarray  # [V_w] bool, was off-road at some step
     counters: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
+    """Wall seconds per stage (:data:`STAGES`)."""
+    cpu_timings: dict = field(default_factory=dict)
+    """The simulating thread's CPU seconds per stage."""
     memory_mb: list = field(default_factory=list)  # (step, resident MB) samples
     scenes: list = field(default_factory=list)
     dt: float = 0.4
@@ -212,15 +215,16 @@ def _time_neighbours():
     """
     from lasil_pyg.scene import graph as scene_mod
 
-    acc = [0.0]
+    acc = [0.0, 0.0]  # wall, thread CPU (s)
     orig = scene_mod.neighbour_graph
 
     def timed(*args, **kwargs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             return orig(*args, **kwargs)
         finally:
             acc[0] += time.perf_counter() - t0
+            acc[1] += time.thread_time() - c0
 
     scene_mod.neighbour_graph = timed
     try:
@@ -230,19 +234,30 @@ def _time_neighbours():
 
 
 class _Timer:
-    """Accumulates wall time per stage; synchronises CUDA so stages are attributed right."""
+    """Accumulates wall time (``total``) and the thread's CPU time (``cpu``) per stage;
+    synchronises CUDA so stages are attributed right. On a shared machine wall time includes
+    waiting for a core; with one torch thread the CPU time is the stage's own cost."""
 
     def __init__(self, device: torch.device):
         self.sync = device.type == "cuda"
         self.total = dict.fromkeys(STAGES, 0.0)
-        self._t = time.perf_counter()
+        self.cpu = dict.fromkeys(STAGES, 0.0)
+        self._t, self._c = time.perf_counter(), time.thread_time()
 
     def lap(self, stage: str) -> None:
         if self.sync:
             torch.cuda.synchronize()
-        now = time.perf_counter()
+        now, cnow = time.perf_counter(), time.thread_time()
         self.total[stage] += now - self._t
-        self._t = now
+        self.cpu[stage] += cnow - self._c
+        self._t, self._c = now, cnow
+
+    def move(self, src: str, dst: str, wall: float, cpu: float) -> None:
+        """Re-attribute time measured inside stage ``src`` to stage ``dst``."""
+        self.total[src] -= wall
+        self.total[dst] += wall
+        self.cpu[src] -= cpu
+        self.cpu[dst] += cpu
 
 
 class Simulator:
@@ -451,8 +466,8 @@ class Simulator:
         """One :class:`Rollout` per replica of the episode since :meth:`reset`.
 
         The stage timings of a multi-replica episode are shared: each replica's
-        ``timings`` are the episode's divided by the number of replicas (its share of the
-        wall time)."""
+        ``timings`` / ``cpu_timings`` are the episode's divided by the number of replicas
+        (its share)."""
         T = self._k + 1
         cfg, R, V = self.cfg, self.n_replicas, len(self.veh_np)
         if cfg.memory_every:
@@ -464,9 +479,13 @@ class Simulator:
         rstep, rcode = self._removal_step.cpu().numpy(), self._removal_code.cpu().numpy()
         stuck, off = self._stuck_any.cpu().numpy(), self._off_any.cpu().numpy()
         cross = torch.cat(self._cross).cpu().numpy() if self._cross else np.zeros(0, np.float32)
-        if R > 1 and self._cross:
-            cross_rep = self.replica[torch.cat(self._cross_slot)].cpu().numpy()
-        scenes = self._scenes if R == 1 else _split_scenes(self._scenes, R)
+        if R == 1:
+            crosses, scenes = [cross], [self._scenes]
+        else:
+            rep = (self.replica[torch.cat(self._cross_slot)].cpu().numpy() if self._cross
+                   else np.zeros(0, np.int64))
+            crosses = [cross[rep == r] for r in range(R)]
+            scenes = _split_scenes(self._scenes, R)
         out = []
         for r in range(R):
             sl = slice(r * V, (r + 1) * V)
@@ -481,10 +500,11 @@ class Simulator:
                 stuck=stuck[sl], offroad=off[sl],
                 counters={k: v[r] for k, v in self._counters.items()},
                 timings={k: v / R for k, v in self._timer.total.items()},
+                cpu_timings={k: v / R for k, v in self._timer.cpu.items()},
                 memory_mb=list(self._memory),
-                scenes=scenes[r] if R > 1 else scenes,
+                scenes=scenes[r],
                 dt=float(self.period.dt),
-                cross_track=cross if R == 1 or not self._cross else cross[cross_rep == r],
+                cross_track=crosses[r],
             ))
         return out
 
@@ -613,8 +633,7 @@ class Simulator:
                 with _time_neighbours() as nb:
                     obs.scene(scene_cfg)
                 timer.lap("scene")
-                timer.total["scene"] -= nb[0]
-                timer.total["neighbours"] += nb[0]
+                timer.move("scene", "neighbours", nb[0], nb[1])
             plan = self.policy.plan(obs)
         plan = plan.to(self.device, torch.float32)
         timer.lap("policy")
