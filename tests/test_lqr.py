@@ -73,3 +73,28 @@ def test_lqr_rejects_bad_input():
         LQRSmoother(discretisation="euler")
     with pytest.raises(ValueError, match="steps"):
         LQRSmoother(n_steps=10)(torch.zeros(1, 2), torch.zeros(1, 2), torch.zeros(1, 5, 2))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("lead", [(0,), (1,), (257,), (3, 5)])
+def test_lqr_one_matrix_product_equals_per_vehicle_form(dtype, lead):
+    # the smoother applies W as one [n, n+2] x [n+2, N*2] product; the per-vehicle broadcast
+    # form (W @ [p0, v0, targets] for each vehicle) it replaced may differ in summation order only
+    g = torch.Generator().manual_seed(len(lead) + lead[0])
+    p0 = torch.randn(*lead, 2, generator=g, dtype=dtype) * 1000.0
+    v0 = torch.randn(*lead, 2, generator=g, dtype=dtype) * 5.0
+    tg = p0.unsqueeze(-2) + torch.randn(*lead, 10, 2, generator=g, dtype=dtype) * 10.0
+    lqr = LQRSmoother()
+    got = lqr(p0, v0, tg)
+    x = torch.cat([p0.unsqueeze(-2), v0.unsqueeze(-2), tg], dim=-2)
+    ref = torch.matmul(lqr.matrix.to(dtype), x)
+    assert got.shape == ref.shape == tg.shape and got.dtype == dtype
+    tol = 1e-6 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(got, ref, rtol=tol, atol=tol * 4096)
+
+
+def test_lqr_is_differentiable():
+    p0 = torch.randn(4, 2, dtype=torch.float64, requires_grad=True)
+    v0 = torch.randn(4, 2, dtype=torch.float64)
+    tg = torch.randn(4, 10, 2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a, b: LQRSmoother()(a, v0, b), (p0, tg))

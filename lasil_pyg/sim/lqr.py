@@ -18,8 +18,8 @@ The cost over the ``n`` planned steps ``t = 1..n`` (controls ``a_0..a_{n-1}``) i
 Stacking the horizon, ``P = Phi x_0 + G a`` with ``Phi [n, 2]`` and lower-triangular
 ``G [n, n]``; the minimiser is ``a* = (G^T G + eta I)^{-1} G^T (T - Phi x_0)``, so the
 optimal positions ``P* = W [p_0, v_0, target_1..target_n]^T`` for one fixed
-``W [n, n + 2]``, identical for both axes and every vehicle. Applying it is a single
-batched matrix product.
+``W [n, n + 2]``, identical for both axes and every vehicle. Applying it is one matrix
+product over all vehicles and both axes.
 """
 
 from __future__ import annotations
@@ -94,7 +94,13 @@ class LQRSmoother:
             raise ValueError(f"LQRSmoother: targets have {targets.shape[-2]} steps, "
                              f"expected {self.n_steps}")
         x = torch.cat([p0.unsqueeze(-2), v0.unsqueeze(-2), targets], dim=-2)  # [N, n+2, 2]
-        return torch.matmul(self._w(targets), x)
+        lead, m = x.shape[:-2], x.shape[-2]
+        # one [n, n+2] x [n+2, N*2] matrix product instead of N broadcast [n, n+2] x [n+2, 2]
+        # ones (a batched matmul of tiny matrices costs ~4x more on a CPU); rounding may
+        # differ from that form in the last bits (summation order)
+        cols = x.reshape(-1, m, 2).transpose(0, 1).reshape(m, -1)  # [n+2, N*2]
+        y = torch.mm(self._w(targets), cols)  # [n, N*2]
+        return y.view(self.n_steps, -1, 2).transpose(0, 1).reshape(*lead, self.n_steps, 2)
 
     def __repr__(self) -> str:
         return (f"LQRSmoother(n_steps={self.n_steps}, dt={self.dt}, eta={self.eta}, "
