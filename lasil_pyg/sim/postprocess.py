@@ -18,12 +18,16 @@ Projection modes (:data:`PROJECTIONS`):
     the nearest point of *any* lane or junction of the network
     (:meth:`~lasil_pyg.roads.surface.RoadSurface.project_to_road`).
 
-Pure, vectorised tensor functions (no per-vehicle loop).
+Pure, vectorised tensor functions (no per-vehicle loop). On the CPU, without gradients,
+:func:`project_to_corridor` runs in the optional compiled kernel
+``lasil_pyg.sim._corridor_kernel`` where it is built (``setup.py``; see
+:func:`corridor_kernel`): the same values bit for bit, several times faster.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import threading
 
 import torch
@@ -31,7 +35,15 @@ from torch import Tensor
 
 from lasil_pyg.sim_config import PROJECTIONS  # noqa: F401  (re-exported)
 
+try:  # the optional compiled projection (setup.py builds it where it can)
+    from lasil_pyg.sim import _corridor_kernel as _KERNEL
+except ImportError:  # not built (no C compiler at install time): the torch ops
+    _KERNEL = None
+
 _INSET_M = 1e-3  # stay this far inside the corridor boundary (float32 rounding)
+
+PURE_PROJECTION_ENV = "LASIL_PYG_PURE_PROJECTION"
+"""Set to ``1`` to make :func:`project_to_corridor` use its torch ops, not the compiled kernel."""
 
 
 def project_to_corridor(points: Tensor, centre: Tensor, width: Tensor) -> Tensor:
@@ -47,9 +59,26 @@ def project_to_corridor(points: Tensor, centre: Tensor, width: Tensor) -> Tensor
     Returns:
         [N, K, 2] projected points: unchanged where within the corridor, else the nearest
         point of the corridor boundary moved ``1 mm`` inside.
+
+    Where :func:`corridor_kernel` applies (CPU float32/float64 inputs of one dtype, ``C >=
+    2``, no gradient needed), the compiled kernel computes it, bit-identical to the torch
+    ops below (which otherwise run: on a GPU, with gradients, or
+    :data:`PURE_PROJECTION_ENV` set).
     """
     if points.shape[0] == 0:
         return points
+    fused = corridor_kernel(points, centre, width)
+    if fused is not None:
+        pts = points.detach().contiguous()
+        out = torch.empty_like(pts)
+        _KERNEL.project(pts.numpy(), centre.detach().contiguous().numpy(),
+                        width.detach().contiguous().numpy(), out.numpy(), _INSET_M, fused)
+        return out
+    return _project_torch(points, centre, width)
+
+
+def _project_torch(points: Tensor, centre: Tensor, width: Tensor) -> Tensor:
+    """:func:`project_to_corridor` in torch ops (``N >= 1``): any device, differentiable."""
     n, c, k = centre.shape[0], centre.shape[1], points.shape[1]
     if c == 1:  # a single point: a disc of half the width
         q = centre.expand(n, k, 2)
@@ -74,6 +103,68 @@ def project_to_corridor(points: Tensor, centre: Tensor, width: Tensor) -> Tensor
     limit = (half - _INSET_M).clamp_min(0.0)
     scale = torch.where(dist > half, limit / dist.clamp_min(1e-12), torch.ones_like(dist))
     return q + off * scale.unsqueeze(-1)
+
+
+_NORM_FUSED: dict[torch.dtype, bool | None] = {}  # per dtype: which norm torch computes
+
+
+def corridor_kernel(points: Tensor, centre: Tensor, width: Tensor) -> bool | None:
+    """Whether :func:`project_to_corridor` runs these inputs in the compiled kernel: None
+    (the torch ops) or its ``fused_norm`` flag.
+
+    None where the kernel is not built, :data:`PURE_PROJECTION_ENV` is set (to anything
+    but ``""`` or ``"0"``), an input is not a CPU float32/float64 tensor of the shapes
+    (and one dtype) documented there, ``C < 2``, or gradients are needed (grad mode on and
+    an input requiring grad: the torch ops are differentiable).
+
+    The flag: ATen rounds the norm of a 2-vector ``(x, y)`` as ``sqrt(fma(y, y, x * x))``
+    where its vectorised CPU kernels (AVX2/AVX512) run, as ``sqrt(x * x + y * y)`` where
+    the scalar ones run. The first call per dtype runs both kernel variants and the torch
+    ops on a fixed probe problem and keeps the one bit-equal to the torch ops (None, i.e.
+    the torch ops from then on, if neither is).
+    """
+    if _KERNEL is None or os.environ.get(PURE_PROJECTION_ENV, "") not in ("", "0"):
+        return None
+    dtype = points.dtype
+    if dtype not in (torch.float32, torch.float64) or centre.dtype != dtype \
+            or width.dtype != dtype:
+        return None
+    if points.device.type != "cpu" or centre.device.type != "cpu" \
+            or width.device.type != "cpu":
+        return None
+    if points.dim() != 3 or centre.dim() != 3 or width.dim() != 2:
+        return None
+    n, c = centre.shape[0], centre.shape[1]
+    if c < 2 or points.shape[0] != n or points.shape[2] != 2 or centre.shape[2] != 2 \
+            or tuple(width.shape) != (n, c):
+        return None
+    if torch.is_grad_enabled() and (points.requires_grad or centre.requires_grad
+                                    or width.requires_grad):
+        return None
+    if dtype not in _NORM_FUSED:
+        _NORM_FUSED[dtype] = _probe_norm(dtype)
+    return _NORM_FUSED[dtype]
+
+
+def _probe_norm(dtype: torch.dtype) -> bool | None:
+    """The kernel's ``fused_norm`` flag that reproduces the torch ops in this process (see
+    :func:`corridor_kernel`), or None unless exactly one does. The probe: points up to ~40 m
+    off 64 wiggly corridors near the origin (so the outputs keep the last bits of the
+    distances, which tell the two norms apart)."""
+    g = torch.Generator().manual_seed(0)
+    with torch.inference_mode(False), torch.no_grad():
+        centre = torch.cumsum(torch.randn(64, 24, 2, generator=g, dtype=dtype), 1)
+        width = torch.rand(64, 24, generator=g, dtype=dtype) * 4.0
+        points = centre[:, 1:-1] + torch.randn(64, 22, 2, generator=g, dtype=dtype) * 12.0
+        want = _project_torch(points, centre, width)
+        agree = []
+        for fused in (True, False):
+            out = torch.empty_like(points)
+            _KERNEL.project(points.numpy(), centre.numpy(), width.numpy(), out.numpy(),
+                            _INSET_M, fused)
+            if torch.equal(out, want):
+                agree.append(fused)
+    return agree[0] if len(agree) == 1 else None
 
 
 _CHUNK_ELEMENTS = 1 << 20  # (point, segment) pairs per pass of the nearest-segment search
