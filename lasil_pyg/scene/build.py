@@ -20,7 +20,7 @@ from torch_geometric.data import Batch, Data
 
 from lasil_pyg.constants import VEHICLE_TYPES
 from lasil_pyg.scene import graph as _graph
-from lasil_pyg.scene.frames import _headings, frame_to_world, world_to_frame
+from lasil_pyg.scene.frames import _headings, frame_to_world
 from lasil_pyg.scene.gathers import as_tensor, light_block, period_tensors, waypoint_stride
 from lasil_pyg.scene.layout import FeatureLayout, SceneConfig
 
@@ -36,22 +36,59 @@ def _check(name: str, t: Tensor, shape: tuple) -> None:
         raise ValueError(f"build_scene: {name} has shape {list(t.shape)}, expected {want}")
 
 
-def _frame_features(*, layout: FeatureLayout, past_w, past_mask, vtype, dest_w, wp_w, wp_width,
-                    light6, fut_w, fut_mask, origin, heading, edge_index) -> dict[str, Tensor]:
-    """Every frame-dependent feature from world-frame arrays (shared by build and reframe)."""
-    P, F = past_w.shape[1], fut_w.shape[1]
-    # one transform of every point (past, future, waypoints, destination)
-    pts = world_to_frame(torch.cat([past_w, fut_w, wp_w, dest_w.unsqueeze(1)], dim=1),
-                         origin, heading)
-    past = pts[:, :P] * past_mask.unsqueeze(-1)
-    fut = pts[:, P:P + F] * fut_mask.unsqueeze(-1)
-    wp, dest = pts[:, P + F:-1], pts[:, -1]
-    onehot = torch.nn.functional.one_hot(vtype, layout.n_types).to(past.dtype)
-    ctx = layout.pack_ctx(type=onehot, waypoints=torch.cat([wp, wp_width.unsqueeze(-1)], -1),
-                          light=light6.to(past.dtype), destination=dest)
-    return dict(past=past.float(), ctx=ctx.float(), future=fut.float(),
-                edge_attr=_graph.edge_features(origin, heading, edge_index,
-                                               layout.edge_heading).float())
+def _planar(blocks: list[Tensor | int], n: int, device) -> Tensor:
+    """[2, N, K] float64 x and y planes of world point blocks [N, K_i, 2] (any dtype),
+    concatenated along K: one copy per block; an int block is that many zero columns."""
+    widths = [b if isinstance(b, int) else b.shape[1] for b in blocks]
+    world = torch.empty(2, n, sum(widths), dtype=torch.float64, device=device)
+    at = 0
+    for blk, k in zip(blocks, widths):
+        view = world[:, :, at:at + k]
+        view.zero_() if isinstance(blk, int) else view.copy_(blk.permute(2, 0, 1))
+        at += k
+    return world
+
+
+def _frame_features(*, layout: FeatureLayout, world: Tensor, n_past: int, n_future: int,
+                    past_mask, fut_mask, wp_width, origin, heading, edge_index
+                    ) -> dict[str, Tensor]:
+    """Every frame-dependent feature from world-frame points (shared by build and reframe).
+
+    ``world`` [2, N, P + F + W + 1] float64: the x and y planes of the (masked) past, future,
+    waypoints and destination (:func:`_planar`); overwritten here. ``wp_width`` [N, W],
+    ``origin`` / ``heading`` [N, 2] float64. Returns float32 ``past`` [N, P, 2], ``future``
+    [N, F, 2], ``ctx`` [N, C] with its waypoint and destination blocks filled (the caller
+    fills the type and light blocks) and ``edge_attr`` [E, D_e].
+
+    The arithmetic is :func:`~lasil_pyg.scene.frames.world_to_frame`'s, float for float, on
+    contiguous planes: an [N, K, 2] tensor against [N, 1, 2] runs 2-element inner loops, and
+    a strided [..., 2] write converting to float32 is several times slower than one plane's.
+    """
+    P, F = n_past, n_future
+    n = world.shape[1]
+    world.sub_(origin.T.unsqueeze(-1))  # (dx, dy)
+    loc = world * heading[:, 0:1]  # (c dx, c dy)
+    sw = world * heading[:, 1:2]  # (s dx, s dy)
+    loc[0].add_(sw[1])  # c dx + s dy
+    loc[1].sub_(sw[0])  # c dy - s dx
+    for sl, mask in ((slice(0, P), past_mask), (slice(P, P + F), fut_mask)):
+        if not bool(mask.all()):  # x * True is x: only a mask with False entries is applied
+            loc[:, :, sl].mul_(mask)
+    f32, dev = torch.float32, world.device
+    past = torch.empty(n, P, 2, dtype=f32, device=dev)
+    fut = torch.empty(n, F, 2, dtype=f32, device=dev)
+    ctx = torch.empty(n, layout.ctx_dim, dtype=f32, device=dev)
+    blocks = layout.unpack_ctx(ctx)  # views into ctx
+    wp, dest = blocks["waypoints"], blocks["destination"]
+    for j in range(2):  # one plane at a time (converting to float32 as it is written)
+        past[..., j].copy_(loc[j, :, :P])
+        fut[..., j].copy_(loc[j, :, P:P + F])
+        wp[..., j].copy_(loc[j, :, P + F:-1])
+        dest[:, j].copy_(loc[j, :, -1])
+    wp[..., 2].copy_(wp_width)
+    return dict(past=past, ctx=ctx, future=fut,
+                edge_attr=_graph.edge_features(origin, heading, edge_index, layout.edge_heading,
+                                               dtype=f32))
 
 
 def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypoint_width,
@@ -83,7 +120,9 @@ def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypo
     """
     device = past_world.device if isinstance(past_world, Tensor) else torch.device("cpu")
     f64 = torch.float64
-    past_w = _as(past_world, f64, device)
+    # world points keep their dtype until they are packed into float64 planes (the same
+    # values: where/copy select and convert exactly)
+    past_w = as_tensor(past_world).to(device)
     n = past_w.shape[0]
     P, F, W = cfg.n_past, cfg.n_future, cfg.n_waypoints
     _check("past_world", past_w, (None, P, 2))
@@ -91,21 +130,23 @@ def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypo
     _check("past_mask", pmask, (n, P))
     vt = _as(vtype, torch.long, device).reshape(-1)
     _check("vtype", vt, (n,))
-    if n and (vt.min() < 0 or vt.max() >= len(VEHICLE_TYPES)):
-        raise ValueError(f"build_scene: vtype outside 0..{len(VEHICLE_TYPES) - 1}")
+    if n:
+        lo, hi = torch.aminmax(vt)
+        if lo < 0 or hi >= len(VEHICLE_TYPES):
+            raise ValueError(f"build_scene: vtype outside 0..{len(VEHICLE_TYPES) - 1}")
     dest_w = _as(dest_world, f64, device)
     _check("dest_world", dest_w, (n, 2))
-    wp_w = _as(waypoints_world, f64, device)
+    wp_w = as_tensor(waypoints_world).to(device)
     _check("waypoints_world", wp_w, (n, W, 2))
     wp_width = _as(waypoint_width, f64, device)
     _check("waypoint_width", wp_width, (n, W))
     light = _as(light_state, f64, device)
     _check("light_state", light, (n, 4))
     if future_world is None:
-        fut_w = torch.zeros(n, F, 2, dtype=f64, device=device)
+        fut_w = None
         fmask = torch.zeros(n, F, dtype=torch.bool, device=device)
     else:
-        fut_w = _as(future_world, f64, device)
+        fut_w = as_tensor(future_world).to(device)
         _check("future_world", fut_w, (n, F, 2))
         fmask = (torch.ones(n, F, dtype=torch.bool, device=device) if future_mask is None
                  else _as(future_mask, torch.bool, device))
@@ -117,30 +158,40 @@ def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypo
         bad = torch.nonzero(~pmask[:, -1]).flatten()[:5].tolist()
         raise ValueError(f"build_scene: past_mask[:, -1] is False for agents {bad} (rows); "
                          "the current position must be observed")
-    past_w = torch.where(pmask.unsqueeze(-1), past_w, past_w[:, -1:, :])  # ignore masked junk
-    fut_w = torch.where(fmask.unsqueeze(-1), fut_w, torch.zeros_like(fut_w))
-    named = (("past_world", past_w), ("dest_world", dest_w), ("waypoints_world", wp_w),
-             ("waypoint_width", wp_width), ("light_state", light), ("future_world", fut_w))
+    # x / y planes of past (masked junk ignored), future (zero where masked), waypoints,
+    # destination: one float64 buffer, every frame transform in one pass over it
+    world = _planar([past_w, F if fut_w is None else fut_w, wp_w, dest_w.unsqueeze(1)], n,
+                    device)
+    past_p, fut_p = world[:, :, :P], world[:, :, P:P + F]
+    if fut_w is not None and not bool(fmask.all()):
+        fut_p.masked_fill_(~fmask, 0.0)  # zero where masked
+    if not bool(pmask.all()):  # masked junk ignored: the current position instead
+        past_p.copy_(torch.where(pmask, past_p, past_p[:, :, -1:]))
     # a float64 sum is finite iff every entry is (barring overflow of absurd values, which
-    # the exact test then clears): one reduction per input and one test for all of them
-    if not bool(torch.isfinite(torch.stack([t.sum() for _, t in named]).sum())):
-        for name, t in named:
+    # the exact test then clears): one reduction per buffer and one test for all of them
+    if not bool(torch.isfinite(world.sum() + wp_width.sum() + light.sum())):
+        planes = {"past_world": world[:, :, :P], "dest_world": world[:, :, -1],
+                  "waypoints_world": world[:, :, P + F:-1], "waypoint_width": wp_width,
+                  "light_state": light, "future_world": world[:, :, P:P + F]}
+        for name, t in planes.items():
             if not bool(torch.isfinite(t).all()):
                 raise ValueError(f"build_scene: {name} contains NaN or inf")
 
-    origin = past_w[:, -1].clone()
+    origin = world[:, :, P - 1].T.contiguous()  # [N, 2] the current positions
     if cfg.origin_noise_std > 0 and n:
         groups = generator if isinstance(generator, list) else [(generator, 0, n)]
         noise = torch.cat([torch.randn(hi - lo, 2, generator=g, device=device,
                                        dtype=torch.float32) for g, lo, hi in groups])
         origin = origin + cfg.origin_noise_std * noise.to(f64)
-    heading = _headings(origin, dest_w, past_w, pmask)
+    heading = _headings(origin, dest_w, world[:, :, :P].permute(1, 2, 0), pmask)
     edge_index = _graph.neighbour_graph(origin, cfg.radius, cfg.max_neighbors, cfg.self_loop,
                                         batch=batch)
-    feats = _frame_features(layout=cfg.layout, past_w=past_w, past_mask=pmask, vtype=vt,
-                            dest_w=dest_w, wp_w=wp_w, wp_width=wp_width,
-                            light6=light_block(light), fut_w=fut_w, fut_mask=fmask,
-                            origin=origin, heading=heading, edge_index=edge_index)
+    feats = _frame_features(layout=cfg.layout, world=world, n_past=P, n_future=F,
+                            past_mask=pmask, fut_mask=fmask, wp_width=wp_width, origin=origin,
+                            heading=heading, edge_index=edge_index)
+    blocks = cfg.layout.unpack_ctx(feats["ctx"])
+    blocks["type"].zero_().scatter_(1, vt.unsqueeze(1), 1.0)  # one-hot (vt checked above)
+    light_block(light, out=blocks["light"])
     return Data(past=feats["past"], past_mask=pmask, ctx=feats["ctx"], future=feats["future"],
                 future_mask=fmask, origin=origin.float(), heading=heading.float(), agent=agent_t,
                 vtype=vt, edge_index=edge_index, edge_attr=feats["edge_attr"], num_nodes=n)
@@ -236,14 +287,15 @@ def reframe(batch: Data | Batch, origin_noise_std: float, generator: torch.Gener
         noise = torch.randn(n, 2, generator=generator, device=origin.device, dtype=torch.float32)
         origin = origin + float(origin_noise_std) * noise.to(f64)
     heading = _headings(origin, dest_w, past_w if moved else true_past_w, pmask)
-    feats = _frame_features(layout=lay, past_w=past_w, past_mask=pmask, vtype=batch.vtype,
-                            dest_w=dest_w, wp_w=wp_w, wp_width=wpf[..., 2],
-                            light6=blocks["light"].to(f64), fut_w=fut_w, fut_mask=fmask,
-                            origin=origin, heading=heading, edge_index=batch.edge_index)
-    # keep the one-hot type and light columns bit-exact
-    sl = lay.ctx_slices
-    feats["ctx"][:, sl["type"]] = blocks["type"]
-    feats["ctx"][:, sl["light"]] = blocks["light"]
+    world = _planar([past_w, fut_w, wp_w, dest_w.unsqueeze(1)], n, origin.device)
+    feats = _frame_features(layout=lay, world=world, n_past=past_w.shape[1],
+                            n_future=fut_w.shape[1], past_mask=pmask, fut_mask=fmask,
+                            wp_width=wpf[..., 2], origin=origin, heading=heading,
+                            edge_index=batch.edge_index)
+    # the one-hot type and light columns: copied bit-exact
+    new_blocks = lay.unpack_ctx(feats["ctx"])
+    new_blocks["type"].copy_(blocks["type"])
+    new_blocks["light"].copy_(blocks["light"])
     out.past, out.ctx, out.future = feats["past"], feats["ctx"], feats["future"]
     out.edge_attr = feats["edge_attr"]
     out.origin, out.heading = origin.float(), heading.float()

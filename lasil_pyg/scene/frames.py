@@ -71,22 +71,35 @@ def frame_to_world(xy: Tensor, origin: Tensor, heading: Tensor) -> Tensor:
 
 
 def _headings(origin: Tensor, dest: Tensor, past: Tensor, past_mask: Tensor) -> Tensor:
-    """[N, 2] unit heading towards ``dest``; degenerate cases documented in the module."""
+    """[N, 2] unit heading towards ``dest``; degenerate cases documented in the module.
+
+    ``origin``, ``dest`` [N, 2], ``past`` [N, P, 2] (masked entries already replaced, any
+    strides), ``past_mask`` [N, P]. The displacement fallback is worked out only for the rows
+    that need it (destination within 1 m: rare), each row on its own as before.
+    """
     d = dest - origin
     norm = d.norm(dim=-1, keepdim=True)
-    to_dest = d / norm.clamp_min(1e-9)
-    # fallback: current minus the most recent earlier valid point at least 5 cm away
-    disp = past[:, -1:, :] - past[:, :-1, :]  # [N, P-1, 2]
+    out = d / norm.clamp_min(1e-9)  # to the destination
+    deg = ~(norm[:, 0] > _DEGENERATE_DEST_M)  # NaN counts as degenerate, as in a where
+    if bool(deg.any()):
+        rows = torch.nonzero(deg).squeeze(1)
+        out[rows] = _displacement_heading(past[rows], past_mask[rows])
+    return out
+
+
+def _displacement_heading(past: Tensor, past_mask: Tensor) -> Tensor:
+    """[M, 2] the degenerate-case heading: current minus the most recent earlier valid point
+    at least 5 cm away (unit), else ``(1, 0)``; ``past`` [M, P, 2], ``past_mask`` [M, P]."""
+    disp = past[:, -1:, :] - past[:, :-1, :]  # [M, P-1, 2]
     dn = disp.norm(dim=-1)
     ok = past_mask[:, :-1] & (dn >= _MIN_DISPLACEMENT_M)
     rank = torch.where(ok, torch.arange(ok.shape[1], device=ok.device), -1)
     # max(dim).indices = argmax's first greatest index, much cheaper on CPU
     best = (rank.max(dim=1).indices if ok.shape[1]
-            else torch.zeros(len(d), dtype=torch.long, device=d.device))
+            else torch.zeros(len(past), dtype=torch.long, device=past.device))
     has = ok.any(dim=1, keepdim=True)
-    pick = disp[torch.arange(len(d), device=d.device), best]
+    pick = disp[torch.arange(len(past), device=past.device), best]
     pick = pick / pick.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-    unit_x = torch.zeros_like(d)
+    unit_x = torch.zeros_like(pick)
     unit_x[:, 0] = 1.0
-    fallback = torch.where(has, pick, unit_x)
-    return torch.where(norm > _DEGENERATE_DEST_M, to_dest, fallback)
+    return torch.where(has, pick, unit_x)

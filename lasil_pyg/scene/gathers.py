@@ -86,8 +86,9 @@ def light_state(table: Tensor, edge: Tensor, t: float | Tensor) -> Tensor:
     n_edges = table.shape[0]
     if n_edges == 0:
         return torch.zeros(edge.shape[0], 4, device=edge.device)
-    known = (edge >= 0) & (edge < n_edges)
-    rows = table.index_select(0, edge.clamp(0, n_edges - 1))
+    clamped = edge.clamp(0, n_edges - 1)
+    known = clamped == edge  # in [0, E)
+    rows = table.index_select(0, clamped)
     c = rows[:, 0] * known  # 0 (no light) for unknown edges; cycles are >= 0
     lit = c > 0
     if isinstance(t, Tensor):
@@ -98,15 +99,29 @@ def light_state(table: Tensor, edge: Tensor, t: float | Tensor) -> Tensor:
     since = torch.where(green, phase, phase - gdur)
     code = torch.where(lit, torch.where(green, float(LIGHT_GREEN), float(LIGHT_RED)),
                        float(LIGHT_NONE))
-    on = lit.to(c.dtype)  # the times are 0 without a light (c is already)
-    return torch.stack([code, since * on, c, gdur * on], dim=1).float()
+    # the columns written straight into the float32 result (each product of the float64
+    # values rounded once, as stack(...).float() did); x * lit is x * 1.0 or x * 0.0
+    out = torch.empty(edge.shape[0], 4, dtype=torch.float32, device=edge.device)
+    out[:, 0].copy_(code)
+    torch.mul(since, lit, out=out[:, 1])  # the times are 0 without a light (c is already)
+    out[:, 2].copy_(c)
+    torch.mul(gdur, lit, out=out[:, 3])
+    return out
 
 
-def light_block(state: Tensor) -> Tensor:
-    """[N, 4] :func:`light_state` -> [N, 6] context block (one-hot none/red/green + 3 times)."""
+def light_block(state: Tensor, out: Tensor | None = None) -> Tensor:
+    """[N, 4] :func:`light_state` -> [N, 6] context block (one-hot none/red/green + 3 times).
+
+    ``out``: an [N, 6] tensor (e.g. a view of a scene's context) to write the block into,
+    rounded to its dtype; returned.
+    """
     code = state[:, 0].round().long().clamp(0, LIGHT_CODES - 1)
-    onehot = torch.nn.functional.one_hot(code, LIGHT_CODES).to(state.dtype)
-    return torch.cat([onehot, state[:, 1:4]], dim=1)
+    if out is None:
+        onehot = torch.nn.functional.one_hot(code, LIGHT_CODES).to(state.dtype)
+        return torch.cat([onehot, state[:, 1:4]], dim=1)
+    out[:, :LIGHT_CODES].zero_().scatter_(1, code.unsqueeze(1), 1.0)  # code is in range
+    out[:, LIGHT_CODES:].copy_(state[:, 1:4])
+    return out
 
 
 # --------------------------------------------------------------------------- routes
@@ -136,10 +151,39 @@ class RouteArrays:
         return RouteArrays(*(t.to(device) for t in (self.xy, self.width, self.edge, self.start,
                                                       self.length)))
 
+    # The gathers below index flat points between each row's bounds (first, last point):
+    # ``clamp(start + prog + k, start, last)`` is ``start + min(max(prog + k, 0), length - 1)``
+    # in integers, with fewer [N, K] passes; large xy gathers move one 64-bit word per point
+    # (the two float32 coordinates' bits, copied unchanged), about twice as fast as [M, 2]
+    # rows.
+    def _bounds(self, rows: Tensor) -> tuple[Tensor, Tensor]:
+        """(first [N], last [N]) flat point index of ``rows``."""
+        first = self.start.index_select(0, rows)
+        return first, (first + self.length.index_select(0, rows)).sub_(1)
+
+    def _xy_at(self, flat: Tensor) -> Tensor:
+        """``xy`` at flat indices ``flat`` (any shape) -> ``[*flat.shape, 2]``."""
+        xy = self.xy
+        if flat.dim() == 1 and flat.numel() < 4096:
+            return xy.index_select(0, flat)
+        if (flat.numel() >= 4096 and xy.dtype == torch.float32 and xy.is_contiguous()
+                and xy.storage_offset() % 2 == 0):
+            words = xy.view(torch.int64).view(-1)  # [M]: one word per point
+            return words.index_select(0, flat.reshape(-1)).view(torch.float32).view(
+                *flat.shape, 2)
+        return xy.index_select(0, flat.reshape(-1)).view(*flat.shape, 2)
+
+    @staticmethod
+    def _flat(first: Tensor, last: Tensor, prog: Tensor, k: Tensor) -> Tensor:
+        """[N, K] flat indices of route indices ``prog + k`` clamped to ``first..last``."""
+        flat = (first + prog).unsqueeze(1) + k
+        return torch.minimum(torch.maximum(flat, first.unsqueeze(1), out=flat),
+                             last.unsqueeze(1), out=flat)
+
     def index(self, rows: Tensor, prog: Tensor, k: Tensor) -> Tensor:
         """[N, K] flat point indices of route indices ``prog[:, None] + k[None, :]`` of
         ``rows`` [N], clamped to each route's ends."""
-        return self._index(*self._rows(rows), prog, k)
+        return self._flat(*self._bounds(rows), prog, k)
 
     def _rows(self, rows: Tensor) -> tuple[Tensor, Tensor]:
         """(start [N], length [N]) of ``rows``."""
@@ -147,27 +191,25 @@ class RouteArrays:
 
     @staticmethod
     def _index(start: Tensor, length: Tensor, prog: Tensor, k: Tensor) -> Tensor:
-        ri = torch.minimum((prog[:, None] + k[None, :]).clamp_min(0), length[:, None] - 1)
-        return start[:, None] + ri
+        """[N, K] ``start + min(max(prog + k, 0), length - 1)`` (see :meth:`_flat`)."""
+        return RouteArrays._flat(start, start + length - 1, prog, k)
 
     def points(self, rows: Tensor, prog: Tensor, k: Tensor) -> tuple[Tensor, Tensor]:
         """Centre-line points ``[N, K, 2]`` and widths ``[N, K]`` at ``prog + k`` (clamped).
 
         ``index_select`` on flat indices: much cheaper than 2-D advanced indexing on CPU.
         """
-        flat = self.index(rows, prog, k).flatten()
-        n = rows.shape[0]
-        return (self.xy.index_select(0, flat).view(n, -1, 2),
-                self.width.index_select(0, flat).view(n, -1))
+        flat = self.index(rows, prog, k)
+        return self._xy_at(flat), self.width.index_select(0, flat.view(-1)).view(flat.shape)
 
     def here(self, rows: Tensor, prog: Tensor) -> Tensor:
         """[N] flat index of the route point at ``prog`` (clamped to the route's end)."""
-        start, length = self._rows(rows)
-        return start + torch.minimum(prog, length - 1)
+        first, last = self._bounds(rows)
+        return torch.minimum(first + prog, last)
 
     def point_at(self, rows: Tensor, prog: Tensor) -> Tensor:
         """[N, 2] the route point at ``prog``."""
-        return self.xy.index_select(0, self.here(rows, prog))
+        return self._xy_at(self.here(rows, prog))
 
     def edge_at(self, rows: Tensor, prog: Tensor) -> Tensor:
         """[N] edge of the route point at ``prog`` (clamped)."""
@@ -180,13 +222,11 @@ class RouteArrays:
         Waypoint ``k`` is ``(k + 1) * stride`` route points ahead, clamped to the route's end.
         Returns ``xy [N, n, 2]``, ``width [N, n]`` and ``edge [N]`` (the edge at ``prog``).
         """
-        start, length = self._rows(rows)
+        first, last = self._bounds(rows)
         k = torch.arange(int(stride), (n + 1) * int(stride), int(stride), device=prog.device)
-        flat = self._index(start, length, prog, k).flatten()
-        here = start + torch.minimum(prog, length - 1)
-        m = rows.shape[0]
-        return (self.xy.index_select(0, flat).view(m, n, 2),
-                self.width.index_select(0, flat).view(m, n),
+        flat = self._flat(first, last, prog, k)
+        here = torch.minimum(first + prog, last)
+        return (self._xy_at(flat), self.width.index_select(0, flat.view(-1)).view(flat.shape),
                 self.edge.index_select(0, here).long())
 
     def advance(self, rows: Tensor, prog: Tensor, pos: Tensor, moved: Tensor,
@@ -200,17 +240,18 @@ class RouteArrays:
         the progress from jumping to a later part of the route that passes close by (a
         U-turn, a loop round a block); it never goes back. Ties: the nearer index.
         """
-        start, length = self._rows(rows)
+        first, last = self._bounds(rows)
         k = torch.arange(0, int(window) + 1, device=prog.device)
-        cand = torch.minimum(prog[:, None] + k[None, :], (length - 1)[:, None])
-        pts = self.xy.index_select(0, (start[:, None] + cand).flatten()).view(*cand.shape, 2)
+        # flat candidates start + min(prog + k, length - 1) (prog + k is never clamped below)
+        cand = torch.minimum((first + prog).unsqueeze(1) + k, last.unsqueeze(1))
+        pts = self._xy_at(cand)
         # squared distance per axis, in place (the floats of (pts - pos)^2 summed over x, y)
         dx = (pts[..., 0] - pos[:, 0:1]).square_()
         d = dx.add_((pts[..., 1] - pos[:, 1:2]).square_())
         reach = torch.ceil(moved / float(route_ds)) + 3.0
-        d.masked_fill_(~(k[None, :].to(d.dtype) <= reach[:, None]), math.inf)
+        d.masked_fill_(~(k.to(d.dtype) <= reach[:, None]), math.inf)
         # min(dim).indices = argmin's first least index (NaN as least), much cheaper on CPU
-        return cand.gather(1, d.min(dim=1, keepdim=True).indices).squeeze(1)
+        return cand.gather(1, d.min(dim=1, keepdim=True).indices).squeeze(1).sub_(first)
 
     def follow(self, pos: Tensor, point_row: Tensor, first: Tensor, prog0: Tensor,
                route_ds: float, window: int) -> Tensor:
@@ -241,12 +282,13 @@ class RouteArrays:
     def past_end(self, rows: Tensor, prog: Tensor, pos: Tensor) -> Tensor:
         """[N] bool: progress at the last route point and ``pos`` past it along the route's
         final direction (a one-point route has no direction: any position counts)."""
-        length, start = self.length[rows], self.start[rows]
-        at_end = prog >= length - 1
-        last = self.xy[start + length - 1]
-        prev = self.xy[start + (length - 2).clamp_min(0)]
-        beyond = ((pos - last) * (last - prev)).sum(-1) > 0
-        return at_end & (beyond | (length < 2))
+        first, last = self._bounds(rows)
+        at_end = prog >= last - first  # prog >= length - 1
+        # the last point and the one before it (the last again on a one-point route)
+        ends = self._xy_at(torch.cat([last, torch.maximum(last - 1, first)]))
+        end, prev = ends[:len(last)], ends[len(last):]
+        beyond = ((pos - end) * (end - prev)).sum(-1) > 0
+        return at_end & (beyond | (last <= first))  # length < 2
 
 
 # -------------------------------------------------------------------------- periods

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lasil_pyg.scene.frames import _rot, world_to_frame
+from lasil_pyg.scene.frames import _plain, _rot, world_to_frame
 
 try:  # optional GPU neighbour search
     import torch_cluster  # type: ignore[import-not-found]
@@ -25,10 +25,13 @@ except ImportError:  # pragma: no cover - depends on the environment
 
 # ------------------------------------------------------------------ neighbour search
 def _kdtree_candidates(pos: np.ndarray, batch: np.ndarray | None, k: int, radius: float):
-    """KD-tree k-nearest within radius -> (idx [N, k] with -1 = none, dist [N, k])."""
+    """KD-tree k-nearest within radius -> (idx [N, k] with -1 = none, dist [N, k]).
+
+    ``pos`` [N, 2], ``batch`` [N] scene of each point or None.
+    """
     from scipy.spatial import cKDTree
 
-    pos = pos.astype(np.float64)
+    pos = pos.astype(np.float64, copy=False)
     if batch is not None and len(pos):
         # separate the scenes by shifting each one far along x (one tree, one query)
         span = float(pos[:, 0].max() - pos[:, 0].min()) + 4.0 * radius + 10.0
@@ -39,7 +42,7 @@ def _kdtree_candidates(pos: np.ndarray, batch: np.ndarray | None, k: int, radius
     if n == 0 or k == 0:
         return np.zeros((n, 0), np.int64), np.zeros((n, 0))
     dist, idx = cKDTree(pos).query(pos, k=k, distance_upper_bound=radius * (1 + 1e-9) + 1e-9)
-    dist, idx = dist.reshape(n, k), idx.reshape(n, k).astype(np.int64)
+    dist, idx = dist.reshape(n, k), idx.reshape(n, k).astype(np.int64, copy=False)
     idx[idx >= n] = -1
     return idx, dist
 
@@ -112,23 +115,51 @@ def _select_edges(idx: np.ndarray, dist: np.ndarray, radius: float, max_neighbor
     (row, in order) its self loop, then the first ``max_neighbors`` other candidates within
     ``radius`` (the rule of the torch path of :func:`neighbour_graph`)."""
     n, k = idx.shape
-    targets = np.broadcast_to(np.arange(n, dtype=np.int64)[:, None], (n, k))
-    keep = (idx >= 0) & (idx != targets) & (dist <= radius)
-    keep &= np.cumsum(keep, axis=1) <= max_neighbors
+    rows = np.arange(n, dtype=np.int64)[:, None]
+    keep = dist <= radius
+    keep &= idx >= 0
+    keep &= idx != rows
+    if k == max_neighbors + 1:  # the usual k: the cap only drops a fully kept row's last one
+        keep[:, -1] &= ~keep.all(axis=1)
+    elif k > max_neighbors:
+        keep &= np.cumsum(keep, axis=1) <= max_neighbors
     if self_loop:
         keep = np.concatenate([np.ones((n, 1), bool), keep], axis=1)
-        idx = np.concatenate([np.arange(n, dtype=np.int64)[:, None], idx], axis=1)
-        targets = np.broadcast_to(np.arange(n, dtype=np.int64)[:, None], (n, k + 1))
-    return np.stack([idx[keep], targets[keep]]).astype(np.int64, copy=False)
+        idx = np.concatenate([rows, idx], axis=1)
+        k += 1
+    return np.stack([idx[keep], np.broadcast_to(rows, (n, k))[keep]])
 
 
-def edge_features(origin: Tensor, heading: Tensor, edge_index: Tensor, with_heading: bool
-                  ) -> Tensor:
-    """[E, D_e] ``edge_attr``: the source origin in the target frame (+ relative heading)."""
+def edge_features(origin: Tensor, heading: Tensor, edge_index: Tensor, with_heading: bool,
+                  dtype: torch.dtype | None = None) -> Tensor:
+    """[E, D_e] ``edge_attr``: the source origin in the target frame (+ relative heading).
+
+    ``origin`` / ``heading`` [N, 2], ``edge_index`` [2, E]; ``dtype``: of the result
+    (default ``origin``'s; the float arithmetic is done in ``origin``'s dtype and rounded
+    once as it is written). ``D_e`` = 2, or 4 ``with_heading``.
+
+    One gather per end from a packed [4, N] table (x, y, cos, sin), then the products of
+    :func:`~lasil_pyg.scene.frames.world_to_frame` on contiguous [E] rows.
+    """
     src, dst = edge_index
-    rel = world_to_frame(origin[src], origin[dst], heading[dst])
-    if not with_heading:
-        return rel
-    cd, sd = _rot(heading[dst])
-    cs, ss = _rot(heading[src])
-    return torch.cat([rel, torch.stack([cd * cs + sd * ss, cd * ss - sd * cs], dim=-1)], dim=-1)
+    if not _plain(origin, heading):  # autograd: the plain expression
+        rel = world_to_frame(origin[src], origin[dst], heading[dst])
+        if with_heading:
+            cd, sd = _rot(heading[dst])
+            cs, ss = _rot(heading[src])
+            rel = torch.cat([rel, torch.stack([cd * cs + sd * ss, cd * ss - sd * cs], -1)], -1)
+        return rel if dtype is None else rel.to(dtype)
+    table = torch.cat([origin, heading], dim=1).T  # [4, N]
+    a, b = table.index_select(1, src), table.index_select(1, dst)  # [4, E] source, target
+    out = torch.empty(src.shape[0], 4 if with_heading else 2,
+                      dtype=torch.result_type(origin, heading) if dtype is None else dtype,
+                      device=origin.device)
+    dx, dy = a[0] - b[0], a[1] - b[1]
+    cd, sd = b[2], b[3]
+    torch.add(cd * dx, sd * dy, out=out[:, 0])  # c dx + s dy
+    torch.sub(cd * dy, sd * dx, out=out[:, 1])  # c dy - s dx
+    if with_heading:
+        cs, ss = a[2], a[3]
+        torch.add(cd * cs, sd * ss, out=out[:, 2])
+        torch.sub(cd * ss, sd * cs, out=out[:, 3])
+    return out
