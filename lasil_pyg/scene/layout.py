@@ -46,7 +46,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from typing import TYPE_CHECKING
 
 from lasil_pyg.constants import (
@@ -202,29 +202,68 @@ class FeatureLayout:
         mask)."""
         import torch
 
+        return torch.cat(self.normalise_past_blocks(past, past_mask), dim=1)
+
+    def normalise_past_blocks(self, past: torch.Tensor,
+                              past_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The two blocks of :meth:`normalise_past`, not yet concatenated: [N, 2P] scaled,
+        zeroed xy and [N, P] mask (a caller appending more columns concatenates once)."""
         m = past_mask.to(past.dtype)
         xy = past / POS_SCALE_M * m.unsqueeze(-1)
-        return torch.cat([xy.flatten(1), m], dim=1)
+        return xy.flatten(1), m
 
     def normalise_ctx(self, ctx: torch.Tensor) -> torch.Tensor:
         """[N, C] context in SI units -> [N, C] network input with fixed scales (signed log of
-        positions, widths / 10 m, light times / 90 s)."""
-        import torch
+        positions, widths / 10 m, light times / 90 s).
 
-        b = self.unpack_ctx(ctx)
-        wp, light = b["waypoints"], b["light"]
-        return self.pack_ctx(
-            type=b["type"],
-            waypoints=torch.cat([_signed_log(wp[..., :2], POS_SCALE_M),
-                                 wp[..., 2:] / WIDTH_SCALE_M], dim=-1),
-            light=torch.cat([light[:, :LIGHT_CODES], light[:, LIGHT_CODES:] / TIME_SCALE_S], 1),
-            destination=_signed_log(b["destination"], POS_SCALE_M))
+        Computed as one division of the whole context by a per-column divisor row (1 for the
+        one-hot columns, exact) and the signed log of the position columns, gathered into one
+        contiguous block (:func:`_ctx_scales`): the same float operations on every element as
+        unpacking the blocks, scaling each and packing them again, in 7 ops instead of ~20
+        (the strided block views made each elementwise op slow, too). Bit-equal to the
+        blockwise form (``tests/test_policy_inference_speed.py``)."""
+        if ctx.dim() != 2 or ctx.shape[1] != self.ctx_dim:
+            self.unpack_ctx(ctx)  # raises the shape error
+        div, log_cols = _ctx_scales(self, ctx.dtype, ctx.device)
+        out = ctx / div
+        logs = _signed_log(ctx.index_select(1, log_cols), POS_SCALE_M)
+        # scatter_ with a broadcast index: ~2x faster than index_copy_ along dim 1 here
+        return out.scatter_(1, log_cols.expand(ctx.shape[0], -1), logs)
 
     def normalise_edges(self, edge_attr: torch.Tensor) -> torch.Tensor:
         """[E, D_e] edge input: relative position / ``POS_SCALE_M`` (+ cos, sin unchanged)."""
         import torch
 
+        if edge_attr.shape[-1] == 2:  # no heading columns: one op, no concatenation
+            return edge_attr / POS_SCALE_M
         return torch.cat([edge_attr[:, :2] / POS_SCALE_M, edge_attr[:, 2:]], dim=1)
+
+
+@lru_cache(maxsize=64)
+def _ctx_scales(layout: FeatureLayout, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(div [C], log_cols [L])`` of :meth:`FeatureLayout.normalise_ctx`: the divisor of each
+    context column (``POS_SCALE_M`` for the signed-log position columns, whose quotient is
+    overwritten, ``WIDTH_SCALE_M`` for widths, ``TIME_SCALE_S`` for light times, 1 else) and
+    the indices of the position columns (waypoint x, y and destination x, y). Built outside
+    inference mode, so training may save them for backward after a simulator run cached
+    them; cached per (layout, dtype, device)."""
+    import torch
+
+    sl = layout.ctx_slices
+    div = [1.0] * layout.ctx_dim
+    log_cols = []
+    for k in range(layout.n_waypoints):
+        x = sl["waypoints"].start + 3 * k
+        log_cols += [x, x + 1]
+        div[x + 2] = WIDTH_SCALE_M
+    log_cols += list(range(sl["destination"].start, sl["destination"].stop))
+    for c in range(sl["light"].start + LIGHT_CODES, sl["light"].stop):
+        div[c] = TIME_SCALE_S
+    for c in log_cols:
+        div[c] = POS_SCALE_M
+    with torch.inference_mode(False):
+        return (torch.tensor(div, dtype=dtype, device=device),
+                torch.tensor(log_cols, dtype=torch.long, device=device))
 
 
 LAYOUT = FeatureLayout()

@@ -25,7 +25,9 @@ def node_inputs(data, layout: FeatureLayout | None = None, past: Tensor | None =
     lay = FeatureLayout.of_scene(data) if layout is None else layout
     past = data.past if past is None else past
     past_mask = data.past_mask if past_mask is None else past_mask
-    return torch.cat([lay.normalise_past(past, past_mask), lay.normalise_ctx(data.ctx)], dim=1)
+    # one concatenation of the three blocks (not past || ctx of a past already concatenated)
+    xy, mask = lay.normalise_past_blocks(past, past_mask)
+    return torch.cat([xy, mask, lay.normalise_ctx(data.ctx)], dim=1)
 
 
 def edge_inputs(data, layout: FeatureLayout | None = None) -> Tensor:
