@@ -72,10 +72,14 @@ class GaussianPolicy(torch.nn.Module):
             mean = mean + constant_velocity(data.past if past is None else past,
                                             data.past_mask, self.layout.n_future)
         floor = self.min_std / POS_SCALE_M
+        # one softplus per diagonal entry: one over both would move the boundary between
+        # the vectorised kernel and its scalar tail, whose exp rounds differently (the
+        # training gradients changed in the last bit)
         d0 = F.softplus(out[..., 2] + _STD_OFFSET) + floor
         d1 = F.softplus(out[..., 3] + _STD_OFFSET) + floor
-        zero = torch.zeros_like(d0)
-        tril = torch.stack([torch.stack([d0, zero], -1), torch.stack([out[..., 4], d1], -1)], -2)
+        # the factor [[d0, 0], [l10, d1]] in one stack (not three)
+        tril = torch.stack([d0, torch.zeros_like(d0), out[..., 4], d1],
+                           -1).view(*out.shape[:-1], 2, 2)
         return mean, tril * POS_SCALE_M
 
     @staticmethod
@@ -104,7 +108,17 @@ class GaussianPolicy(torch.nn.Module):
     @staticmethod
     def sample(mean: Tensor, scale_tril: Tensor, k: int,
                generator: torch.Generator | None = None) -> Tensor:
-        """``k`` joint futures of all agents: [k, N, F, 2] = mean + L eps, eps ~ N(0, I)."""
+        """``k`` joint futures of all agents: [k, N, F, 2] = mean + L eps, eps ~ N(0, I).
+
+        ``L eps`` in closed form for the 2 x 2 lower-triangular factor,
+        ``(l00 e0, l10 e0 + l11 e1)``, instead of a batched matmul: the same random numbers
+        (one ``randn`` of the same shape) and the same float operations as the matmul's
+        kernel (products, then one addition without FMA), so the samples are bit-equal
+        (``tests/test_policy_inference_speed.py``); only a ``-0.0`` product could come out
+        as ``+0.0`` there, which no sum sees."""
         eps = torch.randn((k, *mean.shape), generator=generator, device=mean.device,
                           dtype=mean.dtype)
-        return mean.unsqueeze(0) + (scale_tril.unsqueeze(0) @ eps.unsqueeze(-1)).squeeze(-1)
+        # (l00 e0, l11 e1) in one product with the diagonal [N, F, 2], then + l10 e0
+        le = eps * scale_tril.diagonal(dim1=-2, dim2=-1)
+        le[..., 1] += scale_tril[..., 1, 0] * eps[..., 0]
+        return mean + le
