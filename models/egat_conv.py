@@ -288,7 +288,15 @@ class EGATConv(MessagePassing):
             h_src = self.lin_src(x_src).view(-1, H, C)
             h_dst = self.lin_dst(x_dst).view(-1, H, C)
 
-        if fused and isinstance(edge_index, Tensor) and edge_index.layout == torch.strided:
+        inference: tuple[Tensor, Tensor] | None = None
+        if not torch.jit.is_scripting():
+            if merged and isinstance(edge_index, Tensor) and self._inference_applies(
+                    h_src, edge_attr):
+                inference = self._inference_aggregate(edge_index, h_src, h_dst, a_src, a_dst,
+                                                      edge_attr)
+        if inference is not None:
+            out, alpha = inference
+        elif fused and isinstance(edge_index, Tensor) and edge_index.layout == torch.strided:
             # the fused path computes edges and messages itself (no PyG hooks run, as in
             # PyG's fused layers); alpha is what edge_updater -> edge_update would return
             alpha = self.edge_update(a_src.index_select(0, edge_index[0]),
@@ -320,7 +328,8 @@ class EGATConv(MessagePassing):
         if self.res is not None:
             out = out + self.res(x_dst)
         if self.bias is not None:
-            out = out + self.bias
+            # in place on the inference path's own fresh output (no graph to keep)
+            out = out + self.bias if inference is None else out.add_(self.bias)
 
         if return_attention_weights:
             assert isinstance(edge_index, Tensor)
@@ -404,6 +413,83 @@ class EGATConv(MessagePassing):
             return out.view(n_dst, 1, C)
         msg = (h_src.index_select(0, src) * w).view(-1, H * C)
         return base.view(n_dst, H * C).index_add(0, dst, msg).view(n_dst, H, C)
+
+    def _inference_applies(self, h_src: Tensor, edge_attr: OptTensor) -> bool:
+        """Whether :meth:`_inference_aggregate` may run (besides the graph conditions it tests
+        itself): no gradient is recorded (``torch.no_grad`` / ``torch.inference_mode``), no
+        attention dropout, one head, ``csr``, float32/float64 without autocast, edge
+        features (if any) in the node features' dtype, eager mode."""
+        if torch.is_grad_enabled() or (self.training and self.dropout > 0):
+            return False
+        if not (self.heads == 1 and self.csr and h_src.layout == torch.strided
+                and h_src.dtype in (torch.float32, torch.float64)):
+            return False
+        if edge_attr is not None and edge_attr.dtype != h_src.dtype:
+            return False
+        if torch.is_autocast_enabled(h_src.device.type) or torch.compiler.is_compiling():
+            return False
+        return True
+
+    def _inference_aggregate(self, edge_index: Tensor, h_src: Tensor, h_dst: Tensor,
+                             a_src: Tensor, a_dst: Tensor,
+                             edge_attr: OptTensor) -> tuple[Tensor, Tensor] | None:
+        r""":meth:`edge_update` + :meth:`_fused_aggregate` (weights summing to one, CSR
+        product) for one head without autograd, in 1-D ``[E]`` tensors and fewer ops:
+        the edge logit's :math:`\mathbf{a}_e^\top \mathbf{e}_{ij}` as a sum of column
+        products (not a broadcast product and a reduction over the short last dimension),
+        the softmax's maximum as a segment reduction over the target-sorted edges (exact in
+        any order), its sums as the same ``scatter_add_``, one ``bincount`` and one host
+        sync for both graph tests, the CSR ``addmm`` called directly. The same float
+        operations in the same order as the general path, so bit-equal to it
+        (``tests/test_policy_inference_speed.py``; column sums for ``edge_dim <= 4``, the
+        reduction otherwise).
+
+        Returns ``(out [N_t, 1, C], alpha [E, 1])``, or None when the edges are not sorted
+        by target or some target has no in-edge (the general path then runs).
+
+        Shapes: h_src [N_s, 1, C], h_dst [N_t, 1, C], a_src [N_s, 1], a_dst [N_t, 1],
+        edge_attr [E, D].
+        """
+        C = self.out_channels
+        src, dst = edge_index[0], edge_index[1]
+        n_dst, n_src = h_dst.size(0), h_src.size(0)
+        if dst.numel() == 0 or dst.numel() < n_dst:
+            return None
+        counts = torch.bincount(dst, minlength=n_dst)
+        # one host sync for both graph tests
+        sorted_ok = (counts > 0).all() & (dst[1:] >= dst[:-1]).all()
+        if counts.numel() != n_dst or not bool(sorted_ok):
+            return None
+        # LeakyReLU(a_t . x_i + a_s . x_j + a_e . e_ij)  [E]
+        logit = a_dst[:, 0].index_select(0, dst) + a_src[:, 0].index_select(0, src)
+        if edge_attr is not None and self.att_edge is not None:
+            att = self.att_edge.view(-1)
+            D = edge_attr.size(1)
+            if D <= 4:  # the reduction over D <= 4 adds the products in column order too
+                term = edge_attr[:, 0] * att[0]
+                for k in range(1, D):
+                    term = term + edge_attr[:, k] * att[k]
+            else:
+                term = (edge_attr * att).sum(dim=-1)
+            logit = logit.add_(term)
+        logit = F.leaky_relu(logit, self.negative_slope, inplace=True)
+        # PyG's softmax: exp(l - max) / (sum + 1e-16), per target
+        peak = torch.segment_reduce(logit, "max", lengths=counts)
+        ex = logit.sub_(peak.index_select(0, dst)).exp_()
+        denom = torch.zeros(n_dst, dtype=ex.dtype, device=ex.device).scatter_add_(0, dst, ex)
+        alpha = ex.div_(denom.add_(1e-16).index_select(0, dst))
+        # W_t x_i (weights sum to one) + W_e sum_j alpha_ij e_ij + sum_j alpha_ij W_s x_j
+        base = h_dst.view(n_dst, C)
+        if self.lin_edge is not None and edge_attr is not None:
+            agg = torch.zeros(n_dst, edge_attr.size(1), dtype=alpha.dtype, device=alpha.device)
+            agg = agg.index_add_(0, dst, edge_attr * alpha.unsqueeze(-1))
+            base = torch.addmm(base, agg, self.lin_edge.weight.t())
+        ptr = _ptr_of_counts(counts)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            out = torch.addmm(base, _csr(ptr, src, alpha, (n_dst, n_src)),
+                              h_src.reshape(n_src, C))
+        return out.view(n_dst, 1, C), alpha.view(-1, 1)
 
     def _weights_sum_to_one(self, dst: Tensor, n_dst: int) -> bool:
         """Whether every target's attention weights sum to 1: each target has an in-edge
@@ -523,7 +609,11 @@ def _csr(ptr: Tensor, col: Tensor, values: Tensor, shape: tuple[int, int]) -> Te
 
 def _row_ptr(row: Tensor, n_rows: int) -> Tensor:
     """CSR row pointers ``[n_rows + 1]`` of row-sorted entries with row indices ``row``."""
-    counts = torch.bincount(row, minlength=n_rows)
+    return _ptr_of_counts(torch.bincount(row, minlength=n_rows))
+
+
+def _ptr_of_counts(counts: Tensor) -> Tensor:
+    """CSR row pointers ``[n_rows + 1]`` from the ``[n_rows]`` entries per row."""
     return torch.cat([counts.new_zeros(1), counts.cumsum(0)])
 
 
