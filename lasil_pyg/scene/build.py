@@ -55,7 +55,9 @@ def _frame_features(*, layout: FeatureLayout, world: Tensor, n_past: int, n_futu
     """Every frame-dependent feature from world-frame points (shared by build and reframe).
 
     ``world`` [2, N, P + F + W + 1] float64: the x and y planes of the (masked) past, future,
-    waypoints and destination (:func:`_planar`); overwritten here. ``wp_width`` [N, W],
+    waypoints and destination (:func:`_planar`); overwritten here. ``past_mask`` [N, P] /
+    ``fut_mask`` [N, F] bool, or None where all True (no pass over the points then).
+    ``wp_width`` [N, W],
     ``origin`` / ``heading`` [N, 2] float64. Returns float32 ``past`` [N, P, 2], ``future``
     [N, F, 2], ``ctx`` [N, C] with its waypoint and destination blocks filled (the caller
     fills the type and light blocks) and ``edge_attr`` [E, D_e].
@@ -67,12 +69,12 @@ def _frame_features(*, layout: FeatureLayout, world: Tensor, n_past: int, n_futu
     P, F = n_past, n_future
     n = world.shape[1]
     world.sub_(origin.T.unsqueeze(-1))  # (dx, dy)
-    loc = world * heading[:, 0:1]  # (c dx, c dy)
     sw = world * heading[:, 1:2]  # (s dx, s dy)
+    loc = world.mul_(heading[:, 0:1])  # (c dx, c dy), in place
     loc[0].add_(sw[1])  # c dx + s dy
     loc[1].sub_(sw[0])  # c dy - s dx
     for sl, mask in ((slice(0, P), past_mask), (slice(P, P + F), fut_mask)):
-        if not bool(mask.all()):  # x * True is x: only a mask with False entries is applied
+        if mask is not None:  # None: all True (x * True is x)
             loc[:, :, sl].mul_(mask)
     f32, dev = torch.float32, world.device
     past = torch.empty(n, P, 2, dtype=f32, device=dev)
@@ -154,7 +156,8 @@ def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypo
     agent_t = (torch.arange(n, device=device) if agent is None
                else _as(agent, torch.long, device).reshape(-1))
     _check("agent", agent_t, (n,))
-    if n and not bool(pmask[:, -1].all()):
+    past_all = bool(pmask.all()) if n else True  # the usual case: no masked past
+    if not past_all and not bool(pmask[:, -1].all()):
         bad = torch.nonzero(~pmask[:, -1]).flatten()[:5].tolist()
         raise ValueError(f"build_scene: past_mask[:, -1] is False for agents {bad} (rows); "
                          "the current position must be observed")
@@ -163,9 +166,10 @@ def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypo
     world = _planar([past_w, F if fut_w is None else fut_w, wp_w, dest_w.unsqueeze(1)], n,
                     device)
     past_p, fut_p = world[:, :, :P], world[:, :, P:P + F]
-    if fut_w is not None and not bool(fmask.all()):
+    fut_all = fut_w is not None and bool(fmask.all())
+    if fut_w is not None and not fut_all:
         fut_p.masked_fill_(~fmask, 0.0)  # zero where masked
-    if not bool(pmask.all()):  # masked junk ignored: the current position instead
+    if not past_all:  # masked junk ignored: the current position instead
         past_p.copy_(torch.where(pmask, past_p, past_p[:, :, -1:]))
     # a float64 sum is finite iff every entry is (barring overflow of absurd values, which
     # the exact test then clears): one reduction per buffer and one test for all of them
@@ -187,7 +191,8 @@ def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypo
     edge_index = _graph.neighbour_graph(origin, cfg.radius, cfg.max_neighbors, cfg.self_loop,
                                         batch=batch)
     feats = _frame_features(layout=cfg.layout, world=world, n_past=P, n_future=F,
-                            past_mask=pmask, fut_mask=fmask, wp_width=wp_width, origin=origin,
+                            past_mask=None if past_all else pmask,
+                            fut_mask=None if fut_all else fmask, wp_width=wp_width, origin=origin,
                             heading=heading, edge_index=edge_index)
     blocks = cfg.layout.unpack_ctx(feats["ctx"])
     blocks["type"].zero_().scatter_(1, vt.unsqueeze(1), 1.0)  # one-hot (vt checked above)

@@ -99,14 +99,8 @@ def light_state(table: Tensor, edge: Tensor, t: float | Tensor) -> Tensor:
     since = torch.where(green, phase, phase - gdur)
     code = torch.where(lit, torch.where(green, float(LIGHT_GREEN), float(LIGHT_RED)),
                        float(LIGHT_NONE))
-    # the columns written straight into the float32 result (each product of the float64
-    # values rounded once, as stack(...).float() did); x * lit is x * 1.0 or x * 0.0
-    out = torch.empty(edge.shape[0], 4, dtype=torch.float32, device=edge.device)
-    out[:, 0].copy_(code)
-    torch.mul(since, lit, out=out[:, 1])  # the times are 0 without a light (c is already)
-    out[:, 2].copy_(c)
-    torch.mul(gdur, lit, out=out[:, 3])
-    return out
+    on = lit.to(c.dtype)  # the times are 0 without a light (c is already)
+    return torch.stack([code, since * on, c, gdur * on], dim=1).float()
 
 
 def light_block(state: Tensor, out: Tensor | None = None) -> Tensor:

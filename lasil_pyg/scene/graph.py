@@ -138,8 +138,8 @@ def edge_features(origin: Tensor, heading: Tensor, edge_index: Tensor, with_head
     (default ``origin``'s; the float arithmetic is done in ``origin``'s dtype and rounded
     once as it is written). ``D_e`` = 2, or 4 ``with_heading``.
 
-    One gather per end from a packed [4, N] table (x, y, cos, sin), then the products of
-    :func:`~lasil_pyg.scene.frames.world_to_frame` on contiguous [E] rows.
+    One gather per end from a packed [N, 4] table (x, y, cos, sin), then the products of
+    :func:`~lasil_pyg.scene.frames.world_to_frame` on its columns.
     """
     src, dst = edge_index
     if not _plain(origin, heading):  # autograd: the plain expression
@@ -149,8 +149,8 @@ def edge_features(origin: Tensor, heading: Tensor, edge_index: Tensor, with_head
             cs, ss = _rot(heading[src])
             rel = torch.cat([rel, torch.stack([cd * cs + sd * ss, cd * ss - sd * cs], -1)], -1)
         return rel if dtype is None else rel.to(dtype)
-    table = torch.cat([origin, heading], dim=1).T  # [4, N]
-    a, b = table.index_select(1, src), table.index_select(1, dst)  # [4, E] source, target
+    table = torch.cat([origin, heading], dim=1)  # [N, 4]
+    a, b = table.index_select(0, src).T, table.index_select(0, dst).T  # [4, E] source, target
     out = torch.empty(src.shape[0], 4 if with_heading else 2,
                       dtype=torch.result_type(origin, heading) if dtype is None else dtype,
                       device=origin.device)
