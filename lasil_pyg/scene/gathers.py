@@ -198,8 +198,8 @@ class RouteArrays:
 
     def here(self, rows: Tensor, prog: Tensor) -> Tensor:
         """[N] flat index of the route point at ``prog`` (clamped to the route's end)."""
-        first, last = self._bounds(rows)
-        return torch.minimum(first + prog, last)
+        start, length = self._rows(rows)
+        return start + torch.minimum(prog, length - 1)
 
     def point_at(self, rows: Tensor, prog: Tensor) -> Tensor:
         """[N, 2] the route point at ``prog``."""
