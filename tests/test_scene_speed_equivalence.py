@@ -814,3 +814,24 @@ def test_light_state_bit_equal(dtype):
     state = light_state(table, torch.randint(-1, 40, (50,), generator=g), 7.0)
     out = torch.empty(50, 6)
     assert_same(light_block(state, out=out), light_block(state).float())
+
+
+@pytest.mark.parametrize("ci", [0, 1])
+def test_build_scene_with_autograd_inputs(ci):
+    """Inputs that require grad: the same values, and gradients flow as before (the
+    out-of-place path; the in-place one would break backward)."""
+    cfg = _CFGS[ci]
+    g = torch.Generator().manual_seed(77)
+    past, mask, vtype, dest, wp, width, light, fut, fmask = _scene_inputs(g, 40, cfg, 1)
+    grads, scenes = [], []
+    for fn in (build_scene, _build_scene_reference):
+        p = past.nan_to_num(0.0).double().requires_grad_(True)
+        w = wp.double().requires_grad_(True)
+        d = fn(p, mask, vtype, dest, w, width, light, cfg, future_world=fut, future_mask=fmask,
+               generator=torch.Generator().manual_seed(3))
+        (d.past.square().sum() + d.ctx.sum() + d.edge_attr.sum() + d.future.sum()).backward()
+        grads.append((p.grad, w.grad))
+        scenes.append(d)
+    assert_same_data(scenes[0], scenes[1])
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b)

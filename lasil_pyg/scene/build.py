@@ -20,7 +20,7 @@ from torch_geometric.data import Batch, Data
 
 from lasil_pyg.constants import VEHICLE_TYPES
 from lasil_pyg.scene import graph as _graph
-from lasil_pyg.scene.frames import _headings, frame_to_world
+from lasil_pyg.scene.frames import _headings, _plain, frame_to_world
 from lasil_pyg.scene.gathers import as_tensor, light_block, period_tensors, waypoint_stride
 from lasil_pyg.scene.layout import FeatureLayout, SceneConfig
 
@@ -68,14 +68,24 @@ def _frame_features(*, layout: FeatureLayout, world: Tensor, n_past: int, n_futu
     """
     P, F = n_past, n_future
     n = world.shape[1]
-    world.sub_(origin.T.unsqueeze(-1))  # (dx, dy)
-    sw = world * heading[:, 1:2]  # (s dx, s dy)
-    loc = world.mul_(heading[:, 0:1])  # (c dx, c dy), in place
-    loc[0].add_(sw[1])  # c dx + s dy
-    loc[1].sub_(sw[0])  # c dy - s dx
-    for sl, mask in ((slice(0, P), past_mask), (slice(P, P + F), fut_mask)):
-        if mask is not None:  # None: all True (x * True is x)
-            loc[:, :, sl].mul_(mask)
+    masks = ((slice(0, P), past_mask), (slice(P, P + F), fut_mask))  # None: all True
+    if _plain(world, origin, heading):  # in place
+        world.sub_(origin.T.unsqueeze(-1))  # (dx, dy)
+        sw = world * heading[:, 1:2]  # (s dx, s dy)
+        loc = world.mul_(heading[:, 0:1])  # (c dx, c dy)
+        loc[0].add_(sw[1])  # c dx + s dy
+        loc[1].sub_(sw[0])  # c dy - s dx
+        for sl, mask in masks:
+            if mask is not None:  # x * True is x
+                loc[:, :, sl].mul_(mask)
+    else:  # autograd through the inputs: the same floats, out of place
+        d = world - origin.T.unsqueeze(-1)
+        cw, sw = d * heading[:, 0:1], d * heading[:, 1:2]
+        keep = torch.ones(world.shape[1:], dtype=torch.bool, device=world.device)
+        for sl, mask in masks:
+            if mask is not None:
+                keep[:, sl] = mask
+        loc = torch.stack([cw[0] + sw[1], cw[1] - sw[0]]) * keep
     f32, dev = torch.float32, world.device
     past = torch.empty(n, P, 2, dtype=f32, device=dev)
     fut = torch.empty(n, F, 2, dtype=f32, device=dev)
