@@ -41,7 +41,9 @@ def _sources() -> dict[str, tuple[Path, bool]]:
     """Installed module name -> (file, is a package ``__init__``)."""
     out = {}
     for folder, package in FOLDERS.items():
-        for path in sorted((ROOT / folder).rglob("*.py")):
+        # compiled extension modules (``_*.c``, built by setup.py) are modules too, leaves
+        # that import nothing of the package
+        for path in sorted([*(ROOT / folder).rglob("*.py"), *(ROOT / folder).rglob("_*.c")]):
             parts = list(path.relative_to(ROOT / folder).with_suffix("").parts)
             is_pkg = parts[-1] == "__init__"
             if is_pkg:
@@ -67,6 +69,8 @@ def _known(name: str) -> str | None:
 def imports_of(module: str) -> set[str]:
     """Internal modules imported anywhere in ``module`` (function-level imports included)."""
     path, is_pkg = SOURCES[module]
+    if path.suffix == ".c":
+        return set()
     package = module if is_pkg else module.rpartition(".")[0]
     found = set()
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
