@@ -335,6 +335,8 @@ class Simulator:
         self.hist = tile(past)
         self.hist_mask = tile(past_mask)
         self.prog = tile(pt.prog[here].long())
+        # route progress at each slot's last route point (the end-of-route test's first half)
+        self._last_prog = tile(pt.routes.length[veh_t] - 1)
         self.entry_speed = tile(pt.speed[here])
         # Compact route arrays of the window vehicles (vehicle i = row i), once for all
         # replicas; slot -> row and slot -> replica maps.
@@ -357,20 +359,34 @@ class Simulator:
 
         Returns ``xy [N, W, 2]``, ``width [N, W]``, ``edge [N]`` (edge at the progress).
         """
-        return self.routes.waypoints(self._row[idx], self.prog[idx], self.n_wp, self.wp_step)
+        return self.routes.waypoints(self._row.index_select(0, idx),
+                                     self.prog.index_select(0, idx), self.n_wp, self.wp_step)
 
     def _update_progress(self, idx: torch.Tensor, pos: torch.Tensor, moved: torch.Tensor
-                         ) -> None:
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
         """Advance the route progress of slots ``idx`` [N] to their new positions ``pos``
         (``moved`` [N] = distance driven this step, m) by the rule that made the cache's
-        ``prog`` (:meth:`~lasil_pyg.scene.gathers.RouteArrays.advance`)."""
-        self.prog[idx] = self.routes.advance(self._row[idx], self.prog[idx], pos, moved,
-                                             float(self.period.route_ds),
-                                             int(self.cfg.progress_window))
+        ``prog`` (:meth:`~lasil_pyg.scene.gathers.RouteArrays.advance`).
+
+        Returns the slots' route rows and new progress [N] (for the cross-track error)."""
+        row = self._row.index_select(0, idx)
+        prog = self.routes.advance(row, self.prog.index_select(0, idx), pos, moved,
+                                   float(self.period.route_ds), int(self.cfg.progress_window))
+        self.prog.index_copy_(0, idx, prog)
+        return row, prog
 
     def _past_route_end(self, idx: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
         """[N] bool: progress at the last route point and past it along the final direction."""
-        return self.routes.past_end(self._row[idx], self.prog[idx], pos)
+        prog = self.prog.index_select(0, idx)
+        at_end = prog >= self._last_prog.index_select(0, idx)
+        # past_end is elementwise: only the (usually few or no) slots at their route's end
+        # need its ~15 ops; the rest are False either way
+        out = torch.zeros_like(at_end)
+        if bool(at_end.any()):
+            sub = torch.nonzero(at_end).squeeze(1)
+            out[sub] = self.routes.past_end(self._row.index_select(0, idx[sub]),
+                                            prog.index_select(0, sub), pos.index_select(0, sub))
+        return out
 
     def corridor(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Route corridor of window slots ``idx`` [N] around their route progress.
@@ -578,13 +594,13 @@ class Simulator:
         idx = torch.nonzero(active).squeeze(1)
         exited = torch.zeros_like(active)
         if idx.numel():
-            here = cur[idx]
+            here = cur.index_select(0, idx)
             finished = getattr(self.policy, "finished", None)
             if finished is not None:
                 done = finished(self.agents[idx], s).to(dev)
                 code = torch.full_like(idx, REASONS.index("end_of_log"))
             else:
-                goal = (here - self.dest[idx]).norm(dim=1) <= cfg.goal_threshold
+                goal = (here - self.dest.index_select(0, idx)).norm(dim=1) <= cfg.goal_threshold
                 eor = self._past_route_end(idx, here) & ~goal
                 done = goal | eor
                 code = torch.where(goal, REASONS.index("goal"), REASONS.index("end_of_route"))
@@ -607,18 +623,22 @@ class Simulator:
     def observe(self, idx: torch.Tensor, s: int) -> Observation:
         """Observation of window slots ``idx`` [N] (ascending) at period step ``s``, with the
         replicas' generators (and, for several replicas, each agent's replica)."""
+        # index_select: the same copies as x[idx], at a third of advanced indexing's cost
+        def take(t: torch.Tensor) -> torch.Tensor:
+            return t.index_select(0, idx)
+
         wp, width, edge = self.waypoints(idx)
-        past, mask = self.hist[idx], self.hist_mask[idx]
+        past, mask = take(self.hist), take(self.hist_mask)
         has_prev = mask[:, -2]
         speed = torch.where(has_prev, (past[:, -1] - past[:, -2]).norm(dim=1) / self.period.dt,
-                            self.entry_speed[idx])
+                            take(self.entry_speed))
         return Observation(
-            step=int(s), agents=self.agents[idx], past_world=past, past_mask=mask,
-            vtype=self.vtype[idx], dest=self.dest[idx],
+            step=int(s), agents=take(self.agents), past_world=past, past_mask=mask,
+            vtype=take(self.vtype), dest=take(self.dest),
             waypoints=wp, waypoint_width=width, light=self.light_state(edge, s * self.period.dt),
             dt=float(self.period.dt), sample=self.cfg.sample, generator=self._gen, speed=speed,
             **({} if self.n_replicas == 1 else
-               {"batch": self.replica[idx], "generators": self._gens}))
+               {"batch": take(self.replica), "generators": self._gens}))
 
     def _move(self, idx: torch.Tensor, s: int, obs: Observation,
               plan: torch.Tensor | None) -> None:
@@ -670,29 +690,31 @@ class Simulator:
         if n_bad:
             self._count("nan_guard", idx[bad])
         self._count("agent_steps", idx)
-        # move: shift the history, append the new position
-        self.hist[idx] = torch.cat([self.hist[idx, 1:], new[:, None]], dim=1)
-        self.hist_mask[idx] = torch.cat(
-            [self.hist_mask[idx, 1:], torch.ones_like(self.hist_mask[idx, :1])], dim=1)
+        # move: shift the history, append the new position (idx is unique and ascending:
+        # index_select / index_copy_ / index_fill_ do what x[idx] (=) does, for less)
+        hist, mask = self.hist.index_select(0, idx), self.hist_mask.index_select(0, idx)
+        self.hist.index_copy_(0, idx, torch.cat([hist[:, 1:], new[:, None]], dim=1))
+        self.hist_mask.index_copy_(0, idx, torch.cat([mask[:, 1:], torch.ones_like(mask[:, :1])],
+                                                     dim=1))
         moved = (new - cur).norm(dim=1)
-        self._update_progress(idx, new, moved)
-        self._cross.append(
-            (new - self.routes.point_at(self._row[idx], self.prog[idx])).norm(dim=1))
+        row, prog = self._update_progress(idx, new, moved)
+        self._cross.append((new - self.routes.point_at(row, prog)).norm(dim=1))
         if self.n_replicas > 1:
             self._cross_slot.append(idx)
         speed = moved / dt
-        still = torch.where(speed < cfg.stuck_speed, self.still_s[idx] + dt,
+        still = torch.where(speed < cfg.stuck_speed, self.still_s.index_select(0, idx) + dt,
                             torch.zeros_like(speed))
-        self.still_s[idx] = still
+        self.still_s.index_copy_(0, idx, still)
         is_stuck = still >= cfg.stuck_after_s - 1e-6
-        self._count("stuck", idx[is_stuck])
-        self._stuck_any[idx] |= is_stuck
+        stuck = idx[is_stuck]
+        self._count("stuck", stuck)
+        self._stuck_any.index_fill_(0, stuck, True)
         if self.surface is not None:
             d = self.surface.distance_to_road(new.detach().cpu().numpy())
-            off = torch.as_tensor(np.asarray(d) > cfg.offroad_distance, device=self.device)
-            self._count("offroad", idx[off])
-            self._off_any[idx] |= off
-            self._off_step[idx] = off
+            off = idx[torch.as_tensor(np.asarray(d) > cfg.offroad_distance, device=self.device)]
+            self._count("offroad", off)
+            self._off_any.index_fill_(0, off, True)
+            self._off_step.index_fill_(0, off, True)  # zeroed at the start of the step
         if cfg.record_scenes and obs.has_scene:
             with torch.inference_mode(False):
                 scene = obs._scene.clone().to("cpu")
