@@ -278,11 +278,16 @@ class RouteArrays:
         final direction (a one-point route has no direction: any position counts)."""
         first, last = self._bounds(rows)
         at_end = prog >= last - first  # prog >= length - 1
+        # elementwise: the geometry only for the (usually few or no) rows at their end
+        if not bool(at_end.any()):
+            return at_end
+        sub = torch.nonzero(at_end).squeeze(1)
+        first, last, pos = (t.index_select(0, sub) for t in (first, last, pos))
         # the last point and the one before it (the last again on a one-point route)
         ends = self._xy_at(torch.cat([last, torch.maximum(last - 1, first)]))
         end, prev = ends[:len(last)], ends[len(last):]
         beyond = ((pos - end) * (end - prev)).sum(-1) > 0
-        return at_end & (beyond | (last <= first))  # length < 2
+        return at_end.index_copy_(0, sub, beyond | (last <= first))  # length < 2
 
 
 # -------------------------------------------------------------------------- periods

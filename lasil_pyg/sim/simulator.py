@@ -335,8 +335,6 @@ class Simulator:
         self.hist = tile(past)
         self.hist_mask = tile(past_mask)
         self.prog = tile(pt.prog[here].long())
-        # route progress at each slot's last route point (the end-of-route test's first half)
-        self._last_prog = tile(pt.routes.length[veh_t] - 1)
         self.entry_speed = tile(pt.speed[here])
         # Compact route arrays of the window vehicles (vehicle i = row i), once for all
         # replicas; slot -> row and slot -> replica maps.
@@ -377,16 +375,8 @@ class Simulator:
 
     def _past_route_end(self, idx: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
         """[N] bool: progress at the last route point and past it along the final direction."""
-        prog = self.prog.index_select(0, idx)
-        at_end = prog >= self._last_prog.index_select(0, idx)
-        # past_end is elementwise: only the (usually few or no) slots at their route's end
-        # need its ~15 ops; the rest are False either way
-        out = torch.zeros_like(at_end)
-        if bool(at_end.any()):
-            sub = torch.nonzero(at_end).squeeze(1)
-            out[sub] = self.routes.past_end(self._row.index_select(0, idx[sub]),
-                                            prog.index_select(0, sub), pos.index_select(0, sub))
-        return out
+        return self.routes.past_end(self._row.index_select(0, idx),
+                                    self.prog.index_select(0, idx), pos)
 
     def corridor(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Route corridor of window slots ``idx`` [N] around their route progress.
