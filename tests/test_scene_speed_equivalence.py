@@ -762,9 +762,6 @@ def test_route_gathers_bit_equal(n):
             for a, b in zip(new.points(rows, prog, k), ref.points(rows, prog, k)):
                 assert_same(a, b, "points")
         assert_same(new.index(rows, prog, k), ref.index(rows, prog, k), "index")
-        start, ln = ref._rows(rows)
-        assert_same(RouteArrays._index(start, ln, prog, k),
-                    _RouteArraysReference._index(start, ln, prog, k), "_index")
         for a, b in zip(new.waypoints(rows, prog, 5, 1 + trial), ref.waypoints(rows, prog, 5,
                                                                                 1 + trial)):
             assert_same(a, b, "waypoints")

@@ -183,11 +183,6 @@ class RouteArrays:
         """(start [N], length [N]) of ``rows``."""
         return self.start.index_select(0, rows), self.length.index_select(0, rows)
 
-    @staticmethod
-    def _index(start: Tensor, length: Tensor, prog: Tensor, k: Tensor) -> Tensor:
-        """[N, K] ``start + min(max(prog + k, 0), length - 1)`` (see :meth:`_flat`)."""
-        return RouteArrays._flat(start, start + length - 1, prog, k)
-
     def points(self, rows: Tensor, prog: Tensor, k: Tensor) -> tuple[Tensor, Tensor]:
         """Centre-line points ``[N, K, 2]`` and widths ``[N, K]`` at ``prog + k`` (clamped).
 
