@@ -291,10 +291,15 @@ def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
         agents = np.asarray(ro.agents)
         rec = M.recorded_grid(period, ro.steps, agents)
         last = np.asarray(period.first_step + period.n_steps - 1)[agents]
+        # the edge queries once, for the scores and the maps below
+        near = M.nearest_edges(sim, edge_fn)
+        edges_sim = M.on_road_edges(*near)
+        edges_rec = M.assign_edges(rec, edge_fn, M.ON_EDGE_TOLERANCE_M)
         s = M.long_term_scores(sim, rec, net, edge_fn, lane_len, area,
                                vtype=np.asarray(period.vtype)[agents],
                                destination=np.asarray(period.destination)[agents],
-                               eligible=last <= start + n, extended=cfg.extended)
+                               eligible=last <= start + n, extended=cfg.extended,
+                               sim_nearest=near, rec_edges=edges_rec)
         counters = getattr(ro, "counters", {}) or {}
         s["nan_guard"] = float(counters.get("nan_guard", 0))
         # vehicles of the record that never appear in the simulation (SUMO insertion failures)
@@ -308,8 +313,8 @@ def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
         s["no_entry"] = float(bool(M.present(rec).any()) and not M.present(sim).any())
         scores.append(s)
         # per-edge maps (mean over steps) for the density/speed figure
-        for pos, d_out, v_out in ((sim, dens, spd), (rec, rdens, rspd)):
-            e = M.assign_edges(pos, edge_fn, M.ON_EDGE_TOLERANCE_M)
+        for pos, e, d_out, v_out in ((sim, edges_sim, dens, spd),
+                                     (rec, edges_rec, rdens, rspd)):
             d_out.append(M.edge_density(e, lane_len).mean(0))
             mean, _ = M.edge_mean_speed(e, M.speeds(pos), n_edges=len(lane_len))
             v_out.append(_nanmean0(mean))

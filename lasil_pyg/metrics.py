@@ -523,7 +523,7 @@ ON_EDGE_TOLERANCE_M = 0.5
 lane polygons span the road width; the tolerance absorbs tracking noise at the kerb)."""
 
 
-def _nearest_edges(pos: np.ndarray, edge_fn) -> tuple[np.ndarray, np.ndarray]:
+def nearest_edges(pos: np.ndarray, edge_fn) -> tuple[np.ndarray, np.ndarray]:
     """[T, A] nearest edge (-1 where absent) and [T, A] its distance (0 when ``edge_fn``
     returns no distances, inf where absent) of every agent-step."""
     m = present(pos)
@@ -548,9 +548,16 @@ def assign_edges(pos: np.ndarray, edge_fn, max_dist: float | None = None) -> np.
     ``max_dist`` (and distances), points farther than that from their nearest edge get -1:
     they lie within no edge's road width.
     """
-    edge, dist = _nearest_edges(pos, edge_fn)
+    edge, dist = nearest_edges(pos, edge_fn)
     if max_dist is None:
         return edge
+    return on_road_edges(edge, dist, max_dist)
+
+
+def on_road_edges(edge: np.ndarray, dist: np.ndarray,
+                  max_dist: float = ON_EDGE_TOLERANCE_M) -> np.ndarray:
+    """:func:`nearest_edges`' ``edge`` where ``dist <= max_dist``, -1 elsewhere (off every
+    edge's road width, or absent)."""
     return np.where(dist <= max_dist, edge, -1)
 
 
@@ -575,7 +582,9 @@ def long_term_scores(sim: np.ndarray, rec: np.ndarray, surface, edge_fn,
                      lane_length_m: np.ndarray, area: np.ndarray | None = None,
                      vtype: np.ndarray | None = None, destination: np.ndarray | None = None,
                      eligible: np.ndarray | None = None, dt: float = STEP_DT,
-                     extended: bool = True) -> dict[str, float]:
+                     extended: bool = True,
+                     sim_nearest: tuple[np.ndarray, np.ndarray] | None = None,
+                     rec_edges: np.ndarray | None = None) -> dict[str, float]:
     """Long-term metrics of one rollout ``sim [T, A, 2]`` against the record ``rec [T, A, 2]``.
 
     Paper metrics: ``density_rmse`` (veh/km), ``speed_rmse`` (m/s; speeds from
@@ -587,14 +596,19 @@ def long_term_scores(sim: np.ndarray, rec: np.ndarray, surface, edge_fn,
     ``w1_*``/``jsd_*`` of speed, acceleration, jerk and leader gap, ``reached`` (see
     :func:`destination_reached_share`), ``collision`` (:func:`collision_rate` ``rate``) and
     ``stuck`` (:func:`stuck_vehicles`) of the simulation.
+
+    The edge queries are the expensive part: a caller that needs them too (e.g. for maps)
+    passes ``sim_nearest`` (:func:`nearest_edges` of ``sim``) and ``rec_edges``
+    (:func:`assign_edges` of ``rec`` with :data:`ON_EDGE_TOLERANCE_M`) instead of having
+    them computed twice; ``edge_fn`` is then not called.
     """
     E = len(lane_length_m)
     area = np.ones(E, dtype=bool) if area is None else np.asarray(area, dtype=bool)
     # one nearest-edge query per position set: the nearest edge (for the off-road area test)
     # and, from its distance, the on-road assignment (for density and speed)
-    near_s, dist_s = _nearest_edges(sim, edge_fn)
-    es = np.where(dist_s <= ON_EDGE_TOLERANCE_M, near_s, -1)
-    er = assign_edges(rec, edge_fn, ON_EDGE_TOLERANCE_M)
+    near_s, dist_s = nearest_edges(sim, edge_fn) if sim_nearest is None else sim_nearest
+    es = on_road_edges(near_s, dist_s)
+    er = assign_edges(rec, edge_fn, ON_EDGE_TOLERANCE_M) if rec_edges is None else rec_edges
     in_s = (es >= 0) & area[np.maximum(es, 0)]
     in_r = (er >= 0) & area[np.maximum(er, 0)]
     ds, dr = edge_density(es, lane_length_m, in_s), edge_density(er, lane_length_m, in_r)

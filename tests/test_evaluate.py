@@ -147,3 +147,25 @@ def test_batched_short_term_equals_one_rollout_at_a_time(grid_cache):
     assert together.keys() == alone.keys()
     for k in together:
         assert together[k] == pytest.approx(alone[k], rel=1e-4, abs=1e-4, nan_ok=True), k
+
+
+def test_long_term_queries_each_position_set_once(grid_cache, monkeypatch):
+    """The long-term protocol asks for the nearest edges of the simulation and of the record
+    once per test period (scores and maps share them); a replay's maps equal the record's."""
+    cache, net = grid_cache
+    calls = []
+    nearest_edge = net.nearest_edge
+
+    def counted(p):
+        calls.append(len(p))
+        return nearest_edge(p)
+
+    monkeypatch.setattr(net, "nearest_edge", counted)
+    cfg = ev.EvalConfig(n_scenes=1, n_rollouts=1, short_s=8.0, long_s=40.0)
+    result = ev.MethodResult()
+    scores = ev.evaluate_long(cache, _replay(net), cfg, 0, net, result, log=None)
+    assert len(calls) == 2 * len(cache.period_ids("test"))
+    assert scores["density_rmse"] == 0.0
+    for k in ("density", "speed"):
+        np.testing.assert_array_equal(result.maps[k], result.rec_maps[k])
+    assert np.nansum(result.rec_maps["density"]) > 0

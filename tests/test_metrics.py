@@ -137,6 +137,42 @@ def test_long_term_counts_only_points_within_a_road_width():
     assert (M.assign_edges(sim, edge_fn)[:, 1] == 1).all()  # nearest edge, however far
 
 
+def test_long_term_scores_take_the_callers_edge_queries():
+    """Passing the edge queries the caller already made gives the same scores without a
+    single ``edge_fn`` call (evaluate_long reuses them for its maps)."""
+    rng = np.random.default_rng(0)
+    T, A = 12, 5
+    rec = np.cumsum(rng.normal(0.0, 1.0, (T, A, 2)), axis=0) + [120.0, 0.0]
+    rec[:3, 0] = np.nan  # an agent entering late
+    sim = rec + rng.normal(0.0, 2.0, rec.shape)
+    sim[5:, 2, 1] += 30.0  # off the road from step 5
+    calls = []
+
+    def edge_fn(p):
+        calls.append(len(p))
+        return (p[:, 0] >= 120).astype(np.int64), np.maximum(np.abs(p[:, 1]) - 2.0, 0.0)
+
+    class _Road:
+        def distance_to_road(self, p):
+            return np.maximum(np.abs(p[:, 1]) - 2.0, 0.0)
+
+    lane = np.array([100.0, 100.0])
+    ref = M.long_term_scores(sim, rec, _Road(), edge_fn, lane, vtype=np.zeros(A, np.int64))
+    assert len(calls) == 2
+    near = M.nearest_edges(sim, edge_fn)
+    rec_edges = M.assign_edges(rec, edge_fn, M.ON_EDGE_TOLERANCE_M)
+    calls.clear()
+    got = M.long_term_scores(sim, rec, _Road(), edge_fn, lane, vtype=np.zeros(A, np.int64),
+                             sim_nearest=near, rec_edges=rec_edges)
+    assert calls == []
+    assert got.keys() == ref.keys()
+    for k in ref:
+        assert got[k] == ref[k] or (np.isnan(got[k]) and np.isnan(ref[k])), k
+    assert ref["offroad"] > 0  # the off-road excursion is seen
+    np.testing.assert_array_equal(M.on_road_edges(*near),
+                                  M.assign_edges(sim, edge_fn, M.ON_EDGE_TOLERANCE_M))
+
+
 def test_density_and_speed():
     # 3 agents, edge 0 (lane length 500 m) has 2 of them at step 0
     edge = np.array([[0, 0, 1], [0, 1, -1]])
