@@ -24,8 +24,10 @@ per seed]}}``, written as JSON and as a markdown table with mean ± std over see
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -35,6 +37,7 @@ import numpy as np
 
 from lasil_pyg import metrics as M
 from lasil_pyg import validation as V
+from lasil_pyg.eval_store import ResultStore, file_sha256, fingerprint
 
 SHORT_METRICS = [("pos_rmse", "Pos. RMSE (m)"), ("vel_rmse", "Vel. RMSE (m/s)"),
                  ("min_ade", "minADE (m)"), ("offroad", "Off-road (%)")]
@@ -102,7 +105,11 @@ def learned_method(ckpt: str | Path, net, device: str = "cpu", project: bool | N
     if lqr is not None:
         base = replace(base, lqr=lqr)
     policy = LearnedPolicy(module.policy, module.scene_cfg, device=device)
-    return policy_method(policy, net, base)
+    rollout = policy_method(policy, net, base)
+    # what makes its results what they are (ResultStore reuses them only when it matches)
+    rollout.fingerprint = {"kind": "learned", "checkpoint_sha256": file_sha256(ckpt),
+                           "sim_cfg": base, "variant": variant}
+    return rollout
 
 
 def policy_method(policy, net, sim_cfg) -> RolloutFn:
@@ -183,6 +190,8 @@ def sumo_method(net, net_path: str | Path, calibration, cfg=None) -> RolloutFn:
         return run_sumo(period, net, net_path, calibration, start_step, n_steps,
                         replace(base, seed=int(seed)))
 
+    rollout.fingerprint = {"kind": "sumo", "network_sha256": file_sha256(net_path),
+                           "calibration": calibration, "sumo_cfg": base}
     return rollout
 
 
@@ -343,10 +352,27 @@ def _nanmean0(a: np.ndarray) -> np.ndarray:
     return np.where(n > 0, s / np.maximum(n, 1), np.nan)
 
 
+def cache_fingerprint(cache) -> str:
+    """SHA-256 over the cache's manifest and the files of its test periods (what the
+    protocols read; the training periods enter through the SUMO calibration)."""
+    root = Path(cache.root)
+    h = hashlib.sha256(file_sha256(root / "manifest.json").encode())
+    for pid in cache.period_ids("test"):
+        for f in sorted((root / "periods" / pid).rglob("*")):
+            if f.is_file():
+                h.update(f"{f.relative_to(root)}:{file_sha256(f)}".encode())
+    return h.hexdigest()
+
+
 def evaluate_methods(cache, methods: dict[str, RolloutFn], net, protocol: str = "all",
                      seeds: list[int] | None = None, cfg: EvalConfig | None = None,
-                     log=print) -> tuple[dict, dict]:
+                     log=print, store: ResultStore | None = None) -> tuple[dict, dict]:
     """Run the protocols for every method and seed.
+
+    With ``store`` (:class:`~lasil_pyg.eval_store.ResultStore`) every finished
+    ``(method, seed)`` of a method with a ``fingerprint`` is saved at once, and with
+    ``store.resume`` one stored under the same cache, settings, protocol, seed and method
+    fingerprint is taken back instead of being computed.
 
     Returns ``(results, details)``: ``results[method]['short'|'long'][metric] = [per seed]``
     and ``details[method] = [MethodResult per seed]``.
@@ -356,10 +382,20 @@ def evaluate_methods(cache, methods: dict[str, RolloutFn], net, protocol: str = 
     log = log or (lambda *_: None)
     results: dict = {}
     details: dict = {}
+    cache_fp = cache_fingerprint(cache) if store is not None else None
     for name, fn in methods.items():
         results[name] = {"short": {}, "long": {}}
         details[name] = []
         for seed in seeds:
+            digest = (fingerprint(cache=cache_fp, cfg=cfg, protocol=protocol, seed=int(seed),
+                                  method=fn.fingerprint)
+                      if store is not None and hasattr(fn, "fingerprint") else None)
+            stored = store.load(name, seed, digest) if digest is not None else None
+            if stored is not None:
+                r = MethodResult(**stored)
+                log(f"[{name}] seed {seed}: resumed from {store.paths(name, seed)[0]}")
+                _collect(results[name], details[name], r)
+                continue
             r = MethodResult()
             t0 = time.perf_counter()
             if protocol in ("short", "all"):
@@ -369,11 +405,18 @@ def evaluate_methods(cache, methods: dict[str, RolloutFn], net, protocol: str = 
                 log(f"[{name}] seed {seed}: long-term protocol")
                 r.long = evaluate_long(cache, fn, cfg, seed, net, r, log)
             log(f"[{name}] seed {seed} done in {time.perf_counter() - t0:.0f} s")
-            for proto in ("short", "long"):
-                for k, v in getattr(r, proto).items():
-                    results[name][proto].setdefault(k, []).append(v)
-            details[name].append(r)
+            if digest is not None:
+                store.save(name, seed, digest, r)
+            _collect(results[name], details[name], r)
     return results, details
+
+
+def _collect(results: dict, details: list, r: MethodResult) -> None:
+    """Append one seed's scores to ``results[proto][metric]`` and ``r`` to ``details``."""
+    for proto in ("short", "long"):
+        for k, v in getattr(r, proto).items():
+            results[proto].setdefault(k, []).append(v)
+    details.append(r)
 
 
 # ---------------------------------------------------------------- flags
@@ -556,6 +599,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sumo", action="store_true",
                         help="also calibrate and evaluate the SUMO baseline")
     parser.add_argument("--out", default="results", help="output directory")
+    parser.add_argument("--resume", action="store_true",
+                        help="take back the (method, seed) results an earlier run with the "
+                             "same cache, settings and checkpoints left in OUT/partial (e.g. "
+                             "an interrupted one) instead of computing them again")
     parser.add_argument("--figures", action="store_true", help="write the figures (PNG)")
     parser.add_argument("--wandb-run", default=None, help="log figures to this wandb run name")
     parser.add_argument("--no-batched", dest="batched", action="store_false",
@@ -616,8 +663,14 @@ def run(args: argparse.Namespace) -> int:
             methods[f"{name} (no projection)"] = learned_method(path, net, args.device,
                                                                 project=False)
             methods[f"{name} (no LQR)"] = learned_method(path, net, args.device, lqr=False)
-    results, details = evaluate_methods(cache, methods, net, args.protocol,
-                                        list(range(args.seeds)), cfg)
+    store = ResultStore(Path(args.out) / "partial", resume=args.resume)
+    try:
+        results, details = evaluate_methods(cache, methods, net, args.protocol,
+                                            list(range(args.seeds)), cfg, store=store)
+    except KeyboardInterrupt:
+        print(f"lasil-pyg evaluate: interrupted; the finished (method, seed) results are in "
+              f"{store.root}: run the same command with --resume to go on", file=sys.stderr)
+        return 130
     synthetic = is_synthetic(cache)
     table = write_results(results, Path(args.out), f"Results on {cache.root.name}", synthetic,
                           cfg)

@@ -135,6 +135,7 @@ LAYERS = {
     "lasil_pyg": 1, "constants": 1, "features": 1, "validation": 1, "sim_config": 1,
     "replay": 1, "model_meta": 1, "configs": 1, "scene.layout": 1, "scene.gathers": 1,
     "data": 2, "roads": 2, "synth": 2, "metrics": 2, "stats": 2, "figures": 2, "rl": 2,
+    "eval_store": 2,
     "scene": 3,
     "models": 4, "sim": 4,
     "datamodules": 5, "callbacks": 5, "checkpoints": 5, "baselines": 5,

@@ -104,6 +104,13 @@ def test_non_default_layout_fit_simulate_evaluate(tmp_path, capsys):
     row = next(v for k, v in res.items() if "LASIL" in k)
     assert np.isfinite(row["short"]["pos_rmse"]["mean"])
     assert np.isfinite(row["long"]["density_rmse"]["mean"])
+    # --resume takes the stored (method, seed) result back: no rollout, the same table
+    capsys.readouterr()
+    assert cli_main(["evaluate", "--lasil", str(ckpt), "--cache", str(cache), "--scenes", "2",
+                     "--rollouts", "2", "--long-seconds", "8", "--out", str(res_dir),
+                     "--resume"]) in (0, None)
+    assert "seed 0: resumed from" in capsys.readouterr().out
+    assert json.loads((res_dir / "results.json").read_text())["results"] == res
 
     # what-if on an unchanged copy of the network, two seeds as replicas: seed k is compared
     # with seed k (common random numbers), so the change is ~0 for every seed
