@@ -308,3 +308,101 @@ def test_pickle_roundtrip(net):
     p = np.random.default_rng(2).uniform(-20, 220, (200, 2))
     np.testing.assert_array_equal(clone.project_to_road(p), net.project_to_road(p))
     np.testing.assert_array_equal(clone.nearest_edge(p)[0], net.nearest_edge(p)[0])
+
+
+def _tree_nearest_edge(net, p):
+    """The polygon-tree answer alone (what nearest_edge returned before its cell index)."""
+    import shapely
+
+    tree, lane_of = net._lane_polygon_tree(False)
+    res, dist = tree.query_nearest(shapely.points(p), return_distance=True, all_matches=False)
+    edge, d = np.full(len(p), -1, np.int32), np.full(len(p), np.inf)
+    edge[res[0]], d[res[0]] = net.lane_edge[lane_of[res[1]]], dist
+    return edge, d
+
+
+def test_nearest_edge_cells_answer_as_the_polygon_tree(net):
+    """Points in a cell inside one edge's lanes (and touching no other edge) are answered
+    from the raster, the rest by the tree: edges and distances equal the tree's alone,
+    on lane interiors, lane borders, junctions and far away."""
+    rng = np.random.default_rng(5)
+    normal = np.flatnonzero(net.lane_edge >= 0)
+    pts = []
+    for k in normal:  # along every lane, across its whole width and a bit beyond
+        s = np.asarray(net.lane_shape[k], np.float64)
+        t = rng.uniform(0, 1, 300)
+        base = s[0] + t[:, None] * (s[-1] - s[0])
+        d = (s[-1] - s[0]) / max(np.linalg.norm(s[-1] - s[0]), 1e-9)
+        off = rng.uniform(-0.8, 0.8, 300) * float(net.lane_width[k])
+        pts.append(base + off[:, None] * np.array([-d[1], d[0]]))
+    pts.append(rng.uniform(-60, 260, (3000, 2)))
+    pts.append(net.junction_xy[rng.integers(len(net.junction_xy), size=200)]
+               + rng.normal(0, 3, (200, 2)))
+    p = np.concatenate(pts)
+    cells, _ = net._edge_cells()
+    hit = np.isin(net.surface.cell_index(p), cells)
+    assert 0.3 < hit.mean() < 0.95  # both paths are exercised
+    edge, dist = net.nearest_edge(p)
+    ref_edge, ref_dist = _tree_nearest_edge(net, p)
+    np.testing.assert_array_equal(edge, ref_edge)
+    np.testing.assert_array_equal(dist, ref_dist)
+    assert edge.dtype == np.int32 and dist.dtype == np.float64
+    e0, d0 = net.nearest_edge(np.zeros((0, 2)))
+    assert e0.shape == d0.shape == (0,)
+    with pytest.raises(ValueError, match="NaN"):
+        net.nearest_edge(np.full((2, 2), np.nan))
+
+
+def test_edge_cells_are_cached_on_disk_and_checked(net_dir, monkeypatch, tmp_path):
+    monkeypatch.setenv("LASIL_PYG_CACHE", str(tmp_path))
+    rn._MEMO.clear()  # a fresh load each time (not the memoised network of other tests)
+    first = RoadNetwork.load(net_dir / "grid.net.xml", use_cache=True)
+    rn._MEMO.clear()
+    lin, edge = first._edge_cells()
+    files = list(tmp_path.glob("roadedgecells-*.npz"))
+    assert len(files) == 1 and len(lin) > 0
+
+    def no_build(*a, **k):
+        raise AssertionError("rebuilt although cached")
+
+    monkeypatch.setattr(rn, "_label_edge_cells", no_build)
+    again = RoadNetwork.load(net_dir / "grid.net.xml", use_cache=True)
+    rn._MEMO.clear()
+    lin2, edge2 = again._edge_cells()
+    np.testing.assert_array_equal(lin2, lin)
+    np.testing.assert_array_equal(edge2, edge)
+    # a cache file with indices out of range is not trusted: warned and rebuilt
+    monkeypatch.undo()
+    monkeypatch.setenv("LASIL_PYG_CACHE", str(tmp_path))
+    header = {"kind": "roadedgecells", "format": rn._DISK_FORMAT,
+              "version": rn._EDGE_CELLS_VERSION, "key": again._content_key}
+    rn._write_npz(files[0], header, {"lin": lin, "edge": np.full_like(edge, 10 ** 6)})
+    third = RoadNetwork.load(net_dir / "grid.net.xml", use_cache=True)
+    rn._MEMO.clear()
+    with pytest.warns(UserWarning, match="rebuilding"):
+        lin3, edge3 = third._edge_cells()
+    np.testing.assert_array_equal(edge3, edge)
+
+
+def test_edge_cells_leave_out_cells_two_edges_touch():
+    """Overlapping lane polygons of two edges: no cell in or next to the overlap is
+    labelled (there the tree decides), cells well inside one edge's polygon are."""
+    import shapely
+
+    a = shapely.box(0.0, 0.0, 10.0, 3.0)   # edge 0
+    b = shapely.box(8.0, 0.0, 20.0, 3.0)   # edge 1, overlapping a on 8 <= x <= 10
+    c = shapely.box(20.0, 0.0, 30.0, 3.0)  # edge 1 again (its union with b)
+    cell = 0.5
+    lin, edge = rn._label_edge_cells(np.array([a, b, c], dtype=object), np.array([0, 1, 1]),
+                                     (-1.0, -1.0), cell, (10, 70))
+    nx = 70
+    x = -1.0 + (lin % nx + 0.5) * cell
+    y = -1.0 + (lin // nx + 0.5) * cell
+    assert np.all(np.diff(lin) > 0) and edge.dtype == np.int32
+    half = cell * np.sqrt(0.5)
+    # every labelled cell lies fully inside its edge and away from the other edge
+    assert np.all((edge == 0) == (x < 8.0))
+    assert np.all(x[edge == 0] + half <= 8.0) and np.all(x[edge == 1] - half >= 10.0)
+    assert np.all((y - half >= 0.0) & (y + half <= 3.0))
+    # across the seam of edge 1's two boxes (x = 20) its cells are labelled
+    assert np.any((edge == 1) & (np.abs(x - 20.0) < cell))

@@ -61,6 +61,8 @@ PROJECTION_INSET = 1e-3
 
 _PARSE_VERSION = 1  # bump when the parsed content or its layout changes
 _SURFACE_VERSION = 3
+# the edge cells are cells of the surface raster: a new surface version is a new one here too
+_EDGE_CELLS_VERSION = _SURFACE_VERSION * 100 + 1
 _DISK_FORMAT = 2  # on-disk cache layout (2: npz + JSON header; 1 was a pickle)
 _SKIPPED_FUNCTIONS = ("crossing", "walkingarea")
 
@@ -580,6 +582,65 @@ def _rasterise_inside(geom, origin: tuple[float, float], cell: float,
     return (inside[:, :nx] & 1).astype(bool)
 
 
+def _label_edge_cells(polys: np.ndarray, edge_of: np.ndarray, origin: tuple[float, float],
+                      cell: float, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Cells of the raster ``(origin, cell, shape)`` inside exactly one edge's polygons.
+
+    ``polys`` [K] lane polygons, ``edge_of`` [K] their edges. A cell is *inside* edge ``e``
+    when its centre is at least the half-diagonal (+ 0.02 m for the chord error of shapely's
+    round joins) inside the union of ``e``'s polygons, and *touches* ``e`` when its centre is
+    within that distance of it; a cell inside ``e`` that touches no other edge is returned,
+    labelled ``e``. Each edge is rasterised on the sub-grid of its bounding box.
+
+    Returns ``(lin [M] int64 sorted, edge [M] int32)``, ``lin = j * nx + k``.
+    """
+    ny, nx = shape
+    margin = cell * np.sqrt(0.5) + 0.02
+    inside_lin, inside_edge, touch_lin = [], [], []
+    gx, gy = origin
+    order = np.argsort(edge_of, kind="stable")
+    edges, first = np.unique(edge_of[order], return_index=True)
+    for e, group in zip(edges, np.split(order, first[1:])):
+        geom = shapely.union_all(polys[group])
+        outer = shapely.buffer(geom, margin)
+        if shapely.is_empty(outer):
+            continue
+        xmin, ymin, xmax, ymax = outer.bounds
+        k0 = max(int(np.floor((xmin - gx) / cell)) - 1, 0)
+        j0 = max(int(np.floor((ymin - gy) / cell)) - 1, 0)
+        k1 = min(int(np.ceil((xmax - gx) / cell)) + 1, nx)
+        j1 = min(int(np.ceil((ymax - gy) / cell)) + 1, ny)
+        if k1 <= k0 or j1 <= j0:
+            continue
+        sub = (gx + k0 * cell, gy + j0 * cell)
+        for geom_, out in ((outer, touch_lin), (shapely.buffer(geom, -margin), inside_lin)):
+            jj, kk = np.nonzero(_rasterise_inside(geom_, sub, cell, (j1 - j0, k1 - k0)))
+            out.append((jj + j0) * nx + (kk + k0))
+            if out is inside_lin:
+                inside_edge.append(np.full(len(jj), e, np.int32))
+    if not inside_lin:
+        return np.zeros(0, np.int64), np.zeros(0, np.int32)
+    touched, n_touch = np.unique(np.concatenate(touch_lin), return_counts=True)
+    lin, lab = np.concatenate(inside_lin), np.concatenate(inside_edge)
+    keep = np.isin(lin, touched[n_touch == 1])
+    lin, lab = lin[keep], lab[keep]
+    o = np.argsort(lin, kind="stable")
+    return lin[o].astype(np.int64), lab[o]
+
+
+def _edge_cells_from_disk(arrays: dict[str, np.ndarray], n_cells: int, n_edges: int
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Validated ``(lin, edge)`` of an edge-cells cache file (ValueError when inconsistent)."""
+    lin, edge = arrays.get("lin"), arrays.get("edge")
+    if (lin is None or edge is None or lin.dtype != np.int64 or edge.dtype != np.int32
+            or lin.ndim != 1 or lin.shape != edge.shape):
+        raise ValueError("edge cells: 'lin' int64 [M] and 'edge' int32 [M] expected")
+    if len(lin) and (lin[0] < 0 or lin[-1] >= n_cells or np.any(np.diff(lin) <= 0)
+                     or edge.min() < 0 or edge.max() >= n_edges):
+        raise ValueError("edge cells: indices out of range or not strictly increasing")
+    return lin, edge
+
+
 class _Surface:
     """The drivable surface: pieces + STRtree, union boundary segments + STRtree, raster.
 
@@ -668,15 +729,24 @@ class _Surface:
 
     def certainly_inside(self, p: np.ndarray) -> np.ndarray:
         """[n, 2] -> [n] bool, True where the point's raster cell lies inside the surface."""
-        ny, nx = self.raster_shape
         out = np.zeros(len(p), bool)
+        lin = self.cell_index(p)
+        ok = lin >= 0
+        lin = lin[ok]
+        out[ok] = (self.raster_bits[lin >> 3] >> (7 - (lin & 7)).astype(np.uint8)) & 1
+        return out
+
+    def cell_index(self, p: np.ndarray) -> np.ndarray:
+        """[n, 2] -> [n] int64 linear index ``j * nx + k`` of each point's raster cell
+        (-1 outside the raster or for a non-finite point)."""
+        ny, nx = self.raster_shape
+        out = np.full(len(p), -1, np.int64)
         if nx == 0:
             return out
         k = np.floor((p[:, 0] - self.origin[0]) / self.cell)
         j = np.floor((p[:, 1] - self.origin[1]) / self.cell)
         ok = (k >= 0) & (k < nx) & (j >= 0) & (j < ny)
-        lin = j[ok].astype(np.int64) * nx + k[ok].astype(np.int64)
-        out[ok] = (self.raster_bits[lin >> 3] >> (7 - (lin & 7)).astype(np.uint8)) & 1
+        out[ok] = j[ok].astype(np.int64) * nx + k[ok].astype(np.int64)
         return out
 
     def contains(self, p: np.ndarray) -> np.ndarray:
@@ -787,6 +857,7 @@ class RoadNetwork:
         self._content_key = ""
         self._surface: _Surface | None = None
         self._lane_tree: tuple[shapely.STRtree, np.ndarray] | None = None
+        self._edge_cell_index: tuple[np.ndarray, np.ndarray] | None = None
         self._lock = threading.Lock()
 
     # Picklable (e.g. for worker processes): the lock and the lane trees are rebuilt.
@@ -794,6 +865,7 @@ class RoadNetwork:
         state = self.__dict__.copy()
         del state["_lock"]
         state["_lane_tree"] = None
+        state["_edge_cell_index"] = None
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -970,16 +1042,66 @@ class RoadNetwork:
         Returns:
             ``(edge [N] int32, dist [N] float64)``: edge index and distance (m) to its
             nearest lane polygon (0 when on it).
+
+        The polygon tree answers every point, except (normal edges only) those in a raster
+        cell that lies inside one edge's lanes and touches no other edge's (most on-road
+        points): that edge at distance 0, the tree's answer there (:func:`_label_edge_cells`,
+        built once per network and cached on disk next to the surface).
         """
         p = _as_points(points)
         tree, lane_of = self._lane_polygon_tree(include_internal)
-        res, dist = tree.query_nearest(shapely.points(p), return_distance=True,
-                                       all_matches=False)
         edge = np.full(len(p), -1, np.int32)
         d = np.full(len(p), np.inf)
-        edge[res[0]] = self.lane_edge[lane_of[res[1]]]
-        d[res[0]] = dist
+        todo = np.arange(len(p))
+        if not include_internal and len(p):
+            # most points lie well inside one edge's lanes: their raster cell answers
+            cells, cell_edge = self._edge_cells()
+            lin = self.surface.cell_index(p)
+            at = np.minimum(np.searchsorted(cells, lin), max(len(cells) - 1, 0))
+            hit = (lin >= 0) & (cells[at] == lin) if len(cells) else np.zeros(len(p), bool)
+            edge[hit], d[hit] = cell_edge[at[hit]], 0.0
+            todo = np.flatnonzero(~hit)
+        if len(todo):
+            res, dist = tree.query_nearest(shapely.points(p[todo]), return_distance=True,
+                                           all_matches=False)
+            edge[todo[res[0]]] = self.lane_edge[lane_of[res[1]]]
+            d[todo[res[0]]] = dist
         return edge, d
+
+    def _edge_cells(self) -> tuple[np.ndarray, np.ndarray]:
+        """(sorted linear cell index [M] int64, edge [M] int32) of the surface raster cells
+        that lie fully inside one normal edge's lane polygons and touch no other normal
+        edge's: a point there has that edge as its nearest, at distance 0, exactly what the
+        polygon tree answers (built once, see :func:`_label_edge_cells`)."""
+        if self._edge_cell_index is None:
+            surf = self.surface  # outside the lock: building the surface takes it too
+            with self._lock:
+                if self._edge_cell_index is None:
+                    self._edge_cell_index = self._build_or_load_edge_cells(surf)
+        return self._edge_cell_index
+
+    def _build_or_load_edge_cells(self, surf: _Surface) -> tuple[np.ndarray, np.ndarray]:
+        key = self._content_key
+        cdir = cache_dir() if key else None
+        f = _cache_file(cdir, "roadedgecells", key) if cdir is not None else None
+        ny, nx = surf.raster_shape
+        if f is not None:
+            got = _read_npz(f, "roadedgecells", _EDGE_CELLS_VERSION, key)
+            if got is not None:
+                try:
+                    return _edge_cells_from_disk(got[1], ny * nx, self.n_edges)
+                except ValueError as err:  # inconsistent content: rebuild
+                    _warn_rebuild(f, err)
+        is_lane = surf.piece_lane >= 0
+        edge = np.full(len(surf.polys), -1, np.int64)
+        edge[is_lane] = self.lane_edge[surf.piece_lane[is_lane]]
+        m = edge >= 0
+        cells = _label_edge_cells(surf.polys[m], edge[m], surf.origin, surf.cell, (ny, nx))
+        if f is not None:
+            header = {"kind": "roadedgecells", "format": _DISK_FORMAT,
+                      "version": _EDGE_CELLS_VERSION, "key": key}
+            _write_npz(f, header, {"lin": cells[0], "edge": cells[1]})
+        return cells
 
     def _lane_polygon_tree(self, include_internal: bool):
         surf = self.surface
