@@ -300,15 +300,18 @@ def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
         agents = np.asarray(ro.agents)
         rec = M.recorded_grid(period, ro.steps, agents)
         last = np.asarray(period.first_step + period.n_steps - 1)[agents]
-        # the edge queries once, for the scores and the maps below
+        # the edge queries and leader gaps once, for the scores, maps and samples below
+        vtype = np.asarray(period.vtype)[agents]
         near = M.nearest_edges(sim, edge_fn)
         edges_sim = M.on_road_edges(*near)
         edges_rec = M.assign_edges(rec, edge_fn, M.ON_EDGE_TOLERANCE_M)
-        s = M.long_term_scores(sim, rec, net, edge_fn, lane_len, area,
-                               vtype=np.asarray(period.vtype)[agents],
+        gaps = (M.leader_gaps(sim, vtype), M.leader_gaps(rec, vtype)) if cfg.extended else None
+        s = M.long_term_scores(sim, rec, net, edge_fn, lane_len, area, vtype=vtype,
                                destination=np.asarray(period.destination)[agents],
                                eligible=last <= start + n, extended=cfg.extended,
-                               sim_nearest=near, rec_edges=edges_rec)
+                               sim_nearest=near, rec_edges=edges_rec,
+                               sim_gaps=None if gaps is None else gaps[0],
+                               rec_gaps=None if gaps is None else gaps[1])
         counters = getattr(ro, "counters", {}) or {}
         s["nan_guard"] = float(counters.get("nan_guard", 0))
         # vehicles of the record that never appear in the simulation (SUMO insertion failures)
@@ -328,10 +331,10 @@ def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
             mean, _ = M.edge_mean_speed(e, M.speeds(pos), n_edges=len(lane_len))
             v_out.append(_nanmean0(mean))
         if not result.samples:
-            k = M.kinematics(sim)
-            result.samples = {"speed": k["speed"], "gap": M.leader_gaps(sim, np.asarray(
-                period.vtype)[agents]).ravel(), "rec_speed": M.kinematics(rec)["speed"],
-                "rec_gap": M.leader_gaps(rec, np.asarray(period.vtype)[agents]).ravel()}
+            gap_sim, gap_rec = gaps or (M.leader_gaps(sim, vtype), M.leader_gaps(rec, vtype))
+            result.samples = {"speed": M.kinematics(sim)["speed"], "gap": gap_sim.ravel(),
+                              "rec_speed": M.kinematics(rec)["speed"],
+                              "rec_gap": gap_rec.ravel()}
             result.example = {"period": pid, "sim": sim, "rec": rec, "agents": agents}
         log(f"    long term: period {pid} ({n} steps) density RMSE "
             f"{s['density_rmse']:.2f} veh/km")

@@ -584,7 +584,8 @@ def long_term_scores(sim: np.ndarray, rec: np.ndarray, surface, edge_fn,
                      eligible: np.ndarray | None = None, dt: float = STEP_DT,
                      extended: bool = True,
                      sim_nearest: tuple[np.ndarray, np.ndarray] | None = None,
-                     rec_edges: np.ndarray | None = None) -> dict[str, float]:
+                     rec_edges: np.ndarray | None = None, sim_gaps: np.ndarray | None = None,
+                     rec_gaps: np.ndarray | None = None) -> dict[str, float]:
     """Long-term metrics of one rollout ``sim [T, A, 2]`` against the record ``rec [T, A, 2]``.
 
     Paper metrics: ``density_rmse`` (veh/km), ``speed_rmse`` (m/s; speeds from
@@ -600,7 +601,8 @@ def long_term_scores(sim: np.ndarray, rec: np.ndarray, surface, edge_fn,
     The edge queries are the expensive part: a caller that needs them too (e.g. for maps)
     passes ``sim_nearest`` (:func:`nearest_edges` of ``sim``) and ``rec_edges``
     (:func:`assign_edges` of ``rec`` with :data:`ON_EDGE_TOLERANCE_M`) instead of having
-    them computed twice; ``edge_fn`` is then not called.
+    them computed twice; ``edge_fn`` is then not called. Likewise ``sim_gaps`` /
+    ``rec_gaps`` (:func:`leader_gaps` of ``sim`` / ``rec`` with ``vtype``).
     """
     E = len(lane_length_m)
     area = np.ones(E, dtype=bool) if area is None else np.asarray(area, dtype=bool)
@@ -623,8 +625,8 @@ def long_term_scores(sim: np.ndarray, rec: np.ndarray, surface, edge_fn,
     if not extended:
         return out
     ks, kr = kinematics(sim, dt), kinematics(rec, dt)
-    ks["gap"] = leader_gaps(sim, vtype)
-    kr["gap"] = leader_gaps(rec, vtype)
+    ks["gap"] = leader_gaps(sim, vtype) if sim_gaps is None else sim_gaps
+    kr["gap"] = leader_gaps(rec, vtype) if rec_gaps is None else rec_gaps
     for name, bins in DEFAULT_BINS.items():
         a, b = ks[name], kr[name]
         dd = distribution_distance(a[np.isfinite(a)], b[np.isfinite(b)], bins)

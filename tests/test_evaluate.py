@@ -150,8 +150,9 @@ def test_batched_short_term_equals_one_rollout_at_a_time(grid_cache):
 
 
 def test_long_term_queries_each_position_set_once(grid_cache, monkeypatch):
-    """The long-term protocol asks for the nearest edges of the simulation and of the record
-    once per test period (scores and maps share them); a replay's maps equal the record's."""
+    """The long-term protocol asks for the nearest edges and the leader gaps of the
+    simulation and of the record once per test period (scores, maps and samples share them);
+    a replay's maps and samples equal the record's."""
     cache, net = grid_cache
     calls = []
     nearest_edge = net.nearest_edge
@@ -161,10 +162,20 @@ def test_long_term_queries_each_position_set_once(grid_cache, monkeypatch):
         return nearest_edge(p)
 
     monkeypatch.setattr(net, "nearest_edge", counted)
+    gap_calls = []
+    leader_gaps = ev.M.leader_gaps
+
+    def counted_gaps(*a, **k):
+        gap_calls.append(1)
+        return leader_gaps(*a, **k)
+
+    monkeypatch.setattr(ev.M, "leader_gaps", counted_gaps)
     cfg = ev.EvalConfig(n_scenes=1, n_rollouts=1, short_s=8.0, long_s=40.0)
     result = ev.MethodResult()
     scores = ev.evaluate_long(cache, _replay(net), cfg, 0, net, result, log=None)
     assert len(calls) == 2 * len(cache.period_ids("test"))
+    assert len(gap_calls) == 2 * len(cache.period_ids("test"))
+    np.testing.assert_array_equal(result.samples["gap"], result.samples["rec_gap"])
     assert scores["density_rmse"] == 0.0
     for k in ("density", "speed"):
         np.testing.assert_array_equal(result.maps[k], result.rec_maps[k])

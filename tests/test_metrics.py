@@ -138,8 +138,9 @@ def test_long_term_counts_only_points_within_a_road_width():
 
 
 def test_long_term_scores_take_the_callers_edge_queries():
-    """Passing the edge queries the caller already made gives the same scores without a
-    single ``edge_fn`` call (evaluate_long reuses them for its maps)."""
+    """Passing the edge queries and leader gaps the caller already made gives the same
+    scores without a single ``edge_fn`` call (evaluate_long reuses them for its maps and
+    samples)."""
     rng = np.random.default_rng(0)
     T, A = 12, 5
     rec = np.cumsum(rng.normal(0.0, 1.0, (T, A, 2)), axis=0) + [120.0, 0.0]
@@ -162,8 +163,10 @@ def test_long_term_scores_take_the_callers_edge_queries():
     near = M.nearest_edges(sim, edge_fn)
     rec_edges = M.assign_edges(rec, edge_fn, M.ON_EDGE_TOLERANCE_M)
     calls.clear()
-    got = M.long_term_scores(sim, rec, _Road(), edge_fn, lane, vtype=np.zeros(A, np.int64),
-                             sim_nearest=near, rec_edges=rec_edges)
+    vt = np.zeros(A, np.int64)
+    got = M.long_term_scores(sim, rec, _Road(), edge_fn, lane, vtype=vt,
+                             sim_nearest=near, rec_edges=rec_edges,
+                             sim_gaps=M.leader_gaps(sim, vt), rec_gaps=M.leader_gaps(rec, vt))
     assert calls == []
     assert got.keys() == ref.keys()
     for k in ref:
