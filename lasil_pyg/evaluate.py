@@ -602,10 +602,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sumo", action="store_true",
                         help="also calibrate and evaluate the SUMO baseline")
     parser.add_argument("--out", default="results", help="output directory")
-    parser.add_argument("--resume", action="store_true",
-                        help="take back the (method, seed) results an earlier run with the "
-                             "same cache, settings and checkpoints left in OUT/partial (e.g. "
-                             "an interrupted one) instead of computing them again")
+    add_resume_argument(parser)
     parser.add_argument("--figures", action="store_true", help="write the figures (PNG)")
     parser.add_argument("--wandb-run", default=None, help="log figures to this wandb run name")
     parser.add_argument("--no-batched", dest="batched", action="store_false",
@@ -616,6 +613,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=V.non_negative_int, default=1,
                         help="torch threads (0: torch's default; 1 is fastest for the small "
                              "scene graphs on a CPU)")
+
+
+def add_resume_argument(parser: argparse.ArgumentParser) -> None:
+    """``--resume`` of the commands that evaluate methods (``evaluate``, ``baseline``)."""
+    parser.add_argument("--resume", action="store_true",
+                        help="take back the (method, seed) results an earlier run with the "
+                             "same cache, settings and checkpoints left in OUT/partial (e.g. "
+                             "an interrupted one) instead of computing them again")
+
+
+def evaluate_resumable(cache, methods: dict[str, RolloutFn], net, protocol: str,
+                       seeds: list[int], cfg: EvalConfig, out: Path, resume: bool,
+                       command: str = "evaluate") -> tuple[dict, dict]:
+    """:func:`evaluate_methods` with every finished (method, seed) stored in
+    ``out/partial`` (taken back with ``resume``); an interrupt exits with status 130 and
+    says how to go on."""
+    store = ResultStore(Path(out) / "partial", resume=resume)
+    try:
+        return evaluate_methods(cache, methods, net, protocol, seeds, cfg, store=store)
+    except KeyboardInterrupt:
+        print(f"lasil-pyg {command}: interrupted; the finished (method, seed) results are in "
+              f"{store.root}: run the same command with --resume to go on", file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 def _named(specs: list[str]) -> dict[str, str]:
@@ -666,14 +686,9 @@ def run(args: argparse.Namespace) -> int:
             methods[f"{name} (no projection)"] = learned_method(path, net, args.device,
                                                                 project=False)
             methods[f"{name} (no LQR)"] = learned_method(path, net, args.device, lqr=False)
-    store = ResultStore(Path(args.out) / "partial", resume=args.resume)
-    try:
-        results, details = evaluate_methods(cache, methods, net, args.protocol,
-                                            list(range(args.seeds)), cfg, store=store)
-    except KeyboardInterrupt:
-        print(f"lasil-pyg evaluate: interrupted; the finished (method, seed) results are in "
-              f"{store.root}: run the same command with --resume to go on", file=sys.stderr)
-        return 130
+    results, details = evaluate_resumable(cache, methods, net, args.protocol,
+                                          list(range(args.seeds)), cfg, Path(args.out),
+                                          args.resume)
     synthetic = is_synthetic(cache)
     table = write_results(results, Path(args.out), f"Results on {cache.root.name}", synthetic,
                           cfg)

@@ -125,6 +125,30 @@ def test_baseline_sumo_command(grid_cache, tmp_path, capsys):
     res = json.loads((out / "results.json").read_text())["results"]["SUMO"]
     assert res["long"]["density_rmse"]["mean"] is not None
     assert (out / "idm_calibration.json").is_file()
+    # --resume: the stored seed is taken back (same calibration, cache and settings)
+    assert main(["baseline", "sumo", "--cache", str(cache.root), "--scenes", "1",
+                 "--rollouts", "2", "--long-seconds", "20", "--out", str(out),
+                 "--resume"]) == 0
+    assert "[SUMO] seed 0: resumed from" in capsys.readouterr().out
+    assert json.loads((out / "results.json").read_text())["results"]["SUMO"] == res
+
+
+def test_interrupted_evaluation_exits_130_and_points_at_resume(grid_cache, tmp_path, capsys,
+                                                               monkeypatch):
+    from lasil_pyg.cli import main
+
+    cache, _ = grid_cache
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ev, "evaluate_short", interrupted)
+    with pytest.raises(SystemExit) as exc:
+        main(["baseline", "sumo", "--cache", str(cache.root), "--scenes", "1", "--rollouts",
+              "2", "--long-seconds", "20", "--out", str(tmp_path / "sumo")])
+    assert exc.value.code == 130
+    err = capsys.readouterr().err
+    assert "interrupted" in err and "--resume" in err and str(tmp_path / "sumo") in err
 
 
 def test_batched_short_term_equals_one_rollout_at_a_time(grid_cache):

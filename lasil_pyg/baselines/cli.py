@@ -29,6 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--calibration-steps", type=V.positive_int, default=None,
                         help="use only the first N steps of each training period")
     parser.add_argument("--out", default="results/sumo")
+    from lasil_pyg.evaluate import add_resume_argument
+
+    add_resume_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from lasil_pyg.data.cache import Cache
     from lasil_pyg.evaluate import (
         EvalConfig,
-        evaluate_methods,
+        evaluate_resumable,
         is_synthetic,
         load_area,
         sumo_method,
@@ -52,8 +55,9 @@ def run(args: argparse.Namespace) -> int:
                      long_s=args.long_seconds, area=load_area(net, args.area))
     methods = {"SUMO": sumo_method(net, cache.network_path, cal,
                                          SumoConfig(lights=args.lights))}
-    results, _ = evaluate_methods(cache, methods, net, args.protocol,
-                                  list(range(args.seeds)), cfg)
+    results, _ = evaluate_resumable(cache, methods, net, args.protocol,
+                                    list(range(args.seeds)), cfg, out, args.resume,
+                                    command="baseline sumo")
     print(write_results(results, out, f"SUMO baseline on {cache.root.name}",
                         is_synthetic(cache), cfg))
     return 0
