@@ -133,22 +133,23 @@ def test_baseline_sumo_command(grid_cache, tmp_path, capsys):
     assert json.loads((out / "results.json").read_text())["results"]["SUMO"] == res
 
 
-def test_interrupted_evaluation_exits_130_and_points_at_resume(grid_cache, tmp_path, capsys,
-                                                               monkeypatch):
-    from lasil_pyg.cli import main
+def test_interrupted_evaluation_exits_130_and_points_at_resume(grid_cache, tmp_path, capsys):
+    """The helper behind `evaluate` / `baseline sumo` (whose --resume the test above runs):
+    an interrupt exits with status 130 and names the folder and --resume."""
+    cache, net = grid_cache
 
-    cache, _ = grid_cache
-
-    def interrupted(*a, **k):
+    def interrupted(period, start, n, seed):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(ev, "evaluate_short", interrupted)
+    interrupted.fingerprint = {"kind": "test"}
+    cfg = ev.EvalConfig(n_scenes=1, n_rollouts=1, short_s=4.0, long_s=8.0)
     with pytest.raises(SystemExit) as exc:
-        main(["baseline", "sumo", "--cache", str(cache.root), "--scenes", "1", "--rollouts",
-              "2", "--long-seconds", "20", "--out", str(tmp_path / "sumo")])
+        ev.evaluate_resumable(cache, {"m": interrupted}, net, "all", [0], cfg,
+                              tmp_path / "out", resume=False, command="baseline sumo")
     assert exc.value.code == 130
     err = capsys.readouterr().err
-    assert "interrupted" in err and "--resume" in err and str(tmp_path / "sumo") in err
+    assert "baseline sumo: interrupted" in err and "--resume" in err
+    assert str(tmp_path / "out" / "partial") in err
 
 
 def test_batched_short_term_equals_one_rollout_at_a_time(grid_cache):
