@@ -10,7 +10,12 @@ grid: parse time cold (no disk cache) and from the pickle cache, surface build c
 cached, and points/s of ``distance_to_road`` and ``project_to_road`` for two point
 distributions: "road" (lane centre points + 1.5 m Gaussian noise, like planned vehicle
 positions) and "uniform" (uniform in the network's bounding box, mostly off-road), with the
-exact shapely path without the inside raster as the reference.
+exact shapely path without the inside raster as the reference. ``nearest_edge`` (the edge
+assignment of the long-term metrics) is timed against the lane-polygon tree alone, on "lane"
+points (every metre along the normal lanes' centre lines + 0.5 m noise, like recorded vehicle
+positions) and the two sets
+above, with the share answered from the edge-cell index and a check that edges and
+distances are identical; the cell index's build time is printed cold and cached.
 """
 
 from __future__ import annotations
@@ -85,6 +90,55 @@ def bench(path: Path, sizes: list[int], cache: Path) -> None:
         out[o] = surf.nearest_boundary(p[o])[0]
         return out
 
+    def tree_nearest_edge(p):  # reference: every point through the lane-polygon tree
+        import shapely
+
+        tree, lane_of = net._lane_polygon_tree(False)
+        res, dist = tree.query_nearest(shapely.points(p), return_distance=True,
+                                       all_matches=False)
+        edge, d = np.full(len(p), -1, np.int32), np.full(len(p), np.inf)
+        edge[res[0]], d[res[0]] = net.lane_edge[lane_of[res[1]]], dist
+        return edge, d
+
+    # points every metre along the normal lanes' centre lines (the shape vertices alone sit
+    # at the lane ends, next to the junctions)
+    along = []
+    for k in np.flatnonzero(net.lane_edge >= 0):
+        sh = np.asarray(net.lane_shape[k], np.float64)
+        if len(sh) < 2:
+            continue
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(sh, axis=0), axis=1))])
+        t = np.arange(0.0, cum[-1], 1.0)
+        along.append(np.stack([np.interp(t, cum, sh[:, 0]), np.interp(t, cum, sh[:, 1])], 1))
+    along = np.concatenate(along)
+    for f in cache.glob("roadedgecells-*.npz"):
+        f.unlink()
+    net._edge_cell_index = None
+    t = time.perf_counter()
+    cells, _ = net._edge_cells()
+    c_cold = time.perf_counter() - t
+    net._edge_cell_index = None
+    t = time.perf_counter()
+    net._edge_cells()
+    c_warm = time.perf_counter() - t
+    print(f"edge cells ({len(cells):,}): build {c_cold:.3f} s, cached {c_warm:.3f} s")
+    for n in sizes:
+        for kind in ("lane", "road", "uniform"):
+            if kind == "lane":
+                p = along[rng.integers(0, len(along), n)] + rng.normal(0, 0.5, (n, 2))
+            elif kind == "road":
+                p = centres[rng.integers(0, len(centres), n)] + rng.normal(0, 1.5, (n, 2))
+            else:
+                p = np.stack([rng.uniform(xmin, xmax, n), rng.uniform(ymin, ymax, n)], 1)
+            reps = 3 if n <= 10_000 else 1
+            te = _timeit(lambda p=p: net.nearest_edge(p), reps)
+            tr = _timeit(lambda p=p: tree_nearest_edge(p), reps)
+            same = all(np.array_equal(a, b) for a, b in zip(net.nearest_edge(p),
+                                                           tree_nearest_edge(p)))
+            hit = float(np.isin(surf.cell_index(p), cells).mean())
+            print(f"N={n:>6} {kind:>7} nearest_edge {n / te:11,.0f} pts/s ({te * 1e3:7.1f} ms; "
+                  f"{hit:5.1%} from cells), tree only {n / tr:11,.0f} pts/s: {tr / te:.1f}x, "
+                  f"identical {same}")
     for n in sizes:
         for kind in ("road", "uniform"):
             if kind == "road":
