@@ -122,14 +122,17 @@ def bench(path: Path, sizes: list[int], cache: Path) -> None:
     net._edge_cells()
     c_warm = time.perf_counter() - t
     print(f"edge cells ({len(cells):,}): build {c_cold:.3f} s, cached {c_warm:.3f} s")
+    def points(kind: str, n: int) -> np.ndarray:
+        """``n`` test points of one distribution (see the module docstring)."""
+        if kind == "lane":
+            return along[rng.integers(0, len(along), n)] + rng.normal(0, 0.5, (n, 2))
+        if kind == "road":
+            return centres[rng.integers(0, len(centres), n)] + rng.normal(0, 1.5, (n, 2))
+        return np.stack([rng.uniform(xmin, xmax, n), rng.uniform(ymin, ymax, n)], 1)
+
     for n in sizes:
         for kind in ("lane", "road", "uniform"):
-            if kind == "lane":
-                p = along[rng.integers(0, len(along), n)] + rng.normal(0, 0.5, (n, 2))
-            elif kind == "road":
-                p = centres[rng.integers(0, len(centres), n)] + rng.normal(0, 1.5, (n, 2))
-            else:
-                p = np.stack([rng.uniform(xmin, xmax, n), rng.uniform(ymin, ymax, n)], 1)
+            p = points(kind, n)
             reps = 3 if n <= 10_000 else 1
             te = _timeit(lambda p=p: net.nearest_edge(p), reps)
             tr = _timeit(lambda p=p: tree_nearest_edge(p), reps)
@@ -141,10 +144,7 @@ def bench(path: Path, sizes: list[int], cache: Path) -> None:
                   f"identical {same}")
     for n in sizes:
         for kind in ("road", "uniform"):
-            if kind == "road":
-                p = centres[rng.integers(0, len(centres), n)] + rng.normal(0, 1.5, (n, 2))
-            else:
-                p = np.stack([rng.uniform(xmin, xmax, n), rng.uniform(ymin, ymax, n)], 1)
+            p = points(kind, n)
             reps = 3 if n <= 10_000 else 1
             td = _timeit(lambda p=p: net.distance_to_road(p), reps)
             tp = _timeit(lambda p=p: net.project_to_road(p), reps)
