@@ -16,7 +16,10 @@ Prints the wall time and process CPU time of each, the ratios to SUMO and the lo
 one torch thread (as ``lasil-pyg evaluate``). SUMO is calibrated on the cache's training
 periods first (not timed). ``--skip-one-at-a-time`` drops the slowest variant.
 ``--long-seconds S`` also times the long-term protocol (one S-second rollout per test
-period, metrics included) of SUMO and the learned method (800 = the paper's protocol).
+period, metrics included) of SUMO and the learned method (800 = the paper's protocol);
+with ``--long-seeds K`` for K evaluation seeds, as ``lasil-pyg evaluate --seeds K`` runs them
+(the learned method's K rollouts of a period as replicas; SUMO one seed at a time), and the
+learned method one seed at a time too (``--no-batched``).
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-one-at-a-time", action="store_true")
     ap.add_argument("--long-seconds", type=float, default=0.0,
                     help="also time the long-term protocol with rollouts this long (0: no)")
+    ap.add_argument("--long-seeds", type=int, default=1,
+                    help="evaluation seeds of the long-term timing (seeds 0 .. K-1)")
     a = ap.parse_args(argv)
     import os
 
@@ -73,13 +78,18 @@ def main(argv: list[str] | None = None) -> int:
     if a.long_seconds > 0:
         lcfg = replace(cfg, long_s=float(a.long_seconds))
         long_times = {}
-        for name, fn in (("SUMO, long term", sumo), ("learned, long term", learned)):
+        seeds = list(range(a.seed, a.seed + a.long_seeds))
+        long_runs = [("SUMO, long term", sumo, lcfg), ("learned, long term", learned, lcfg)]
+        if a.long_seeds > 1:
+            long_runs.append(("learned, long, one seed at a time", learned,
+                              replace(lcfg, batched=False)))
+        for name, fn, c in long_runs:
             t0, c0 = time.perf_counter(), time.process_time()
-            ev.evaluate_long(cache, fn, lcfg, a.seed, net, ev.MethodResult(), log=None)
+            ev.evaluate_methods(cache, {name: fn}, net, "long", seeds, c, log=None)
             long_times[name] = (time.perf_counter() - t0, time.process_time() - c0)
             print(f"{name:>24}: {long_times[name][0]:7.1f} s wall, {long_times[name][1]:7.1f} "
-                  f"s CPU (one {a.long_seconds:g} s rollout per test period; load "
-                  f"{os.getloadavg()[0]:.2f})", flush=True)
+                  f"s CPU ({len(seeds)} seed(s) x one {a.long_seconds:g} s rollout per test "
+                  f"period; load {os.getloadavg()[0]:.2f})", flush=True)
         _ratios(long_times, "SUMO, long term")
     return 0
 

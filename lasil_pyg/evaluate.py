@@ -61,7 +61,10 @@ class EvalConfig:
     long_s: float = 800.0
     area: list[str] | None = None  # evaluation edge ids; None = all edges
     extended: bool = True
-    batched: bool = True  # a learned method's short-term rollouts of a scene step together
+    batched: bool = True
+    """A learned method's rollouts step together as replicas of one simulator: the
+    short-term rollouts of a scene, and the long-term rollouts of a test period for all
+    seeds of an evaluation (same results as one at a time up to summation order)."""
 
     def __post_init__(self) -> None:
         V.require_int(self.n_scenes, "EvalConfig.n_scenes (--scenes)")
@@ -277,9 +280,50 @@ def _align(ro, agents: np.ndarray) -> np.ndarray:
     return out
 
 
+LONG_REPLICA_BUDGET_MB = 2048.0
+"""Upper bound on the recorded positions of one batch of long-term replicas
+(:func:`long_term_rollouts`): more seeds than fit run in several batches."""
+
+
+def _long_window(period, horizon: int) -> tuple[int, int]:
+    """(start step, number of steps) of the long-term rollout of a test period."""
+    start = int(np.min(period.first_step)) if period.n_vehicles else 0
+    return start, min(horizon, period.n_total_steps - start - 1)
+
+
+def long_term_rollouts(cache, rollout: RolloutFn, cfg: EvalConfig, seeds: list[int]) -> dict:
+    """The long-term rollouts of every test period for all ``seeds`` at once, as replicas
+    of one simulator state (``rollout.many``), in batches of at most
+    :data:`LONG_REPLICA_BUDGET_MB` of recorded positions.
+
+    Returns ``{seed: {period id: (Rollout, runtime sample)}}`` for :func:`evaluate_long`'s
+    ``rollouts``; each replica is the rollout a one-seed run makes, up to floating-point
+    summation order (:meth:`~lasil_pyg.sim.simulator.Simulator.run_replicas`)."""
+    horizon = int(round(cfg.long_s / 0.4))
+    out: dict = {int(s): {} for s in seeds}
+    for pid in cache.period_ids("test"):
+        period = cache.period(pid)
+        start, n = _long_window(period, horizon)
+        if n < 10:
+            continue
+        # [T, V, 2] float32 + [T, V] bool per replica, on the device and again in numpy
+        mb = 2 * (n + 1) * max(int(period.n_vehicles), 1) * 9 / 2**20
+        size = max(1, int(LONG_REPLICA_BUDGET_MB // mb))
+        for i in range(0, len(seeds), size):
+            group = [int(s) for s in seeds[i:i + size]]
+            runtime: list = []
+            ros = _timed_many(rollout.many, period, start, n, group, runtime)
+            for seed, ro, rt in zip(group, ros, runtime):
+                out[seed][pid] = (ro, rt)
+    return out
+
+
 def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
-                  result: MethodResult, log=print) -> dict:
-    """Long-term protocol on every test period; fills ``result.maps`` / ``rec_maps`` too."""
+                  result: MethodResult, log=print, rollouts: dict | None = None) -> dict:
+    """Long-term protocol on every test period; fills ``result.maps`` / ``rec_maps`` too.
+
+    ``rollouts``: this seed's ``{period id: (Rollout, runtime sample)}`` made beforehand
+    (:func:`long_term_rollouts`); periods missing there are simulated here."""
     horizon = int(round(cfg.long_s / 0.4))
     area = net.area_mask(cfg.area)
     lane_len = np.asarray(net.edge_lane_length, dtype=np.float64)
@@ -291,11 +335,14 @@ def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
     scores, dens, spd, rdens, rspd = [], [], [], [], []
     for pid in cache.period_ids("test"):
         period = cache.period(pid)
-        start = int(np.min(period.first_step)) if period.n_vehicles else 0
-        n = min(horizon, period.n_total_steps - start - 1)
+        start, n = _long_window(period, horizon)
         if n < 10:
             continue
-        ro = _timed(rollout, period, start, n, seed, result.runtime)
+        if rollouts is not None and pid in rollouts:
+            ro, rt = rollouts[pid]
+            result.runtime.append(rt)
+        else:
+            ro = _timed(rollout, period, start, n, seed, result.runtime)
         sim = np.asarray(ro.pos, dtype=np.float64)
         agents = np.asarray(ro.agents)
         rec = M.recorded_grid(period, ro.steps, agents)
@@ -389,11 +436,21 @@ def evaluate_methods(cache, methods: dict[str, RolloutFn], net, protocol: str = 
     for name, fn in methods.items():
         results[name] = {"short": {}, "long": {}}
         details[name] = []
+        digests, stored_all = {}, {}
         for seed in seeds:
-            digest = (fingerprint(cache=cache_fp, cfg=cfg, protocol=protocol, seed=int(seed),
-                                  method=fn.fingerprint)
-                      if store is not None and hasattr(fn, "fingerprint") else None)
-            stored = store.load(name, seed, digest) if digest is not None else None
+            digests[seed] = (fingerprint(cache=cache_fp, cfg=cfg, protocol=protocol,
+                                         seed=int(seed), method=fn.fingerprint)
+                             if store is not None and hasattr(fn, "fingerprint") else None)
+            stored_all[seed] = (store.load(name, seed, digests[seed])
+                                if digests[seed] is not None else None)
+        todo = [s for s in seeds if stored_all[s] is None]
+        long_ros: dict = {}
+        if (protocol in ("long", "all") and cfg.batched and hasattr(fn, "many")
+                and len(todo) > 1):
+            log(f"[{name}] long-term rollouts of seeds {todo}, stepped together")
+            long_ros = long_term_rollouts(cache, fn, cfg, todo)
+        for seed in seeds:
+            digest, stored = digests[seed], stored_all[seed]
             if stored is not None:
                 r = MethodResult(**stored)
                 log(f"[{name}] seed {seed}: resumed from {store.paths(name, seed)[0]}")
@@ -406,7 +463,8 @@ def evaluate_methods(cache, methods: dict[str, RolloutFn], net, protocol: str = 
                 r.short = evaluate_short(cache, fn, cfg, seed, net, r.runtime, log)
             if protocol in ("long", "all"):
                 log(f"[{name}] seed {seed}: long-term protocol")
-                r.long = evaluate_long(cache, fn, cfg, seed, net, r, log)
+                r.long = evaluate_long(cache, fn, cfg, seed, net, r, log,
+                                       rollouts=long_ros.pop(seed, None))
             log(f"[{name}] seed {seed} done in {time.perf_counter() - t0:.0f} s")
             if digest is not None:
                 store.save(name, seed, digest, r)
@@ -606,8 +664,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--figures", action="store_true", help="write the figures (PNG)")
     parser.add_argument("--wandb-run", default=None, help="log figures to this wandb run name")
     parser.add_argument("--no-batched", dest="batched", action="store_false",
-                        help="run a learned method's short-term rollouts one at a time (by "
-                             "default the rollouts of a scene step together, one policy "
+                        help="run a learned method's rollouts one at a time (by default "
+                             "the short-term rollouts of a scene, and the long-term rollouts "
+                             "of a test period for all --seeds, step together, one policy "
                              "forward per step; same results)")
     parser.add_argument("--device", type=V.device, default="cpu")
     parser.add_argument("--threads", type=V.non_negative_int, default=1,

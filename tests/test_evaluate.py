@@ -174,6 +174,51 @@ def test_batched_short_term_equals_one_rollout_at_a_time(grid_cache):
         assert together[k] == pytest.approx(alone[k], rel=1e-4, abs=1e-4, nan_ok=True), k
 
 
+def test_long_term_seeds_step_together_and_score_as_one_at_a_time(grid_cache, monkeypatch):
+    """With several seeds, a learned method's long-term rollouts of a test period run as
+    replicas of one simulator (one `many` call per period and replica batch, all seeds in
+    it); every seed scores as its own one-seed rollout does (`batched=False`)."""
+    import torch
+
+    from lasil_pyg.models.policy import GaussianPolicy
+    from lasil_pyg.scene import SceneConfig
+    from lasil_pyg.sim.policies import LearnedPolicy
+    from lasil_pyg.sim.simulator import SimConfig
+
+    cache, net = grid_cache
+    torch.manual_seed(0)
+    scene_cfg = SceneConfig(origin_noise_std=1.0)
+    method = ev.policy_method(LearnedPolicy(GaussianPolicy(16), scene_cfg), net, SimConfig())
+    calls = []
+    many = method.many
+
+    def counted(period, start, n, seeds):
+        calls.append(list(seeds))
+        return many(period, start, n, seeds)
+
+    method.many = counted
+    cfg = ev.EvalConfig(n_scenes=1, n_rollouts=1, short_s=4.0, long_s=40.0)
+    n_periods = len(cache.period_ids("test"))
+    together, det = ev.evaluate_methods(cache, {"m": method}, net, "long", [0, 1, 2], cfg,
+                                        log=None)
+    assert calls == [[0, 1, 2]] * n_periods
+    assert all(len(r.runtime) == n_periods for r in det["m"])
+    calls.clear()
+    alone, _ = ev.evaluate_methods(cache, {"m": method}, net, "long", [0, 1, 2],
+                                   replace(cfg, batched=False), log=None)
+    assert calls == []
+    for k, v in together["m"]["long"].items():
+        assert v == pytest.approx(alone["m"]["long"][k], rel=1e-4, abs=1e-4, nan_ok=True), k
+    assert together["m"]["long"]["density_rmse"][0] != together["m"]["long"]["density_rmse"][1]
+    # a memory budget smaller than one replica: one seed per batch, the same scores
+    monkeypatch.setattr(ev, "LONG_REPLICA_BUDGET_MB", 1e-6)
+    calls.clear()
+    small, _ = ev.evaluate_methods(cache, {"m": method}, net, "long", [0, 1, 2], cfg, log=None)
+    assert calls == [[0], [1], [2]] * n_periods
+    for k, v in small["m"]["long"].items():
+        assert v == pytest.approx(together["m"]["long"][k], rel=1e-4, abs=1e-4, nan_ok=True), k
+
+
 def test_long_term_queries_each_position_set_once(grid_cache, monkeypatch):
     """The long-term protocol asks for the nearest edges and the leader gaps of the
     simulation and of the record once per test period (scores, maps and samples share them);
