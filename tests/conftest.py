@@ -15,6 +15,26 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
+@pytest.fixture(autouse=True)
+def _log_streams_outlive_the_test():
+    """Libraries that add a ``StreamHandler`` when first imported (``lightning`` does, bound
+    to ``sys.stderr``) keep the stream of the test that imported them: under ``capsys`` a
+    buffer closed when that test ends, so a later test in the same process gets '--- Logging
+    error ---' on its stderr. After every test, such handlers write to ``sys.stderr`` again
+    (here pytest's own capture)."""
+    yield
+    import logging
+    import sys
+
+    loggers = [logging.getLogger()] + [lg for lg in logging.root.manager.loggerDict.values()
+                                       if isinstance(lg, logging.Logger)]
+    for lg in loggers:
+        for h in lg.handlers:
+            if (type(h) is logging.StreamHandler
+                    and getattr(h.stream, "closed", False)):
+                h.stream = sys.stderr  # not setStream: it flushes the closed stream
+
+
 @pytest.fixture
 def toy():
     """(PeriodData, StraightRoad) of ~40 vehicles on an analytic straight road."""
