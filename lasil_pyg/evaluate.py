@@ -282,7 +282,7 @@ def _align(ro, agents: np.ndarray) -> np.ndarray:
 
 LONG_REPLICA_BUDGET_MB = 2048.0
 """Upper bound on the recorded positions of one batch of long-term replicas
-(:func:`long_term_rollouts`): more seeds than fit run in several batches."""
+(:func:`evaluate_long_seeds`): more seeds than fit run in several batches."""
 
 
 def _long_window(period, horizon: int) -> tuple[int, int]:
@@ -291,58 +291,24 @@ def _long_window(period, horizon: int) -> tuple[int, int]:
     return start, min(horizon, period.n_total_steps - start - 1)
 
 
-def long_term_rollouts(cache, rollout: RolloutFn, cfg: EvalConfig, seeds: list[int]) -> dict:
-    """The long-term rollouts of every test period for all ``seeds`` at once, as replicas
-    of one simulator state (``rollout.many``), in batches of at most
-    :data:`LONG_REPLICA_BUDGET_MB` of recorded positions.
+class _LongTermScores:
+    """One seed's long-term protocol, period by period: :meth:`add` scores a period's
+    rollout (and keeps its per-edge maps and, for the first period, the figure samples in
+    ``result``), :meth:`finish` returns the mean over periods."""
 
-    Returns ``{seed: {period id: (Rollout, runtime sample)}}`` for :func:`evaluate_long`'s
-    ``rollouts``; each replica is the rollout a one-seed run makes, up to floating-point
-    summation order (:meth:`~lasil_pyg.sim.simulator.Simulator.run_replicas`)."""
-    horizon = int(round(cfg.long_s / 0.4))
-    out: dict = {int(s): {} for s in seeds}
-    for pid in cache.period_ids("test"):
-        period = cache.period(pid)
-        start, n = _long_window(period, horizon)
-        if n < 10:
-            continue
-        # [T, V, 2] float32 + [T, V] bool per replica, on the device and again in numpy
-        mb = 2 * (n + 1) * max(int(period.n_vehicles), 1) * 9 / 2**20
-        size = max(1, int(LONG_REPLICA_BUDGET_MB // mb))
-        for i in range(0, len(seeds), size):
-            group = [int(s) for s in seeds[i:i + size]]
-            runtime: list = []
-            ros = _timed_many(rollout.many, period, start, n, group, runtime)
-            for seed, ro, rt in zip(group, ros, runtime):
-                out[seed][pid] = (ro, rt)
-    return out
+    def __init__(self, net, cfg: EvalConfig, result: MethodResult, log, tag: str = ""):
+        self.net, self.cfg, self.result, self.log, self.tag = net, cfg, result, log, tag
+        self.area = net.area_mask(cfg.area)
+        self.lane_len = np.asarray(net.edge_lane_length, dtype=np.float64)
+        self.scores: list[dict] = []
+        self.maps: tuple[list, list, list, list] = ([], [], [], [])  # sim / rec density, speed
 
+    def edge_fn(self, p):  # (edge, distance to its lanes): metrics count on-road points only
+        return self.net.nearest_edge(p)
 
-def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
-                  result: MethodResult, log=print, rollouts: dict | None = None) -> dict:
-    """Long-term protocol on every test period; fills ``result.maps`` / ``rec_maps`` too.
-
-    ``rollouts``: this seed's ``{period id: (Rollout, runtime sample)}`` made beforehand
-    (:func:`long_term_rollouts`); periods missing there are simulated here."""
-    horizon = int(round(cfg.long_s / 0.4))
-    area = net.area_mask(cfg.area)
-    lane_len = np.asarray(net.edge_lane_length, dtype=np.float64)
-
-    def edge_fn(p):  # (edge, distance to its lanes): metrics count on-road points only
-        return net.nearest_edge(p)
-
-    log = log or (lambda *_: None)
-    scores, dens, spd, rdens, rspd = [], [], [], [], []
-    for pid in cache.period_ids("test"):
-        period = cache.period(pid)
-        start, n = _long_window(period, horizon)
-        if n < 10:
-            continue
-        if rollouts is not None and pid in rollouts:
-            ro, rt = rollouts[pid]
-            result.runtime.append(rt)
-        else:
-            ro = _timed(rollout, period, start, n, seed, result.runtime)
+    def add(self, pid: str, period, ro, start: int, n: int) -> None:
+        net, cfg, result, edge_fn, lane_len = (self.net, self.cfg, self.result, self.edge_fn,
+                                                self.lane_len)
         sim = np.asarray(ro.pos, dtype=np.float64)
         agents = np.asarray(ro.agents)
         rec = M.recorded_grid(period, ro.steps, agents)
@@ -353,7 +319,7 @@ def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
         edges_sim = M.on_road_edges(*near)
         edges_rec = M.assign_edges(rec, edge_fn, M.ON_EDGE_TOLERANCE_M)
         gaps = (M.leader_gaps(sim, vtype), M.leader_gaps(rec, vtype)) if cfg.extended else None
-        s = M.long_term_scores(sim, rec, net, edge_fn, lane_len, area, vtype=vtype,
+        s = M.long_term_scores(sim, rec, net, edge_fn, lane_len, self.area, vtype=vtype,
                                destination=np.asarray(period.destination)[agents],
                                eligible=last <= start + n, extended=cfg.extended,
                                sim_nearest=near, rec_edges=edges_rec,
@@ -370,8 +336,9 @@ def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
         s["overspeed"] = M.overspeed_share(sim)
         s["peak_speed"] = M.peak_speed(sim)
         s["no_entry"] = float(bool(M.present(rec).any()) and not M.present(sim).any())
-        scores.append(s)
+        self.scores.append(s)
         # per-edge maps (mean over steps) for the density/speed figure
+        dens, spd, rdens, rspd = self.maps
         for pos, e, d_out, v_out in ((sim, edges_sim, dens, spd),
                                      (rec, edges_rec, rdens, rspd)):
             d_out.append(M.edge_density(e, lane_len).mean(0))
@@ -383,14 +350,66 @@ def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
                               "rec_speed": M.kinematics(rec)["speed"],
                               "rec_gap": gap_rec.ravel()}
             result.example = {"period": pid, "sim": sim, "rec": rec, "agents": agents}
-        log(f"    long term: period {pid} ({n} steps) density RMSE "
-            f"{s['density_rmse']:.2f} veh/km")
-    if not scores:
-        raise ValueError(f"{cache.root}: no test period long enough for the long-term protocol")
-    result.maps = {"density": np.mean(dens, 0), "speed": _nanmean0(np.stack(spd))}
-    result.rec_maps = {"density": np.mean(rdens, 0), "speed": _nanmean0(np.stack(rspd))}
-    return {k: float(_nanmean0(np.array([d.get(k, np.nan) for d in scores])))
-            for k in scores[0]}
+        self.log(f"    long term: period {pid}{self.tag} ({n} steps) density RMSE "
+                 f"{s['density_rmse']:.2f} veh/km")
+
+    def finish(self, cache) -> dict:
+        """Mean over the scored periods; fills ``result.maps`` / ``rec_maps``."""
+        if not self.scores:
+            raise ValueError(f"{cache.root}: no test period long enough for the long-term "
+                             f"protocol")
+        dens, spd, rdens, rspd = self.maps
+        self.result.maps = {"density": np.mean(dens, 0), "speed": _nanmean0(np.stack(spd))}
+        self.result.rec_maps = {"density": np.mean(rdens, 0),
+                                "speed": _nanmean0(np.stack(rspd))}
+        return {k: float(_nanmean0(np.array([d.get(k, np.nan) for d in self.scores])))
+                for k in self.scores[0]}
+
+
+def _long_periods(cache, cfg: EvalConfig):
+    """``(period id, period, start step, steps)`` of every test period long enough for the
+    long-term protocol (at least 10 steps)."""
+    horizon = int(round(cfg.long_s / 0.4))
+    for pid in cache.period_ids("test"):
+        period = cache.period(pid)
+        start, n = _long_window(period, horizon)
+        if n >= 10:
+            yield pid, period, start, n
+
+
+def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
+                  result: MethodResult, log=print) -> dict:
+    """Long-term protocol on every test period; fills ``result.maps`` / ``rec_maps`` too."""
+    acc = _LongTermScores(net, cfg, result, log or (lambda *_: None))
+    for pid, period, start, n in _long_periods(cache, cfg):
+        acc.add(pid, period, _timed(rollout, period, start, n, seed, result.runtime), start, n)
+    return acc.finish(cache)
+
+
+def evaluate_long_seeds(cache, rollout: RolloutFn, cfg: EvalConfig, seeds: list[int], net,
+                        results: dict[int, MethodResult], log=print) -> dict[int, dict]:
+    """:func:`evaluate_long` for several seeds at once: a test period's rollouts of all
+    ``seeds`` run as replicas of one simulator state (``rollout.many``), in batches of at
+    most :data:`LONG_REPLICA_BUDGET_MB` of recorded positions, and are scored (and dropped)
+    before the next period's. Each seed scores as its one-seed rollout does, up to
+    floating-point summation order (:meth:`~lasil_pyg.sim.simulator.Simulator.
+    run_replicas`). ``results[seed]`` receives the seed's runtime samples, maps and figure
+    samples; returns ``{seed: scores}``."""
+    log = log or (lambda *_: None)
+    seeds = [int(x) for x in seeds]
+    accs = {x: _LongTermScores(net, cfg, results[x], log, f", seed {x}") for x in seeds}
+    for pid, period, start, n in _long_periods(cache, cfg):
+        # [T, V, 2] float32 + [T, V] bool per replica, on the device and again in numpy
+        mb = 2 * (n + 1) * max(int(period.n_vehicles), 1) * 9 / 2**20
+        size = max(1, int(LONG_REPLICA_BUDGET_MB // mb))
+        for i in range(0, len(seeds), size):
+            group = seeds[i:i + size]
+            runtime: list = []
+            ros = _timed_many(rollout.many, period, start, n, group, runtime)
+            for x, ro, rt in zip(group, ros, runtime):
+                results[x].runtime.append(rt)
+                accs[x].add(pid, period, ro, start, n)
+    return {x: accs[x].finish(cache) for x in seeds}
 
 
 def _nanmean0(a: np.ndarray) -> np.ndarray:
@@ -444,11 +463,16 @@ def evaluate_methods(cache, methods: dict[str, RolloutFn], net, protocol: str = 
             stored_all[seed] = (store.load(name, seed, digests[seed])
                                 if digests[seed] is not None else None)
         todo = [s for s in seeds if stored_all[s] is None]
-        long_ros: dict = {}
+        fresh = {s: MethodResult() for s in todo}
+        long_done: dict = {}
         if (protocol in ("long", "all") and cfg.batched and hasattr(fn, "many")
                 and len(todo) > 1):
-            log(f"[{name}] long-term rollouts of seeds {todo}, stepped together")
-            long_ros = long_term_rollouts(cache, fn, cfg, todo)
+            log(f"[{name}] seeds {todo}: long-term protocol, the seeds' rollouts stepped "
+                f"together")
+            t0 = time.perf_counter()
+            long_done = evaluate_long_seeds(cache, fn, cfg, todo, net, fresh, log)
+            log(f"[{name}] long-term protocol of {len(todo)} seeds done in "
+                f"{time.perf_counter() - t0:.0f} s")
         for seed in seeds:
             digest, stored = digests[seed], stored_all[seed]
             if stored is not None:
@@ -456,15 +480,16 @@ def evaluate_methods(cache, methods: dict[str, RolloutFn], net, protocol: str = 
                 log(f"[{name}] seed {seed}: resumed from {store.paths(name, seed)[0]}")
                 _collect(results[name], details[name], r)
                 continue
-            r = MethodResult()
+            r = fresh[seed]
             t0 = time.perf_counter()
             if protocol in ("short", "all"):
                 log(f"[{name}] seed {seed}: short-term protocol")
                 r.short = evaluate_short(cache, fn, cfg, seed, net, r.runtime, log)
-            if protocol in ("long", "all"):
+            if seed in long_done:
+                r.long = long_done[seed]
+            elif protocol in ("long", "all"):
                 log(f"[{name}] seed {seed}: long-term protocol")
-                r.long = evaluate_long(cache, fn, cfg, seed, net, r, log,
-                                       rollouts=long_ros.pop(seed, None))
+                r.long = evaluate_long(cache, fn, cfg, seed, net, r, log)
             log(f"[{name}] seed {seed} done in {time.perf_counter() - t0:.0f} s")
             if digest is not None:
                 store.save(name, seed, digest, r)
