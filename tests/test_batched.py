@@ -3,6 +3,8 @@ simulators reproduces their one-at-a-time rollouts."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -152,3 +154,53 @@ def test_replicas_never_see_each_other(toy):
         assert torch.equal(b.edge_index, a.edge_index)
     with pytest.raises(RuntimeError, match="replicas"):
         sim.rollout()
+
+
+@pytest.mark.parametrize("sample", [True, False])
+def test_episodes_of_several_periods_match_one_at_a_time(toy, sample):
+    """Simulator.run_episodes: episodes of two periods (their own light programs), different
+    starts, lengths and seeds as one simulator state reproduce their one-episode runs, the
+    scenes each saw included (each episode's clock and lights); a shorter episode ends on its
+    last step."""
+    from lasil_pyg.data.toy import make_toy_period
+    from lasil_pyg.sim.simulator import Episode
+
+    period, road = toy
+    other, _ = make_toy_period(n_vehicles=30, seed=1, period_id="toy2")
+    other.lights = replace(other.lights, green_start=other.lights.green_start + 17.0)
+    policy, scene_cfg, _, _ = _noisy_policy_and_reference(period, road, sample)
+    cfg = SimConfig(record_scenes=True)
+    episodes = [Episode(period, 30, 20, 3), Episode(other, 50, 12, 4), Episode(period, 61, 16, 5)]
+    got = Simulator(period, road, policy, cfg, scene_cfg).run_episodes(episodes)
+    assert len(got) == 3
+    for ep, g in zip(episodes, got):
+        r = Simulator(ep.period, road, policy, replace(cfg, seed=ep.seed),
+                      scene_cfg).run(ep.start_step, ep.n_steps)
+        assert g.n_steps == ep.n_steps + 1
+        np.testing.assert_array_equal(g.steps, r.steps)
+        np.testing.assert_array_equal(g.agents, r.agents)
+        np.testing.assert_array_equal(g.active, r.active)
+        np.testing.assert_allclose(g.pos, r.pos, atol=1e-3, equal_nan=True)
+        np.testing.assert_array_equal(g.removal_code, r.removal_code)
+        np.testing.assert_array_equal(g.removal_step, r.removal_step)
+        np.testing.assert_array_equal(g.entry_step, r.entry_step)
+        assert g.counters == r.counters
+        assert len(g.scenes) == len(r.scenes) > 0
+        for sg, sr in zip(g.scenes, r.scenes):
+            torch.testing.assert_close(sg.ctx, sr.ctx, atol=1e-3, rtol=0)
+    # the light block differs between the two periods' schedules at the same step
+    lit = [Simulator(p, road, policy, cfg, scene_cfg).light_state(torch.tensor([0]), 40.0)
+           for p in (period, other)]
+    assert not torch.equal(lit[0], lit[1])
+
+
+def test_episodes_refuse_mismatched_periods_and_log_replay(toy):
+    from lasil_pyg.sim.policies import LogReplayPolicy
+    from lasil_pyg.sim.simulator import Episode
+
+    period, road = toy
+    sim = Simulator(period, road, LogReplayPolicy(period), SimConfig())
+    with pytest.raises(ValueError, match="finished"):
+        sim.reset_episodes([Episode(period, 30, 5), Episode(period, 40, 5)])
+    with pytest.raises(ValueError, match="no episode"):
+        sim.reset_episodes([])

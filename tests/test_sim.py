@@ -13,7 +13,7 @@ from lasil_pyg.sim.policies import (
     LogReplayPolicy,
     Observation,
 )
-from lasil_pyg.sim.simulator import REASONS, SimConfig, Simulator
+from lasil_pyg.sim.simulator import REASONS, Episode, SimConfig, Simulator
 
 
 @pytest.fixture(scope="module")
@@ -172,7 +172,7 @@ def test_waypoints_and_lights_are_the_route_gathers(toy_mod):
     from lasil_pyg.scene import SceneConfig
 
     sim = Simulator(period, road, ConstantVelocityPolicy(), scene_cfg=SceneConfig())
-    sim._setup(20, 10)
+    sim._setup([Episode(period, 20, 10)])
     idx = torch.arange(len(sim.veh_np))
     sim.prog = torch.randint(0, 300, (len(idx),), generator=torch.Generator().manual_seed(0))
     xy, w, e = sim.waypoints(idx)

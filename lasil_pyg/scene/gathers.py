@@ -145,6 +145,18 @@ class RouteArrays:
         return RouteArrays(*(t.to(device) for t in (self.xy, self.width, self.edge, self.start,
                                                       self.length)))
 
+    @staticmethod
+    def cat(parts: list[RouteArrays]) -> RouteArrays:
+        """The rows of ``parts`` one after the other (row ``r`` of part ``i`` becomes row
+        ``sum(len(parts[j].length) for j < i) + r``)."""
+        if len(parts) == 1:
+            return parts[0]
+        offsets = torch.cumsum(torch.tensor([0] + [len(q.xy) for q in parts[:-1]]), 0)
+        return RouteArrays(torch.cat([q.xy for q in parts]), torch.cat([q.width for q in parts]),
+                           torch.cat([q.edge.long() for q in parts]),
+                           torch.cat([q.start + int(o) for q, o in zip(parts, offsets)]),
+                           torch.cat([q.length for q in parts]))
+
     # The gathers below index flat points between each row's bounds (first, last point):
     # ``clamp(start + prog + k, start, last)`` is ``start + min(max(prog + k, 0), length - 1)``
     # in integers, with fewer [N, K] passes; large xy gathers move one 64-bit word per point

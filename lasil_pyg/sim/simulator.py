@@ -53,7 +53,13 @@ import torch
 
 from lasil_pyg.data.cache import PeriodData
 from lasil_pyg.roads.surface import RoadSurface
-from lasil_pyg.scene.gathers import LightArrays, as_tensor, period_tensors, waypoint_stride
+from lasil_pyg.scene.gathers import (
+    LightArrays,
+    RouteArrays,
+    as_tensor,
+    period_tensors,
+    waypoint_stride,
+)
 from lasil_pyg.scene.layout import SceneConfig
 from lasil_pyg.sim.policies import Observation, Policy
 from lasil_pyg.sim.postprocess import PlanPostprocessor
@@ -146,6 +152,17 @@ class Rollout:
                             removal_step=self.removal_step, removal_code=self.removal_code,
                             entry_step=self.entry_step, stuck=self.stuck, offroad=self.offroad,
                             dt=self.dt)
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One closed-loop episode of :meth:`Simulator.run_episodes`: ``n_steps`` steps of
+    ``period`` from its step ``start_step``, random numbers from ``seed``."""
+
+    period: PeriodData
+    start_step: int
+    n_steps: int
+    seed: int = 0
 
 
 @dataclass
@@ -289,7 +306,8 @@ class Simulator:
         self.wp_step = waypoint_stride(spacing, period.route_ds)
         self.n_past = int(self.scene_cfg.n_past)
         self.n_wp = int(self.scene_cfg.n_waypoints)
-        self._lights = LightArrays.of(period.lights, self.device)
+        self._period_lights = LightArrays.of(period.lights, self.device)
+        self._lights = self._period_lights  # the episodes' schedules (reset_episodes)
         self._gens: list[torch.Generator] = []  # one per replica, seeded by reset()
         self._gen: torch.Generator | None = None
 
@@ -302,48 +320,94 @@ class Simulator:
 
     def light_state(self, edge: torch.Tensor, t: float) -> torch.Tensor:
         """[N] edges at period time t -> [N, 4] float32 (:func:`lasil_pyg.scene.gathers.
-        light_state`, as :meth:`LightSchedule.state`)."""
-        return self._lights.state(edge, t)
+        light_state`, as :meth:`LightSchedule.state`) of this simulator's period."""
+        return self._period_lights.state(edge, t)
 
-    def _setup(self, start: int, n_steps: int, n_replicas: int = 1) -> None:
-        """Gather the window's vehicles and their route arrays onto the device.
-
-        With ``n_replicas`` R > 1 every per-vehicle state tensor holds R copies of the window
-        (slot ``r * V_w + i`` = vehicle ``i`` in replica ``r``); the route arrays are stored
-        once and addressed through ``self._row`` (slot -> route row)."""
-        p, dev = self.period, self.device
-        pt = period_tensors(p)
+    def _window(self, period: PeriodData, start: int, n_steps: int) -> dict:
+        """The vehicles of ``period`` active at some step of ``start .. start + n_steps``
+        and their state at entry (CPU tensors, one row per vehicle)."""
+        pt = period_tensors(period)
         end = start + n_steps
-        last = p.first_step.astype(np.int64) + p.n_steps - 1
-        veh = np.flatnonzero((p.first_step <= end) & (last >= start)).astype(np.int64)
-        self.veh_np = veh
+        last = period.first_step.astype(np.int64) + period.n_steps - 1
+        veh = np.flatnonzero((period.first_step <= end) & (last >= start)).astype(np.int64)
         veh_t = as_tensor(veh)
         enter = torch.clamp_min(pt.first_step[veh_t], start)
         # Recorded history up to each vehicle's entry step (masked where not recorded).
         past, past_mask, _, _ = pt.window(veh_t, enter, self.n_past, 0)
         here = pt.table[:, 0].index_select(0, veh_t) + enter
-        r = int(n_replicas)
+        return {"veh": veh, "agents": veh_t, "enter": enter, "vtype": pt.vtype[veh_t],
+                "dest": pt.destination(veh_t), "hist": past, "hist_mask": past_mask,
+                "prog": pt.prog[here].long(), "entry_speed": pt.speed[here],
+                "routes": pt.routes.select(veh_t)}
 
-        def tile(t: torch.Tensor) -> torch.Tensor:
-            t = t.to(dev)
-            return t if r == 1 else t.repeat(r, *([1] * (t.dim() - 1)))
+    def _setup(self, episodes: list[Episode]) -> None:
+        """Gather the episodes' vehicles and their route arrays onto the device.
 
-        self.agents = tile(veh_t)
-        self.enter_step = tile(enter)
-        self.vtype = tile(pt.vtype[veh_t])
-        self.dest = tile(pt.destination(veh_t))
-        self.hist = tile(past)
-        self.hist_mask = tile(past_mask)
-        self.prog = tile(pt.prog[here].long())
-        self.entry_speed = tile(pt.speed[here])
-        # Compact route arrays of the window vehicles (vehicle i = row i), once for all
-        # replicas; slot -> row and slot -> replica maps.
-        self.routes = pt.routes.select(veh_t).to(dev)
-        self._row = tile(torch.arange(len(veh)))
-        self.replica = torch.arange(r, device=dev).repeat_interleave(len(veh))
-        self.n_replicas = r
-        v = len(veh) * r
-        self.state = torch.zeros(v, dtype=torch.int8, device=dev)  # 0 pending 1 active 2 gone
+        Every per-vehicle state tensor holds the episodes one after the other (episode ``e``
+        = slots ``_ep_slots[e]``; R replicas of one window: slot ``r * V_w + i`` = vehicle
+        ``i`` in replica ``r``); the route arrays are stored once per distinct window
+        (period, start, length) and addressed through ``self._row`` (slot -> route row)."""
+        dev = self.device
+        windows: dict[tuple, dict] = {}
+        parts, route_parts, n_rows = [], [], 0
+        for ep in episodes:
+            key = (id(ep.period), int(ep.start_step), int(ep.n_steps))
+            if key not in windows:
+                w = self._window(ep.period, int(ep.start_step), int(ep.n_steps))
+                w["row0"] = n_rows
+                n_rows += len(w["veh"])
+                route_parts.append(w["routes"])
+                windows[key] = w
+            parts.append(windows[key])
+
+        def cat(name: str) -> torch.Tensor:
+            if len(parts) == 1:
+                return parts[0][name].to(dev)
+            return torch.cat([w[name] for w in parts]).to(dev)
+
+        self.agents = cat("agents")
+        self.enter_step = cat("enter")
+        self.vtype = cat("vtype")
+        self.dest = cat("dest")
+        self.hist = cat("hist")
+        self.hist_mask = cat("hist_mask")
+        self.prog = cat("prog")
+        self.entry_speed = cat("entry_speed")
+        self.routes = RouteArrays.cat(route_parts).to(dev)
+        sizes = [len(w["veh"]) for w in parts]
+        self._row = torch.cat([w["row0"] + torch.arange(len(w["veh"])) for w in parts]).to(dev)
+        self.replica = torch.repeat_interleave(torch.arange(len(parts)),
+                                               torch.tensor(sizes)).to(dev)
+        bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        self._ep_slots = [(int(lo), int(hi)) for lo, hi in zip(bounds[:-1], bounds[1:])]
+        self._ep_veh = [w["veh"] for w in parts]
+        self.veh_np = parts[0]["veh"]
+        self.n_replicas = len(parts)
+        # per-slot period step at episode step 0 (None: every episode starts at one step)
+        starts = [int(ep.start_step) for ep in episodes]
+        self._slot_start = (None if len(set(starts)) == 1 else
+                            torch.repeat_interleave(torch.tensor(starts), torch.tensor(sizes))
+                            .to(dev))
+        # light schedules: one for one period; else one table, edges offset per period
+        periods = list({id(ep.period): ep.period for ep in episodes}.values())
+        if len(periods) == 1:
+            self._lights = LightArrays.of(periods[0].lights, dev)
+            self._slot_edge_offset = None
+        else:
+            tables = [LightArrays.of(q.lights, dev).table for q in periods]
+            if len({len(t) for t in tables}) != 1:
+                raise ValueError("Simulator: the episodes' periods have light schedules of "
+                                 f"different edge counts {[len(t) for t in tables]}: "
+                                 "periods of one network only")
+            self._n_light_edges = len(tables[0])
+            off = {id(q): k * self._n_light_edges for k, q in enumerate(periods)}
+            self._lights = LightArrays(torch.cat(tables))
+            self._slot_edge_offset = torch.repeat_interleave(
+                torch.tensor([off[id(ep.period)] for ep in episodes]), torch.tensor(sizes)
+            ).to(dev)
+        v = int(bounds[-1])
+        # 0 pending, 1 active, 2 removed, 3 its episode is over (before the others')
+        self.state = torch.zeros(v, dtype=torch.int8, device=dev)
         self.still_s = torch.zeros(v, dtype=torch.float32, device=dev)
 
     @property
@@ -414,15 +478,50 @@ class Simulator:
         seeds = [int(self.cfg.seed)] if seeds is None else [int(x) for x in seeds]
         if not seeds:
             raise ValueError("Simulator.reset: seeds must name at least one replica")
+        return self.reset_episodes([Episode(self.period, int(start_step), int(n_steps), x)
+                                    for x in seeds])
+
+    def reset_episodes(self, episodes: list[Episode]) -> SimState:
+        """Start several independent :class:`Episode` s (of this simulator's period or of
+        other periods of the same network, any start steps and lengths) in this one state,
+        as :meth:`reset` starts the replicas of one: episode ``e`` holds the slots
+        ``_ep_slots[e]``, never sees another episode's vehicles, lives by its own period's
+        clock and lights and draws from its own generator (seeded with ``episode.seed``), so
+        it reproduces a one-episode run up to floating-point summation order. An episode
+        shorter than the longest ends on its last step (its vehicles leave the state, not
+        counted as removals). ``SimState.step`` is the first episode's period step."""
+        episodes = list(episodes)
+        if not episodes:
+            raise ValueError("Simulator.reset_episodes: no episode")
+        dt, ds = float(self.period.dt), float(self.period.route_ds)
+        for i, ep in enumerate(episodes):
+            if ep.n_steps < 0 or ep.start_step < 0:
+                raise ValueError(f"Simulator: episode {i}: start_step {ep.start_step} and "
+                                 f"n_steps {ep.n_steps} must be >= 0")
+            if float(ep.period.dt) != dt or float(ep.period.route_ds) != ds:
+                raise ValueError(f"Simulator: episode {i}: period {ep.period.period_id!r} has "
+                                 f"dt {ep.period.dt} / route_ds {ep.period.route_ds}, the "
+                                 f"simulator's period {dt} / {ds}")
+        uniform = len({(id(ep.period), ep.start_step, ep.n_steps) for ep in episodes}) == 1
+        if not uniform and getattr(self.policy, "finished", None) is not None:
+            raise ValueError(f"Simulator: policy {type(self.policy).__name__} decides exits "
+                             f"itself (finished); its episodes must share period and start")
         dev = self.device
-        self._setup(start_step, n_steps, len(seeds))
-        v = len(self.veh_np) * len(seeds)
-        T = n_steps + 1
-        self._start, self._n_steps, self._k = int(start_step), int(n_steps), 0
+        self._setup(episodes)
+        v = len(self.agents)
+        n_max = max(int(ep.n_steps) for ep in episodes)
+        T = n_max + 1
+        self._start, self._n_steps, self._k = int(episodes[0].start_step), n_max, 0
+        self._ep_start = [int(ep.start_step) for ep in episodes]
+        self._ep_n = [int(ep.n_steps) for ep in episodes]
+        self._ending: dict[int, list[int]] = {}
+        for e, n in enumerate(self._ep_n):
+            if n < n_max:
+                self._ending.setdefault(n, []).append(e)
         self._gens = []
-        for seed in seeds:
+        for ep in episodes:
             gen = torch.Generator(device=dev)
-            gen.manual_seed(seed)
+            gen.manual_seed(int(ep.seed))
             self._gens.append(gen)
         self._gen = self._gens[0]
         self._pos_out = torch.full((T, v, 2), float("nan"), device=dev)
@@ -432,7 +531,7 @@ class Simulator:
         self._stuck_any = torch.zeros(v, dtype=torch.bool, device=dev)
         self._off_any = torch.zeros(v, dtype=torch.bool, device=dev)
         self._off_step = torch.zeros(v, dtype=torch.bool, device=dev)
-        self._counters = {k: [0] * len(seeds) for k in COUNTERS}
+        self._counters = {k: [0] * len(episodes) for k in COUNTERS}
         self._scenes: list = []
         self._memory: list = []
         self._cross: list[torch.Tensor] = []
@@ -475,10 +574,9 @@ class Simulator:
         ``timings`` / ``cpu_timings`` are the episode's divided by the number of replicas
         (its share)."""
         T = self._k + 1
-        cfg, R, V = self.cfg, self.n_replicas, len(self.veh_np)
+        cfg, R = self.cfg, self.n_replicas
         if cfg.memory_every:
             self._memory.append((int(self._start + self._k), round(_rss_mb(), 1)))
-        end = self._start + self._k
         pos = self._pos_out[:T].cpu().numpy()
         act = self._act_out[:T].cpu().numpy()
         enter = self.enter_step.cpu().numpy()
@@ -494,13 +592,16 @@ class Simulator:
             scenes = _split_scenes(self._scenes, R)
         out = []
         for r in range(R):
-            sl = slice(r * V, (r + 1) * V)
+            sl = slice(*self._ep_slots[r])
+            t_r = min(self._k, self._ep_n[r]) + 1  # an episode shorter than the longest
+            start = self._ep_start[r]
+            end = start + t_r - 1
             out.append(Rollout(
-                start_step=int(self._start),
-                steps=np.arange(self._start, self._start + T, dtype=np.int64),
-                agents=self.veh_np.copy(),
-                pos=np.ascontiguousarray(pos[:, sl]),
-                active=np.ascontiguousarray(act[:, sl]),
+                start_step=int(start),
+                steps=np.arange(start, start + t_r, dtype=np.int64),
+                agents=self._ep_veh[r].copy(),
+                pos=np.ascontiguousarray(pos[:t_r, sl]),
+                active=np.ascontiguousarray(act[:t_r, sl]),
                 removal_step=rstep[sl], removal_code=rcode[sl],
                 entry_step=np.where(enter[sl] <= end, enter[sl], -1),
                 stuck=stuck[sl], offroad=off[sl],
@@ -531,7 +632,7 @@ class Simulator:
 
         ``callback(step, simulator)`` (optional) runs after each step, e.g. for a live view.
         """
-        self._run(start_step, n_steps, None, progress, callback)
+        self._run(self.reset(start_step, n_steps), progress, callback)
         return self.rollout()
 
     def run_replicas(self, start_step: int, n_steps: int, seeds: list[int],
@@ -540,12 +641,21 @@ class Simulator:
         graph, one policy forward, one projection and LQR call per step; see :meth:`reset`).
         Returns one :class:`Rollout` per seed, as one :meth:`run` with ``SimConfig.seed`` =
         that seed returns it (up to floating-point summation order)."""
-        self._run(start_step, n_steps, seeds, progress, None)
+        self._run(self.reset(start_step, n_steps, seeds), progress, None)
         return self.rollouts()
 
-    def _run(self, start_step: int, n_steps: int, seeds: list[int] | None, progress: bool,
+    def run_episodes(self, episodes: list[Episode], progress: bool = False) -> list[Rollout]:
+        """Several :class:`Episode` s (any periods of this network, starts, lengths and
+        seeds) stepped together as one state (:meth:`reset_episodes`): one scene graph,
+        policy forward, projection and LQR call per step for all. Returns one
+        :class:`Rollout` per episode, as a one-episode :meth:`run` of it returns it (up to
+        floating-point summation order)."""
+        self._run(self.reset_episodes(episodes), progress, None)
+        return self.rollouts()
+
+    def _run(self, state: SimState, progress: bool,
              callback: Callable[[int, Simulator], None] | None) -> None:
-        state = self.reset(start_step, n_steps, seeds)
+        start_step, n_steps = self._start, self._n_steps
         bar = None
         if progress:
             from tqdm import tqdm
@@ -569,8 +679,10 @@ class Simulator:
         """Entries, recording and exits at episode step ``k``; the state there."""
         cfg, dev = self.cfg, self.device
         s = self._start + k
+        # each slot's period step (its episode's clock)
+        s_slot = s if self._slot_start is None else self._slot_start + k
         # 1. entries
-        entering = (self.state == 0) & (self.enter_step == s)
+        entering = (self.state == 0) & (self.enter_step == s_slot)
         n_enter = int(entering.sum())
         if n_enter:
             self.state[entering] = 1
@@ -597,10 +709,14 @@ class Simulator:
             if bool(done.any()):
                 gone = idx[done]
                 self.state[gone] = 2
-                self._removal_step[gone] = s
+                self._removal_step[gone] = s if self._slot_start is None else s_slot[gone]
                 self._removal_code[gone] = code[done].to(torch.int8)
                 exited[gone] = True
                 idx = idx[~done]
+        for e in self._ending.get(k, ()):  # episodes whose last step this is
+            lo, hi = self._ep_slots[e]
+            self.state[lo:hi].masked_fill_(self.state[lo:hi] < 2, 3)
+            idx = idx[(idx < lo) | (idx >= hi)]
         self._timer.lap("bookkeeping")
         over = k >= self._n_steps
         obs = self.observe(idx, s) if (idx.numel() and not over) else None
@@ -609,6 +725,20 @@ class Simulator:
                         offroad=None if self.surface is None else self._off_step.clone(),
                         info={"active": int(idx.numel()), "entered": n_enter,
                               "exited": int(exited.sum())})
+
+    def _light_of(self, idx: torch.Tensor, edge: torch.Tensor, s: int) -> torch.Tensor:
+        """[N, 4] light state of slots ``idx`` on ``edge`` at the first episode's step ``s``,
+        each by its own episode's clock and period schedule."""
+        dt = self.period.dt
+        if self._slot_start is None:
+            t = s * dt
+        else:
+            step = self._slot_start.index_select(0, idx) + (s - self._start)
+            t = step.to(torch.float64) * dt
+        if self._slot_edge_offset is not None:
+            known = (edge >= 0) & (edge < self._n_light_edges)
+            edge = torch.where(known, edge + self._slot_edge_offset.index_select(0, idx), -1)
+        return self._lights.state(edge, t)
 
     def observe(self, idx: torch.Tensor, s: int) -> Observation:
         """Observation of window slots ``idx`` [N] (ascending) at period step ``s``, with the
@@ -625,7 +755,7 @@ class Simulator:
         return Observation(
             step=int(s), agents=take(self.agents), past_world=past, past_mask=mask,
             vtype=take(self.vtype), dest=take(self.dest),
-            waypoints=wp, waypoint_width=width, light=self.light_state(edge, s * self.period.dt),
+            waypoints=wp, waypoint_width=width, light=self._light_of(idx, edge, s),
             dt=float(self.period.dt), sample=self.cfg.sample, generator=self._gen, speed=speed,
             **({} if self.n_replicas == 1 else
                {"batch": take(self.replica), "generators": self._gens}))
