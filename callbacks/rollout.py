@@ -46,11 +46,12 @@ def learner_rollout(pl_module, period, surface, start_step: int, n_steps: int, s
 def learner_rollouts(pl_module, jobs, surface, n_steps: int, seed: int, sim_cfg=None,
                      batched: bool = True) -> list:
     """The learner rollouts of ``jobs`` = ``[(period, start), ...]`` (seeds ``seed + r``),
-    in eval mode; with ``batched`` stepped together with one policy forward per step
-    (:func:`lasil_pyg.sim.batched.run_batched`; same results as one at a time)."""
-    from lasil_pyg.sim.batched import run_batched
+    in eval mode; with ``batched`` stepped together as episodes of one simulator state (one
+    scene graph, policy forward, projection and LQR per step:
+    :meth:`~lasil_pyg.sim.simulator.Simulator.run_episodes`; same results as one at a time
+    up to floating-point summation order)."""
     from lasil_pyg.sim.policies import LearnedPolicy
-    from lasil_pyg.sim.simulator import Simulator
+    from lasil_pyg.sim.simulator import Episode, Simulator
 
     base = replace(sim_cfg if sim_cfg is not None else pl_module.sim_cfg,
                    device=str(pl_module.device), record_scenes=True)
@@ -60,13 +61,18 @@ def learner_rollouts(pl_module, jobs, surface, n_steps: int, seed: int, sim_cfg=
         # generator None: the policy samples from each simulator's generator (its cfg.seed)
         policy = LearnedPolicy(pl_module.policy, pl_module.scene_cfg, sample=base.sample,
                                device=pl_module.device)
-        sims = [Simulator(period, surface, policy, replace(base, seed=int(seed) + r),
-                          pl_module.scene_cfg) for r, (period, _) in enumerate(jobs)]
-        starts = [int(s) for _, s in jobs]
-        if batched and len(sims) > 1:
-            return run_batched(sims, policy, starts, int(n_steps))
+        episodes = [Episode(period, int(start), int(n_steps), int(seed) + r)
+                    for r, (period, start) in enumerate(jobs)]
+        if batched and len(episodes) > 1:
+            sim = Simulator(episodes[0].period, surface, policy, base, pl_module.scene_cfg)
+            # no_grad, not inference_mode: the recorded scenes are split per episode here
+            # and must stay ordinary tensors (the learner buffer trains on them)
+            with torch.no_grad():
+                return sim.run_episodes(episodes)
         with torch.inference_mode():
-            return [sim.run(s, int(n_steps)) for sim, s in zip(sims, starts)]
+            return [Simulator(ep.period, surface, policy, replace(base, seed=ep.seed),
+                              pl_module.scene_cfg).run(ep.start_step, ep.n_steps)
+                    for ep in episodes]
     finally:
         pl_module.train(was_training)
 
@@ -97,8 +103,9 @@ class LearnerRolloutCallback(Callback):
         every_n_steps: refill period in optimiser steps (50 in the paper's schedule).
         rollout_steps: simulation steps per rollout (50 in the paper's schedule).
         n_rollouts: rollouts per refill (per rank), each from its own random start.
-        batched: step a refill's rollouts together, one policy forward per step for all of
-            them (same results as one at a time).
+        batched: step a refill's rollouts together as episodes of one simulator state, one
+            policy forward per step for all of them (same results as one at a time up to
+            floating-point summation order).
         seed: base seed of the start choice and the simulator.
         min_start_step: earliest start step (the simulator needs a recorded past).
     """

@@ -62,9 +62,10 @@ class EvalConfig:
     area: list[str] | None = None  # evaluation edge ids; None = all edges
     extended: bool = True
     batched: bool = True
-    """A learned method's rollouts step together as replicas of one simulator: the
-    short-term rollouts of a scene, and the long-term rollouts of a test period for all
-    seeds of an evaluation (same results as one at a time up to summation order)."""
+    """A learned method's rollouts step together in one simulator state: the short-term
+    rollouts of a scene (replicas), and the long-term rollouts of every test period and
+    seed of an evaluation (episodes); same results as one at a time up to floating-point
+    summation order."""
 
     def __post_init__(self) -> None:
         V.require_int(self.n_scenes, "EvalConfig.n_scenes (--scenes)")
@@ -120,9 +121,11 @@ def policy_method(policy, net, sim_cfg) -> RolloutFn:
     ``sim_cfg`` (its seed replaced per rollout). The function has a ``many(period, start,
     n_steps, seeds)`` attribute that runs the rollouts of several seeds as replicas of one
     simulator state, one disjoint batch per step (:meth:`~lasil_pyg.sim.simulator.Simulator.
-    run_replicas`; same results as one at a time up to floating-point summation order), and
-    ``parts`` = ``(policy, net, sim_cfg)``."""
-    from lasil_pyg.sim.simulator import Simulator
+    run_replicas`; same results as one at a time up to floating-point summation order), an
+    ``episodes([(period, start_step, n_steps, seed), ...])`` attribute that runs rollouts of
+    any periods, starts and seeds that way (:meth:`~lasil_pyg.sim.simulator.Simulator.
+    run_episodes`), and ``parts`` = ``(policy, net, sim_cfg)``."""
+    from lasil_pyg.sim.simulator import Episode, Simulator
 
     def rollout(period, start_step: int, n_steps: int, seed: int):
         sim = Simulator(period, net, policy, replace(sim_cfg, seed=int(seed)), policy.scene_cfg)
@@ -132,7 +135,12 @@ def policy_method(policy, net, sim_cfg) -> RolloutFn:
         sim = Simulator(period, net, policy, sim_cfg, policy.scene_cfg)
         return sim.run_replicas(start_step, n_steps, [int(s) for s in seeds])
 
+    def episodes(jobs: list[tuple]):
+        sim = Simulator(jobs[0][0], net, policy, sim_cfg, policy.scene_cfg)
+        return sim.run_episodes([Episode(p, int(s), int(n), int(x)) for p, s, n, x in jobs])
+
     rollout.many = many
+    rollout.episodes = episodes
     rollout.parts = (policy, net, sim_cfg)
     return rollout
 
@@ -281,8 +289,8 @@ def _align(ro, agents: np.ndarray) -> np.ndarray:
 
 
 LONG_REPLICA_BUDGET_MB = 2048.0
-"""Upper bound on the recorded positions of one batch of long-term replicas
-(:func:`evaluate_long_seeds`): more seeds than fit run in several batches."""
+"""Upper bound on the recorded positions of one batch of long-term rollouts stepped together
+(:func:`evaluate_long_seeds`): more than fit run in several batches."""
 
 
 def _long_window(period, horizon: int) -> tuple[int, int]:
@@ -388,27 +396,36 @@ def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
 
 def evaluate_long_seeds(cache, rollout: RolloutFn, cfg: EvalConfig, seeds: list[int], net,
                         results: dict[int, MethodResult], log=print) -> dict[int, dict]:
-    """:func:`evaluate_long` for several seeds at once: a test period's rollouts of all
-    ``seeds`` run as replicas of one simulator state (``rollout.many``), in batches of at
-    most :data:`LONG_REPLICA_BUDGET_MB` of recorded positions, and are scored (and dropped)
-    before the next period's. Each seed scores as its one-seed rollout does, up to
-    floating-point summation order (:meth:`~lasil_pyg.sim.simulator.Simulator.
-    run_replicas`). ``results[seed]`` receives the seed's runtime samples, maps and figure
-    samples; returns ``{seed: scores}``."""
+    """:func:`evaluate_long` for one or several seeds with the rollouts stepped together:
+    the long-term rollouts of every test period and seed run as episodes of one simulator
+    state (``rollout.episodes``, :meth:`~lasil_pyg.sim.simulator.Simulator.run_episodes`),
+    in batches of at most :data:`LONG_REPLICA_BUDGET_MB` of recorded positions, each scored
+    (and dropped) as its batch ends. Each rollout is the one a one-at-a-time run makes, up
+    to floating-point summation order. ``results[seed]`` receives the seed's runtime
+    samples, maps and figure samples; returns ``{seed: scores}``."""
     log = log or (lambda *_: None)
     seeds = [int(x) for x in seeds]
     accs = {x: _LongTermScores(net, cfg, results[x], log, f", seed {x}") for x in seeds}
-    for pid, period, start, n in _long_periods(cache, cfg):
-        # [T, V, 2] float32 + [T, V] bool per replica, on the device and again in numpy
-        mb = 2 * (n + 1) * max(int(period.n_vehicles), 1) * 9 / 2**20
-        size = max(1, int(LONG_REPLICA_BUDGET_MB // mb))
-        for i in range(0, len(seeds), size):
-            group = seeds[i:i + size]
-            runtime: list = []
-            ros = _timed_many(rollout.many, period, start, n, group, runtime)
-            for x, ro, rt in zip(group, ros, runtime):
-                results[x].runtime.append(rt)
-                accs[x].add(pid, period, ro, start, n)
+    jobs = [(pid, period, start, n, x) for pid, period, start, n in _long_periods(cache, cfg)
+            for x in seeds]
+    # [T, V, 2] float32 + [T, V] bool per rollout, on the device and again in numpy
+    mb = [2 * (n + 1) * max(int(period.n_vehicles), 1) * 9 / 2**20
+          for _, period, _, n, _ in jobs]
+    i = 0
+    while i < len(jobs):
+        j, used = i + 1, mb[i]
+        while j < len(jobs) and used + mb[j] <= LONG_REPLICA_BUDGET_MB:
+            used += mb[j]
+            j += 1
+        group = jobs[i:j]
+        t0 = time.perf_counter()
+        ros = rollout.episodes([(period, start, n, x) for _, period, start, n, x in group])
+        wall = (time.perf_counter() - t0) / len(group)
+        for (pid, period, start, n, x), ro in zip(group, ros):
+            agents = M.present(np.asarray(ro.pos)).sum(1).mean()
+            results[x].runtime.append((float(agents), wall / max(n, 1)))
+            accs[x].add(pid, period, ro, start, n)
+        i = j
     return {x: accs[x].finish(cache) for x in seeds}
 
 
@@ -465,13 +482,12 @@ def evaluate_methods(cache, methods: dict[str, RolloutFn], net, protocol: str = 
         todo = [s for s in seeds if stored_all[s] is None]
         fresh = {s: MethodResult() for s in todo}
         long_done: dict = {}
-        if (protocol in ("long", "all") and cfg.batched and hasattr(fn, "many")
-                and len(todo) > 1):
-            log(f"[{name}] seeds {todo}: long-term protocol, the seeds' rollouts stepped "
-                f"together")
+        if protocol in ("long", "all") and cfg.batched and hasattr(fn, "episodes") and todo:
+            log(f"[{name}] seeds {todo}: long-term protocol, the rollouts of all test periods "
+                f"and seeds stepped together")
             t0 = time.perf_counter()
             long_done = evaluate_long_seeds(cache, fn, cfg, todo, net, fresh, log)
-            log(f"[{name}] long-term protocol of {len(todo)} seeds done in "
+            log(f"[{name}] long-term protocol of {len(todo)} seed(s) done in "
                 f"{time.perf_counter() - t0:.0f} s")
         for seed in seeds:
             digest, stored = digests[seed], stored_all[seed]
@@ -691,8 +707,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-batched", dest="batched", action="store_false",
                         help="run a learned method's rollouts one at a time (by default "
                              "the short-term rollouts of a scene, and the long-term rollouts "
-                             "of a test period for all --seeds, step together, one policy "
-                             "forward per step; same results)")
+                             "of all test periods and --seeds, step together in one "
+                             "simulator, one policy forward per step; same results up to "
+                             "float rounding)")
     parser.add_argument("--device", type=V.device, default="cpu")
     parser.add_argument("--threads", type=V.non_negative_int, default=1,
                         help="torch threads (0: torch's default; 1 is fastest for the small "

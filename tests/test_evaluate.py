@@ -15,6 +15,12 @@ from lasil_pyg import evaluate as ev
 
 @pytest.fixture
 def grid_cache(tmp_path):
+    return _grid_cache(tmp_path, ("train", "test"))
+
+
+def _grid_cache(tmp_path, splits: tuple[str, ...]):
+    """A cache of periods on a small grid network, one per split in ``splits`` (lengths
+    160, 150, 140, ... steps)."""
     from test_baselines import _grid_net, _period_on_net
 
     from lasil_pyg.data.cache import Cache, CacheManifest, PeriodInfo
@@ -24,8 +30,8 @@ def grid_cache(tmp_path):
     net = RoadNetwork.load(net_path, use_cache=False)
     root = tmp_path / "cache"
     infos = []
-    for k, split in enumerate(("train", "test")):
-        p = _period_on_net(net, n_vehicles=10, n_total_steps=160, seed=k)
+    for k, split in enumerate(splits):
+        p = _period_on_net(net, n_vehicles=10, n_total_steps=160 - 10 * k, seed=k)
         p.period_id = f"p{k}"
         p.save(root / "periods" / p.period_id)
         infos.append(PeriodInfo(p.period_id, "d0", split, f"p{k}.csv", p.n_vehicles,
@@ -174,10 +180,21 @@ def test_batched_short_term_equals_one_rollout_at_a_time(grid_cache):
         assert together[k] == pytest.approx(alone[k], rel=1e-4, abs=1e-4, nan_ok=True), k
 
 
-def test_long_term_seeds_step_together_and_score_as_one_at_a_time(grid_cache, monkeypatch):
-    """With several seeds, a learned method's long-term rollouts of a test period run as
-    replicas of one simulator (one `many` call per period and replica batch, all seeds in
-    it); every seed scores as its own one-seed rollout does (`batched=False`)."""
+def _same_scores(a: dict, b: dict) -> None:
+    """Scores of rollouts equal up to floating-point summation order, which 100 closed-loop
+    steps grow to ~1e-3 m in places (as tests/test_batched.py allows for positions); the
+    binned distribution distances (JSD / W1 of acceleration and jerk, second and third
+    differences of positions) feel that as a sample crossing a bin edge."""
+    assert a.keys() == b.keys()
+    for k, v in a.items():
+        tol = 5e-3 if k.startswith(("jsd_", "w1_")) else 1e-3
+        assert v == pytest.approx(b[k], rel=1e-3, abs=tol, nan_ok=True), k
+
+
+def test_long_term_rollouts_step_together_and_score_as_one_at_a_time(tmp_path, monkeypatch):
+    """A learned method's long-term rollouts of every test period and seed run as episodes
+    of one simulator (one `episodes` call while they fit the memory budget), and every seed
+    scores as its one-at-a-time rollouts do (`batched=False`), with one seed or several."""
     import torch
 
     from lasil_pyg.models.policy import GaussianPolicy
@@ -185,38 +202,40 @@ def test_long_term_seeds_step_together_and_score_as_one_at_a_time(grid_cache, mo
     from lasil_pyg.sim.policies import LearnedPolicy
     from lasil_pyg.sim.simulator import SimConfig
 
-    cache, net = grid_cache
+    cache, net = _grid_cache(tmp_path, ("train", "test", "test"))  # two test periods
     torch.manual_seed(0)
     scene_cfg = SceneConfig(origin_noise_std=1.0)
     method = ev.policy_method(LearnedPolicy(GaussianPolicy(16), scene_cfg), net, SimConfig())
     calls = []
-    many = method.many
+    episodes = method.episodes
 
-    def counted(period, start, n, seeds):
-        calls.append(list(seeds))
-        return many(period, start, n, seeds)
+    def counted(jobs):
+        calls.append([(p.period_id, x) for p, _, _, x in jobs])
+        return episodes(jobs)
 
-    method.many = counted
+    method.episodes = counted
     cfg = ev.EvalConfig(n_scenes=1, n_rollouts=1, short_s=4.0, long_s=40.0)
-    n_periods = len(cache.period_ids("test"))
-    together, det = ev.evaluate_methods(cache, {"m": method}, net, "long", [0, 1, 2], cfg,
-                                        log=None)
-    assert calls == [[0, 1, 2]] * n_periods
-    assert all(len(r.runtime) == n_periods for r in det["m"])
-    calls.clear()
-    alone, _ = ev.evaluate_methods(cache, {"m": method}, net, "long", [0, 1, 2],
-                                   replace(cfg, batched=False), log=None)
-    assert calls == []
-    for k, v in together["m"]["long"].items():
-        assert v == pytest.approx(alone["m"]["long"][k], rel=1e-4, abs=1e-4, nan_ok=True), k
-    assert together["m"]["long"]["density_rmse"][0] != together["m"]["long"]["density_rmse"][1]
-    # a memory budget smaller than one replica: one seed per batch, the same scores
+    pids = cache.period_ids("test")
+    assert len(pids) >= 2
+    for seeds in ([0, 1, 2], [7]):
+        calls.clear()
+        together, det = ev.evaluate_methods(cache, {"m": method}, net, "long", seeds, cfg,
+                                            log=None)
+        assert calls == [[(pid, x) for pid in pids for x in seeds]]
+        assert all(len(r.runtime) == len(pids) for r in det["m"])
+        calls.clear()
+        alone, _ = ev.evaluate_methods(cache, {"m": method}, net, "long", seeds,
+                                       replace(cfg, batched=False), log=None)
+        assert calls == []
+        _same_scores(together["m"]["long"], alone["m"]["long"])
+    three, _ = ev.evaluate_methods(cache, {"m": method}, net, "long", [0, 1, 2], cfg, log=None)
+    assert three["m"]["long"]["density_rmse"][0] != three["m"]["long"]["density_rmse"][1]
+    # a memory budget smaller than one rollout: one rollout per batch, the same scores
     monkeypatch.setattr(ev, "LONG_REPLICA_BUDGET_MB", 1e-6)
     calls.clear()
     small, _ = ev.evaluate_methods(cache, {"m": method}, net, "long", [0, 1, 2], cfg, log=None)
-    assert calls == [[0], [1], [2]] * n_periods
-    for k, v in small["m"]["long"].items():
-        assert v == pytest.approx(together["m"]["long"][k], rel=1e-4, abs=1e-4, nan_ok=True), k
+    assert calls == [[(pid, x)] for pid in pids for x in [0, 1, 2]]
+    _same_scores(small["m"]["long"], three["m"]["long"])
 
 
 def test_long_term_queries_each_position_set_once(grid_cache, monkeypatch):

@@ -1,9 +1,10 @@
 """Several closed-loop rollouts stepped together, with ONE policy forward per step.
 
-Training rolls out several starts (of any periods) per refill. Rollouts of the SAME start
-with different seeds (the evaluation's ``n_rollouts`` per scene) are cheaper still as
-replicas of one simulator state (:meth:`Simulator.run_replicas`: one scene graph,
-projection and LQR per step as well). Here each :class:`Simulator` keeps its own state
+Rollouts that share the network are cheaper as episodes of ONE simulator state
+(:meth:`Simulator.run_episodes`, which the training refills and the evaluation use; replicas
+of one start: :meth:`Simulator.run_replicas`): one scene graph, projection and LQR per step
+as well. This function keeps for simulators that differ in more than their period, start
+and seed (their own ``SimConfig`` or surface). Here each :class:`Simulator` keeps its own state
 and random generator; at every step the scenes of all unfinished simulators are joined into
 one disjoint :class:`torch_geometric.data.Batch`, the policy network runs once on it, and each
 simulator gets its slice of the output back. Sampling draws from each simulator's own
