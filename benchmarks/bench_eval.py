@@ -16,10 +16,11 @@ Prints the wall time and process CPU time of each, the ratios to SUMO and the lo
 one torch thread (as ``lasil-pyg evaluate``). SUMO is calibrated on the cache's training
 periods first (not timed). ``--skip-one-at-a-time`` drops the slowest variant.
 ``--long-seconds S`` also times the long-term protocol (one S-second rollout per test
-period, metrics included) of SUMO and the learned method (800 = the paper's protocol);
-with ``--long-seeds K`` for K evaluation seeds, as ``lasil-pyg evaluate --seeds K`` runs them
-(the learned method's K rollouts of a period as replicas; SUMO one seed at a time), and the
-learned method one seed at a time too (``--no-batched``).
+period, metrics included) of SUMO and the learned method (800 = the paper's protocol), for
+one evaluation seed and, with ``--long-seeds K``, for K seeds, as ``lasil-pyg evaluate
+--seeds K`` runs them (the learned method's rollouts of all test periods and seeds as
+episodes of one simulator; SUMO one rollout at a time), and the learned method one rollout
+at a time too (``--no-batched``).
 """
 
 from __future__ import annotations
@@ -77,20 +78,20 @@ def main(argv: list[str] | None = None) -> int:
     _ratios(times, "SUMO")
     if a.long_seconds > 0:
         lcfg = replace(cfg, long_s=float(a.long_seconds))
-        long_times = {}
-        seeds = list(range(a.seed, a.seed + a.long_seeds))
-        long_runs = [("SUMO, long term", sumo, lcfg), ("learned, long term", learned, lcfg)]
-        if a.long_seeds > 1:
-            long_runs.append(("learned, long, one seed at a time", learned,
-                              replace(lcfg, batched=False)))
-        for name, fn, c in long_runs:
-            t0, c0 = time.perf_counter(), time.process_time()
-            ev.evaluate_methods(cache, {name: fn}, net, "long", seeds, c, log=None)
-            long_times[name] = (time.perf_counter() - t0, time.process_time() - c0)
-            print(f"{name:>24}: {long_times[name][0]:7.1f} s wall, {long_times[name][1]:7.1f} "
-                  f"s CPU ({len(seeds)} seed(s) x one {a.long_seconds:g} s rollout per test "
-                  f"period; load {os.getloadavg()[0]:.2f})", flush=True)
-        _ratios(long_times, "SUMO, long term")
+        for k in sorted({1, a.long_seeds}):
+            long_times = {}
+            seeds = list(range(a.seed, a.seed + k))
+            long_runs = [("SUMO, long term", sumo, lcfg), ("learned, long term", learned, lcfg),
+                         ("learned, long, one at a time", learned, replace(lcfg, batched=False))]
+            for name, fn, c in long_runs:
+                t0, c0 = time.perf_counter(), time.process_time()
+                ev.evaluate_methods(cache, {name: fn}, net, "long", seeds, c, log=None)
+                long_times[name] = (time.perf_counter() - t0, time.process_time() - c0)
+                print(f"{name:>24}: {long_times[name][0]:7.1f} s wall, "
+                      f"{long_times[name][1]:7.1f} s CPU ({k} seed(s) x one "
+                      f"{a.long_seconds:g} s rollout per test period; load "
+                      f"{os.getloadavg()[0]:.2f})", flush=True)
+            _ratios(long_times, "SUMO, long term")
     return 0
 
 
