@@ -14,7 +14,7 @@ import torch
 
 from lasil_pyg.scene import SceneConfig, scene_from_period
 from lasil_pyg.sim.policies import LogReplayPolicy
-from lasil_pyg.sim.simulator import SimConfig, Simulator
+from lasil_pyg.sim.simulator import Episode, SimConfig, Simulator
 
 _FIELDS = ("past", "past_mask", "ctx", "origin", "heading", "agent", "vtype", "edge_index",
            "edge_attr")
@@ -142,7 +142,7 @@ def test_learned_policy_frame_to_world_is_equivariant(toy):
     net = GaussianPolicy(hidden=16, layout=cfg.layout)
     pol = LearnedPolicy(net, cfg, sample=False)
     sim = Simulator(period, None, pol, SimConfig(), cfg)
-    sim._setup(40, 1)
+    sim._setup([Episode(period, 40, 1)])
     sim.state[sim.enter_step <= 40] = 1
     idx = torch.nonzero(sim.state == 1).squeeze(1)
     obs = sim.observe(idx, 40)
