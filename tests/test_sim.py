@@ -155,6 +155,32 @@ def test_projection_switch(toy_mod, project):
         assert ro.counters["offroad"] > 0
 
 
+def test_run_tests_off_road_once_at_the_end_as_step_does_each_step(toy_mod):
+    """`run` defers the off-road test to one pass over the recorded moves: its counts and
+    flags equal those of stepping by hand (SimState.offroad each step), in any chunking."""
+    period, road = toy_mod
+    cfg, policy = SimConfig(project=False, lqr=False, seed=4), NoisyCV(std=0.5, lateral=3.0)
+    ref = Simulator(period, road, policy, cfg).run(0, 60)
+    sim = Simulator(period, road, policy, cfg)
+    state = sim.reset(0, 60)
+    off_any, n_off = torch.zeros_like(state.offroad), 0
+    while not state.done:
+        state = sim.step(state)
+        off_any |= state.offroad
+        n_off += int(state.offroad.sum())
+    got = sim.rollout()
+    np.testing.assert_array_equal(got.pos, ref.pos)
+    assert ref.counters["offroad"] == got.counters["offroad"] == n_off > 0
+    np.testing.assert_array_equal(ref.offroad, off_any.numpy())
+    np.testing.assert_array_equal(ref.offroad, got.offroad)
+    # the same test over the finished episode in chunks of a few positions
+    sim._counters["offroad"] = [0]
+    sim._off_any.zero_()
+    sim._offroad_of_moves(points_per_call=7)
+    assert sim._counters["offroad"] == [n_off]
+    np.testing.assert_array_equal(sim._off_any.numpy(), ref.offroad)
+
+
 def test_lqr_switch_changes_motion(toy_mod):
     period, road = toy_mod
     a = Simulator(period, road, NoisyCV(std=1.0), SimConfig(lqr=True)).run(0, 40)

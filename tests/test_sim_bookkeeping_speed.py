@@ -233,6 +233,9 @@ def _both(monkeypatch, make, run):
     with monkeypatch.context() as m:
         for name, fn in _REFERENCES.items():
             m.setattr(Simulator, name, fn)
+        # the reference _move tests off-road every step: no second test after the run
+        # (so the run's deferred test is compared with the per-step one as well)
+        m.setattr(Simulator, "_offroad_of_moves", lambda self: None)
         ref = run(make())
     return got, ref
 

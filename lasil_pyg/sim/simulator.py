@@ -531,6 +531,7 @@ class Simulator:
         self._stuck_any = torch.zeros(v, dtype=torch.bool, device=dev)
         self._off_any = torch.zeros(v, dtype=torch.bool, device=dev)
         self._off_step = torch.zeros(v, dtype=torch.bool, device=dev)
+        self._offroad_at_end = False  # set by _run: one off-road test after the last step
         self._counters = {k: [0] * len(episodes) for k in COUNTERS}
         self._scenes: list = []
         self._memory: list = []
@@ -661,6 +662,9 @@ class Simulator:
             from tqdm import tqdm
 
             bar = tqdm(total=n_steps, unit="step", dynamic_ncols=True)
+        # the per-step SimState.offroad is only read by step() callers (RL); a whole run
+        # tests the recorded moves in a few large calls instead (same counts and flags)
+        self._offroad_at_end = self.surface is not None
         while not state.done:
             s, n_active = state.step, int(state.slots.numel())
             state = self.step(state)
@@ -672,8 +676,32 @@ class Simulator:
             if callback is not None:
                 callback(s, self)
             self._timer.lap("bookkeeping")
+        if self._offroad_at_end:
+            self._offroad_of_moves()
+            self._offroad_at_end = False
+            self._timer.lap("bookkeeping")
         if bar is not None:
             bar.close()
+
+    def _offroad_of_moves(self, points_per_call: int = 1 << 20) -> None:
+        """The off-road test of every move of the episode so far, as :meth:`_move` does it
+        step by step: the slots that moved into step ``k`` are those active at both ``k - 1``
+        and ``k`` (an entering vehicle was not active before; one that left is not after).
+        Steps go in chunks of about ``points_per_call`` positions (bounded memory)."""
+        T, v = self._k + 1, max(len(self.agents), 1)
+        chunk = max(1, points_per_call // v)
+        for k0 in range(1, T, chunk):
+            k1 = min(T, k0 + chunk)
+            moved = self._act_out[k0:k1] & self._act_out[k0 - 1:k1 - 1]  # [K, V]
+            ks, slots = torch.nonzero(moved, as_tuple=True)
+            if not slots.numel():
+                continue
+            pts = self._pos_out[k0:k1][ks, slots]
+            d = self.surface.distance_to_road(pts.cpu().numpy())
+            off = slots[torch.as_tensor(np.asarray(d) > self.cfg.offroad_distance,
+                                        device=self.device)]
+            self._count("offroad", off)
+            self._off_any.index_fill_(0, off, True)
 
     def _arrive(self, k: int) -> SimState:
         """Entries, recording and exits at episode step ``k``; the state there."""
@@ -722,7 +750,8 @@ class Simulator:
         obs = self.observe(idx, s) if (idx.numel() and not over) else None
         return SimState(step=int(s), slots=idx, obs=obs, entered=entering, exited=exited,
                         done=bool(over), position=self._pos_out[k],
-                        offroad=None if self.surface is None else self._off_step.clone(),
+                        offroad=(None if self.surface is None or self._offroad_at_end
+                                 else self._off_step.clone()),
                         info={"active": int(idx.numel()), "entered": n_enter,
                               "exited": int(exited.sum())})
 
@@ -829,7 +858,7 @@ class Simulator:
         stuck = idx[is_stuck]
         self._count("stuck", stuck)
         self._stuck_any.index_fill_(0, stuck, True)
-        if self.surface is not None:
+        if self.surface is not None and not self._offroad_at_end:
             d = self.surface.distance_to_road(new.detach().cpu().numpy())
             off = idx[torch.as_tensor(np.asarray(d) > cfg.offroad_distance, device=self.device)]
             self._count("offroad", off)
