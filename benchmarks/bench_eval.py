@@ -20,7 +20,9 @@ period, metrics included) of SUMO and the learned method (800 = the paper's prot
 one evaluation seed and, with ``--long-seeds K``, for K seeds, as ``lasil-pyg evaluate
 --seeds K`` runs them (the learned method's rollouts of all test periods and seeds as
 episodes of one simulator; SUMO one rollout at a time), and the learned method one rollout
-at a time too (``--no-batched``).
+at a time too (``--no-batched``). The long-term lines also print the mean number of
+vehicles at once of each method and of the recording in the same windows: a method that keeps
+its vehicles in the network longer simulates (and scores) more agent-steps.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ import argparse
 import time
 from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -85,12 +89,16 @@ def main(argv: list[str] | None = None) -> int:
                          ("learned, long, one at a time", learned, replace(lcfg, batched=False))]
             for name, fn, c in long_runs:
                 t0, c0 = time.perf_counter(), time.process_time()
-                ev.evaluate_methods(cache, {name: fn}, net, "long", seeds, c, log=None)
+                _, details = ev.evaluate_methods(cache, {name: fn}, net, "long", seeds, c,
+                                                 log=None)
                 long_times[name] = (time.perf_counter() - t0, time.process_time() - c0)
+                at_once = np.mean([agents for r in details[name] for agents, _ in r.runtime])
                 print(f"{name:>24}: {long_times[name][0]:7.1f} s wall, "
                       f"{long_times[name][1]:7.1f} s CPU ({k} seed(s) x one "
-                      f"{a.long_seconds:g} s rollout per test period; load "
-                      f"{os.getloadavg()[0]:.2f})", flush=True)
+                      f"{a.long_seconds:g} s rollout per test period, {at_once:.0f} vehicles "
+                      f"at once; load {os.getloadavg()[0]:.2f})", flush=True)
+            print(f"recorded: {_recorded_at_once(cache, lcfg):.0f} vehicles at once in the "
+                  f"same windows (the work differs where a method keeps vehicles longer)")
             _ratios(long_times, "SUMO, long term")
     return 0
 
@@ -100,6 +108,19 @@ def _ratios(times: dict, base: str) -> None:
     for name, (tw, tc) in times.items():
         if name != base:
             print(f"{name} / {base}: {tw / w:.2f}x the wall time, {tc / c:.2f}x the CPU time")
+
+
+def _recorded_at_once(cache, cfg) -> float:
+    """Mean number of recorded vehicles per step over the long-term windows (each window
+    weighted as one rollout, as the methods' runtime samples are)."""
+    from lasil_pyg import evaluate as ev
+
+    means = []
+    for _, period, start, n in ev._long_periods(cache, cfg):
+        first, last = np.asarray(period.first_step), np.asarray(period.last_step)
+        lo, hi = np.maximum(first, start), np.minimum(last, start + n)
+        means.append(np.clip(hi - lo + 1, 0, None).sum() / (n + 1))
+    return float(np.mean(means))
 
 
 def _separate_simulators(learned):

@@ -1,0 +1,22 @@
+# Eighth stop (issue 14): long-term evaluation after the deferred off-road test (f70bd60),
+# the simulator against SUMO, on this 2-core machine. REPO = the checkout (with .venv),
+# BENCH = a scratch folder.
+cd REPO
+# 1. the demo's cache and checkpoints (synthetic town, 5-minute periods, ~2-5 min)
+.venv/bin/lasil-pyg demo --out BENCH/demo --no-ablations
+# 2. evaluation speed, SUMO vs the learned policy (eval_stop8.log)
+.venv/bin/python benchmarks/bench_eval.py --cache BENCH/demo/cache/town \
+    --ckpt BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt --scenes 4 --rollouts 20 \
+    --long-seconds 800 --long-seeds 3 --out BENCH/bench_eval_out
+# 3. the simulator against SUMO at 1,000 Athens vehicles, first run (sim_stop8_first.log)
+.venv/bin/python benchmarks/bench_sim.py --networks athens --agents 1000 --hidden 128 \
+    --plans cv --steps 10 --sumo-seconds 300 --out BENCH/sim_athens
+# 4. 1,000 / 2,000 / 5,000 Athens vehicles against SUMO, then the straight road to 20,000
+#    (final_stop8.log, bench_sim_athens_stop8.json, bench_sim_straight_stop8.json)
+.venv/bin/python benchmarks/bench_sim.py --networks athens --agents 1000 2000 5000 \
+    --hidden 128 --plans cv --steps 10 --sumo-seconds 300 --out BENCH/sim_athens8
+.venv/bin/python benchmarks/bench_sim.py --networks straight --agents 1000 2000 5000 20000 \
+    --hidden 128 --plans random --steps 10 --no-sumo --out BENCH/sim_straight8
+# 5. the pNEUMA reader against a plain str.split + float loop (parse_stop8.log)
+.venv/bin/python benchmarks/bench_pneuma_parse.py --mb 400 --repeats 3 \
+    --sample ../shared/data/pneuma_sample/sample_long.csv
