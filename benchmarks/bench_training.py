@@ -26,6 +26,12 @@ scene holds about ``--agents`` vehicles. Usage::
     python benchmarks/bench_training.py                 # both configs
     python benchmarks/bench_training.py --only demo --steps 150
     python benchmarks/bench_training.py --only paper --precision bf16-mixed
+    python benchmarks/bench_training.py --only paper --rollout off --count-flops
+
+``--count-flops`` counts the matmul FLOPs of one untimed warm-up step (dense as ``2 m k n``,
+the sparse CSR aggregation by its non-zeros) and measures this machine's sgemm rate at the
+same thread count: dense FLOPs / sgemm rate is the step's floor, and the authors' step time
+over that floor the highest ratio this machine allows.
 """
 
 from __future__ import annotations
@@ -74,6 +80,64 @@ class StepTimer(Callback):
             self.c1 = time.process_time()
 
 
+class MatmulFlops(Callback):
+    """Counts the matmul FLOPs of training step ``at_step`` (forward, backward and optimiser):
+    dense ``mm`` / ``addmm`` / ``bmm`` as ``2 m k n``, a sparse operand (the CSR aggregation)
+    as ``2 nnz n``. The step's floor on this machine is its dense FLOPs over the measured sgemm
+    rate (:func:`sgemm_gflops`)."""
+
+    def __init__(self, at_step: int):
+        self.at_step = at_step
+        self.dense = 0.0
+        self.sparse = 0.0
+        self._mode = None
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        if trainer.global_step == self.at_step and self._mode is None:
+            from torch.utils._python_dispatch import TorchDispatchMode
+
+            counter = self
+
+            class _Count(TorchDispatchMode):
+                def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+                    name = func.overloadpacket.__name__
+                    if name in ("mm", "addmm", "bmm"):
+                        a, b = (args[1], args[2]) if name == "addmm" else (args[0], args[1])
+                        batch_n = a.shape[0] if name == "bmm" else 1
+                        if a.layout != torch.strided:
+                            counter.sparse += 2.0 * a._nnz() * b.shape[-1]
+                        elif b.layout != torch.strided:
+                            counter.sparse += 2.0 * b._nnz() * a.shape[-2]
+                        else:
+                            counter.dense += (2.0 * batch_n * a.shape[-2] * a.shape[-1]
+                                              * b.shape[-1])
+                    return func(*args, **(kwargs or {}))
+
+            self._mode = _Count()
+            self._mode.__enter__()
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        if self._mode is not None and trainer.global_step == self.at_step + 1:
+            self._mode.__exit__(None, None, None)
+
+
+def sgemm_gflops(threads: int, m: int = 2048, k: int = 512, n: int = 512,
+                 repeats: int = 50) -> float:
+    """This machine's float32 matmul rate at ``threads`` torch threads, GFLOP/s ([m, k] x
+    [k, n], the paper config's typical shape; best of three timed blocks)."""
+    torch.set_num_threads(threads)
+    a, b = torch.randn(m, k), torch.randn(k, n)
+    for _ in range(5):
+        a @ b
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            a @ b
+        best = min(best, (time.perf_counter() - t0) / repeats)
+    return 2.0 * m * k * n / best / 1e9
+
+
 def peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -81,14 +145,16 @@ def peak_mb() -> float:
 def run(cache: str, *, hidden: int, crop, max_agents, batch: int, steps: int, warmup: int,
         rollout: bool, rollout_every: int, rollout_steps: int, min_agents: int = 2,
         min_start_step: int | None = None, threads: int = 2, precision: str = "32-true",
-        num_workers: int = 0) -> dict:
+        num_workers: int = 0, count_flops: bool = False) -> dict:
     torch.set_num_threads(threads)
     pl.seed_everything(0)
     m = LASILModule(variant="lasil", hidden=hidden, buffer_capacity=4 * rollout_steps)
     dm = PneumaDataModule(cache, batch_size=batch, crop_radius=crop, max_agents=max_agents,
                           val_max_scenes=1, min_agents=min_agents, num_workers=num_workers)
     timer = StepTimer(warmup)
-    cbs: list = [timer]
+    # the last warm-up step is counted (the counting mode slows it; it is not timed)
+    flops = MatmulFlops(at_step=max(warmup - 1, 0)) if count_flops else None
+    cbs: list = [timer] + ([flops] if flops is not None else [])
     roll = None
     if rollout:
         roll = LearnerRolloutCallback(every_n_steps=rollout_every, rollout_steps=rollout_steps,
@@ -108,6 +174,9 @@ def run(cache: str, *, hidden: int, crop, max_agents, batch: int, steps: int, wa
            "cpu_s_per_step": (timer.c1 - timer.c0) / timer.steps,
            "samples_per_s": batch * timer.steps / wall,
            "agents_per_step": timer.agents / timer.steps, "peak_mb": peak_mb()}
+    if flops is not None:  # its step ran under the counting mode: not a timed step
+        out.update(dense_gflop=flops.dense / 1e9, sparse_gflop=flops.sparse / 1e9,
+                   sgemm_gflops=sgemm_gflops(threads))
     if roll is not None:
         out["rollout_s"] = roll.rollout_seconds
         out["rollout_share"] = roll.share
@@ -132,6 +201,9 @@ def main(argv=None) -> int:
                     help="Lightning precision (32-true, bf16-mixed)")
     ap.add_argument("--num-workers", type=int, default=0, help="data loader workers")
     ap.add_argument("--rollout", choices=["both", "off", "on"], default="both")
+    ap.add_argument("--count-flops", action="store_true",
+                    help="also count the matmul FLOPs of one (untimed warm-up) step and "
+                         "measure the sgemm rate: the step's floor on this machine")
     args = ap.parse_args(argv)
     tmp = tempfile.mkdtemp(prefix="bench_training_")
     # 1 km toy road: vehicles enter uniformly over the first 660 steps and stay ~250 steps,
@@ -151,8 +223,11 @@ def main(argv=None) -> int:
     print(f"torch {torch.__version__}, threads {args.threads}, precision {args.precision}, "
           f"loader workers {args.num_workers}, {os.cpu_count()} CPUs, load average "
           f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}", flush=True)
+    if args.count_flops and args.warmup < 1:
+        ap.error("--count-flops needs --warmup >= 1 (the counted step is a warm-up step)")
     common = dict(threads=args.threads, precision=args.precision,
-                  num_workers=args.num_workers, min_start_step=plateau)
+                  num_workers=args.num_workers, min_start_step=plateau,
+                  count_flops=args.count_flops)
     configs = {
         "demo": dict(hidden=128, crop=60.0, max_agents=48, batch=4),
         "paper": dict(hidden=512, crop=None, max_agents=None, batch=4, min_agents=full),
@@ -176,6 +251,17 @@ def main(argv=None) -> int:
                   f"{os.getloadavg()[0]:.2f}",
                   flush=True)
     for r in rows:
+        if "dense_gflop" in r:
+            floor = r["dense_gflop"] / r["sgemm_gflops"]
+            print(f"{r['config']} rollout={'on ' if r['rollout'] else 'off'}: matmuls "
+                  f"{r['dense_gflop']:.1f} dense GFLOP + {r['sparse_gflop']:.3f} sparse per "
+                  f"step; sgemm {r['sgemm_gflops']:.0f} GFLOP/s at {args.threads} thread(s) -> "
+                  f"the dense matmuls alone take >= {floor:.3f} s/step = "
+                  f"{100 * floor / r['s_per_step']:.0f}% of the measured "
+                  f"{r['s_per_step']:.3f} s/step"
+                  + (f"; ceiling {AUTHORS_S_PER_STEP / floor:.2f}x the authors' step "
+                     f"(target 3x = {AUTHORS_S_PER_STEP / 3:.3f} s/step)"
+                     if r["config"] == "paper" else ""))
         if r["config"] == "paper" and not r["rollout"]:
             print(f"paper, no rollout: {r['samples_per_s'] / AUTHORS_SAMPLES_PER_S:.2f}x the "
                   f"authors' {AUTHORS_SAMPLES_PER_S} samples/s (target >= 3x); "

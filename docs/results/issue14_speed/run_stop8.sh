@@ -20,3 +20,6 @@ cd REPO
 # 5. the pNEUMA reader against a plain str.split + float loop (parse_stop8.log)
 .venv/bin/python benchmarks/bench_pneuma_parse.py --mb 400 --repeats 3 \
     --sample ../shared/data/pneuma_sample/sample_long.csv
+# 6. training throughput at the paper size with the matmul FLOP count (training_stop8.log)
+.venv/bin/python benchmarks/bench_training.py --only paper --steps 8 --rollout off \
+    --threads 2 --count-flops
