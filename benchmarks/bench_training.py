@@ -82,9 +82,10 @@ class StepTimer(Callback):
 
 class MatmulFlops(Callback):
     """Counts the matmul FLOPs of training step ``at_step`` (forward, backward and optimiser):
-    dense ``mm`` / ``addmm`` / ``bmm`` as ``2 m k n``, a sparse operand (the CSR aggregation)
-    as ``2 nnz n``. The step's floor on this machine is its dense FLOPs over the measured sgemm
-    rate (:func:`sgemm_gflops`)."""
+    dense ``mm`` / ``addmm`` / ``bmm`` as ``2 m k n``, a product with a sparse operand (the CSR
+    aggregation) as ``2 nnz n``, a sampled product (its backward) as ``2 nnz k``. The step's
+    floor on this machine is its dense FLOPs over the measured sgemm rate
+    (:func:`sgemm_gflops`)."""
 
     def __init__(self, at_step: int):
         self.at_step = at_step
@@ -101,8 +102,10 @@ class MatmulFlops(Callback):
             class _Count(TorchDispatchMode):
                 def __torch_dispatch__(self, func, types, args=(), kwargs=None):
                     name = func.overloadpacket.__name__
-                    if name in ("mm", "addmm", "bmm"):
-                        a, b = (args[1], args[2]) if name == "addmm" else (args[0], args[1])
+                    if name == "sparse_sampled_addmm":  # SDDMM: one k-long dot per non-zero
+                        counter.sparse += 2.0 * args[0]._nnz() * args[1].shape[-1]
+                    elif name in ("mm", "addmm", "_sparse_addmm", "bmm"):
+                        a, b = (args[1], args[2]) if name.endswith("addmm") else args[:2]
                         batch_n = a.shape[0] if name == "bmm" else 1
                         if a.layout != torch.strided:
                             counter.sparse += 2.0 * a._nnz() * b.shape[-1]
