@@ -270,36 +270,44 @@ def kinematics(pos: np.ndarray, dt: float = STEP_DT) -> dict[str, np.ndarray]:
     return {k: x[np.isfinite(x)] for k, x in (("speed", v), ("acceleration", a), ("jerk", j))}
 
 
-def _same_step_pairs(pos: np.ndarray, radius: float, k: int | None = None):
-    """Pairs of present agent-steps closer than ``radius`` m at the same step.
+def _point_pairs(xy: np.ndarray, t: np.ndarray, radius: float, k: int | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs ``(p, q)`` of point indices at the same step closer than ``radius`` m.
 
-    A KD-tree over ``(x, y, t * 1e6)`` keeps different steps apart, so all steps are
-    searched at once. With ``k``, only each agent-step's ``k`` nearest others (within
-    ``radius``) are paired (bounded cost in dense traffic). Returns ``(t, i, j)`` int
-    arrays with ``i < j`` (possibly repeated with ``k``).
+    ``xy [n, 2]`` positions of points at steps ``t [n]`` (n >= 2). A KD-tree over ``(x, y,
+    t * 1e6)`` keeps different steps apart, so all steps are searched at once. With ``k``,
+    each point's ``k`` nearest others within ``radius`` (``p`` the point, ``q`` its
+    neighbour, in the tree's order: a pair may come twice); without, every pair once.
     """
     from scipy.spatial import cKDTree
 
-    m = present(pos)
-    t, a = np.nonzero(m)
-    if len(t) < 2:
-        e = np.zeros(0, dtype=np.int64)
-        return e, e, e
-    pts = np.concatenate([pos[t, a], (t * 1e6)[:, None]], axis=1)
+    pts = np.concatenate([xy, (t * 1e6)[:, None]], axis=1)
     tree = cKDTree(pts)
     if k is not None:
         d, nb = tree.query(pts, k=min(k + 1, len(pts)), distance_upper_bound=radius)
         src = np.broadcast_to(np.arange(len(pts))[:, None], nb.shape)
         ok = np.isfinite(d) & (nb != src) & (nb < len(pts))
-        pairs = np.stack([src[ok], nb[ok]], axis=1)
-    else:
-        pairs = tree.query_pairs(radius, output_type="ndarray")
+        return src[ok], nb[ok]
+    pairs = tree.query_pairs(radius, output_type="ndarray")
     if len(pairs) == 0:
         e = np.zeros(0, dtype=np.int64)
+        return e, e
+    return pairs[:, 0], pairs[:, 1]
+
+
+def _same_step_pairs(pos: np.ndarray, radius: float, k: int | None = None):
+    """Pairs of present agent-steps closer than ``radius`` m at the same step
+    (:func:`_point_pairs`). Returns ``(t, i, j)`` int arrays with agents ``i < j`` (possibly
+    repeated with ``k``)."""
+    t, a = np.nonzero(present(pos))
+    e = np.zeros(0, dtype=np.int64)
+    if len(t) < 2:
         return e, e, e
-    i, j = a[pairs[:, 0]], a[pairs[:, 1]]
-    lo, hi = np.minimum(i, j), np.maximum(i, j)
-    return t[pairs[:, 0]], lo, hi
+    p, q = _point_pairs(pos[t, a], t, radius, k)
+    if len(p) == 0:
+        return e, e, e
+    i, j = a[p], a[q]
+    return t[p], np.minimum(i, j), np.maximum(i, j)
 
 
 def leaders(pos: np.ndarray, vtype: np.ndarray | None = None, max_gap: float = 80.0,
@@ -319,29 +327,38 @@ def leaders(pos: np.ndarray, vtype: np.ndarray | None = None, max_gap: float = 8
     vt = np.zeros(A, dtype=np.int64) if vtype is None else np.asarray(vtype, dtype=np.int64)
     half_len = np.asarray(VEHICLE_LENGTH_M)[vt] / 2
     half_wid = np.asarray(VEHICLE_WIDTH_M)[vt] / 2
-    h = headings(pos)
-    t, i, j = _same_step_pairs(pos, max_gap + 2 * max(VEHICLE_LENGTH_M), k=n_candidates)
-    # both directions of every pair: follower f, candidate leader l
-    t, f, l = np.concatenate([t, t]), np.concatenate([i, j]), np.concatenate([j, i])
-    hf, hl = h[t, f], h[t, l]
-    rel = pos[t, l] - pos[t, f]
-    lon = (rel * hf).sum(-1)
-    lat = np.abs(rel[:, 0] * hf[:, 1] - rel[:, 1] * hf[:, 0])
-    gap = lon - half_len[f] - half_len[l]
-    ok = ((lon > 0) & (lat < half_wid[f] + half_wid[l] + lateral_tol)
-          & ((hf * hl).sum(-1) > np.cos(np.pi / 4)) & (gap < max_gap))
-    t, f, l, gap = t[ok], f[ok], l[ok], gap[ok]
     out_gap = np.full((T, A), np.nan)
     out_lead = np.full((T, A), -1, dtype=np.int64)
-    if len(t):
-        # nearest candidate per (t, f): sort by key then gap, keep the first of each key
-        key = t * A + f
-        order = np.lexsort((gap, key))
+    t, a = np.nonzero(present(pos))  # the present agent-steps ("points"), row-major
+    if len(t) < 2:
+        return out_gap, out_lead
+    # gathers and column arithmetic on the compact [n] point arrays: 2-D fancy indexing into
+    # [T, A, 2] and sums over a length-2 axis cost several times more (same values)
+    xy, hd = pos[t, a], headings(pos)[t, a]
+    p, q = _point_pairs(xy, t, max_gap + 2 * max(VEHICLE_LENGTH_M), k=n_candidates)
+    # both directions of every pair: follower, candidate leader; the lower agent index is the
+    # follower in the first half (the candidates' order, which breaks exact gap ties)
+    low = a[p] < a[q]
+    lo, hi = np.where(low, p, q), np.where(low, q, p)
+    fp, lp = np.concatenate([lo, hi]), np.concatenate([hi, lo])
+    f, l = a[fp], a[lp]
+    hf0, hf1 = hd[fp, 0], hd[fp, 1]
+    r0, r1 = xy[lp, 0] - xy[fp, 0], xy[lp, 1] - xy[fp, 1]
+    lon = r0 * hf0 + r1 * hf1
+    lat = np.abs(r0 * hf1 - r1 * hf0)
+    gap = lon - half_len[f] - half_len[l]
+    ok = ((lon > 0) & (lat < half_wid[f] + half_wid[l] + lateral_tol)
+          & (hf0 * hd[lp, 0] + hf1 * hd[lp, 1] > np.cos(np.pi / 4)) & (gap < max_gap))
+    fp, l, gap = fp[ok], l[ok], gap[ok]
+    if len(fp):
+        # nearest candidate per follower point: sort by point (= by (t, f)) then gap, keep
+        # the first of each point
+        order = np.lexsort((gap, fp))
         first = np.ones(len(order), dtype=bool)
-        first[1:] = key[order][1:] != key[order][:-1]
+        first[1:] = fp[order][1:] != fp[order][:-1]
         sel = order[first]
-        out_gap[t[sel], f[sel]] = gap[sel]
-        out_lead[t[sel], f[sel]] = l[sel]
+        out_gap[t[fp[sel]], a[fp[sel]]] = gap[sel]
+        out_lead[t[fp[sel]], a[fp[sel]]] = l[sel]
     return out_gap, out_lead
 
 

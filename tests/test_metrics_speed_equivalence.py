@@ -1,0 +1,142 @@
+"""The leader search's speed-up (gathers and column arithmetic on the compact present-point
+arrays instead of 2-D fancy indexing into [T, A, 2] and sums over a length-2 axis) gives
+bit-identical gaps and leaders, exact gap ties included.
+
+The replaced functions are kept below verbatim (only renamed, module names qualified) and
+compared on random scenes, on lanes of vehicles at equal spacing (many exact ties) and on
+degenerate inputs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lasil_pyg import metrics as M
+from lasil_pyg.features import VEHICLE_LENGTH_M, VEHICLE_WIDTH_M
+
+
+def _same_step_pairs_reference(pos: np.ndarray, radius: float, k: int | None = None):
+    """Pairs of present agent-steps closer than ``radius`` m at the same step.
+
+    A KD-tree over ``(x, y, t * 1e6)`` keeps different steps apart, so all steps are
+    searched at once. With ``k``, only each agent-step's ``k`` nearest others (within
+    ``radius``) are paired (bounded cost in dense traffic). Returns ``(t, i, j)`` int
+    arrays with ``i < j`` (possibly repeated with ``k``).
+    """
+    from scipy.spatial import cKDTree
+
+    m = M.present(pos)
+    t, a = np.nonzero(m)
+    if len(t) < 2:
+        e = np.zeros(0, dtype=np.int64)
+        return e, e, e
+    pts = np.concatenate([pos[t, a], (t * 1e6)[:, None]], axis=1)
+    tree = cKDTree(pts)
+    if k is not None:
+        d, nb = tree.query(pts, k=min(k + 1, len(pts)), distance_upper_bound=radius)
+        src = np.broadcast_to(np.arange(len(pts))[:, None], nb.shape)
+        ok = np.isfinite(d) & (nb != src) & (nb < len(pts))
+        pairs = np.stack([src[ok], nb[ok]], axis=1)
+    else:
+        pairs = tree.query_pairs(radius, output_type="ndarray")
+    if len(pairs) == 0:
+        e = np.zeros(0, dtype=np.int64)
+        return e, e, e
+    i, j = a[pairs[:, 0]], a[pairs[:, 1]]
+    lo, hi = np.minimum(i, j), np.maximum(i, j)
+    return t[pairs[:, 0]], lo, hi
+
+
+def _leaders_reference(pos: np.ndarray, vtype: np.ndarray | None = None, max_gap: float = 80.0,
+            lateral_tol: float = 1.0, n_candidates: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Leader of every agent-step and the bumper-to-bumper gap (m) to it.
+
+    The leader of ``i`` is the nearest present agent ``j`` ahead along ``i``'s heading
+    (:func:`headings`; longitudinal offset > 0) whose lateral offset is below the sum of the
+    half widths plus ``lateral_tol`` and whose heading is within 45° of ``i``'s, with a gap
+    below ``max_gap``. The gap is the longitudinal offset minus the two half lengths
+    (``features.VEHICLE_LENGTH_M``; cars when ``vtype [A]`` is not given). Candidates are
+    each agent's ``n_candidates`` nearest others at the same step.
+
+    Returns ``(gap [T, A] float, NaN without leader; leader [T, A] int, -1 without)``.
+    """
+    T, A = pos.shape[:2]
+    vt = np.zeros(A, dtype=np.int64) if vtype is None else np.asarray(vtype, dtype=np.int64)
+    half_len = np.asarray(VEHICLE_LENGTH_M)[vt] / 2
+    half_wid = np.asarray(VEHICLE_WIDTH_M)[vt] / 2
+    h = M.headings(pos)
+    t, i, j = _same_step_pairs_reference(pos, max_gap + 2 * max(VEHICLE_LENGTH_M), k=n_candidates)
+    # both directions of every pair: follower f, candidate leader l
+    t, f, l = np.concatenate([t, t]), np.concatenate([i, j]), np.concatenate([j, i])
+    hf, hl = h[t, f], h[t, l]
+    rel = pos[t, l] - pos[t, f]
+    lon = (rel * hf).sum(-1)
+    lat = np.abs(rel[:, 0] * hf[:, 1] - rel[:, 1] * hf[:, 0])
+    gap = lon - half_len[f] - half_len[l]
+    ok = ((lon > 0) & (lat < half_wid[f] + half_wid[l] + lateral_tol)
+          & ((hf * hl).sum(-1) > np.cos(np.pi / 4)) & (gap < max_gap))
+    t, f, l, gap = t[ok], f[ok], l[ok], gap[ok]
+    out_gap = np.full((T, A), np.nan)
+    out_lead = np.full((T, A), -1, dtype=np.int64)
+    if len(t):
+        # nearest candidate per (t, f): sort by key then gap, keep the first of each key
+        key = t * A + f
+        order = np.lexsort((gap, key))
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = key[order][1:] != key[order][:-1]
+        sel = order[first]
+        out_gap[t[sel], f[sel]] = gap[sel]
+        out_lead[t[sel], f[sel]] = l[sel]
+    return out_gap, out_lead
+
+
+def _assert_same(pos, vtype=None, **kw):
+    gap, lead = M.leaders(pos, vtype, **kw)
+    ref_gap, ref_lead = _leaders_reference(pos, vtype, **kw)
+    assert gap.tobytes() == ref_gap.tobytes()
+    np.testing.assert_array_equal(lead, ref_lead)
+    return gap, lead
+
+
+def _moving(rng, T, A, spread, present_share=0.8):
+    """[T, A, 2] vehicles moving at random headings, with gaps in presence."""
+    start = rng.uniform(0, spread, (A, 2))
+    vel = rng.normal(0, 8.0, (A, 2)) * 0.4
+    pos = start + np.arange(T)[:, None, None] * vel + rng.normal(0, 0.05, (T, A, 2))
+    pos[rng.random((T, A)) > present_share] = np.nan
+    return pos
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_random_scenes(seed):
+    rng = np.random.default_rng(seed)
+    T, A = int(rng.integers(2, 40)), int(rng.integers(2, 60))
+    pos = _moving(rng, T, A, spread=float(rng.choice([30.0, 150.0, 600.0])))
+    vtype = rng.integers(0, len(VEHICLE_LENGTH_M), A)
+    gap, _ = _assert_same(pos, vtype)
+    _assert_same(pos, None, max_gap=30.0, lateral_tol=0.5, n_candidates=3)
+    assert np.isfinite(gap).any() or A < 3  # the comparison is not vacuous
+
+
+def test_platoons_with_exact_ties():
+    """Two identical lanes side by side and vehicles at equal spacing: a follower's two
+    candidate leaders often sit at exactly the same gap; the same one must be chosen."""
+    T, n = 12, 10
+    x = np.arange(n) * 9.0
+    lane = np.stack([x, np.zeros(n)], axis=1)
+    twin = lane + [0.0, 0.6]  # within the lateral tolerance: equal-gap candidates
+    base = np.concatenate([lane, twin, lane[::-1]])  # a duplicate lane in reverse order
+    pos = base[None] + np.arange(T)[:, None, None] * np.array([2.0, 0.0])
+    gap, lead = _assert_same(pos)
+    assert np.isfinite(gap).sum() > T * n
+
+
+def test_degenerate_inputs():
+    for pos in (np.full((5, 3, 2), np.nan), np.zeros((3, 0, 2)),
+                np.array([[[0.0, 0.0], [np.nan, np.nan]]] * 4)):
+        gap, lead = _assert_same(pos)
+        assert np.isnan(gap).all() and (lead == -1).all()
+    # no steps at all: the reference's heading look-back raised IndexError; now empty
+    gap, lead = M.leaders(np.zeros((0, 4, 2)))
+    assert gap.shape == lead.shape == (0, 4)
