@@ -33,7 +33,20 @@ OFFROAD_THRESHOLD_M = 1.5
 # ---------------------------------------------------------------- helpers
 def present(pos: np.ndarray) -> np.ndarray:
     """[T, A, 2] positions -> [T, A] bool mask of finite positions."""
+    pos = np.asarray(pos)
+    if pos.shape[-1:] == (2,):  # ~20x faster than a reduction over a length-2 axis
+        return np.isfinite(pos[..., 0]) & np.isfinite(pos[..., 1])
     return np.isfinite(pos).all(axis=-1)
+
+
+def _norm(v: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis: ``np.linalg.norm(v, axis=-1)``, bit for bit (the
+    same squares, sum and root), about 7x faster when that axis has length 2."""
+    v = np.asarray(v)
+    if v.shape[-1:] == (2,):
+        x, y = v[..., 0], v[..., 1]
+        return np.sqrt(x * x + y * y)
+    return np.linalg.norm(v, axis=-1)
 
 
 def _mean_over_steps(per_step: np.ndarray, valid: np.ndarray) -> float:
@@ -108,7 +121,7 @@ def min_ade(sims: np.ndarray, rec: np.ndarray, mask: np.ndarray | None = None) -
     keep = m.all(axis=(0, 1))  # [A]
     if not keep.any():
         return float("nan")
-    d = np.linalg.norm(sims[:, :, keep] - rec[None][:, :, keep], axis=-1)  # [K, T, A']
+    d = _norm(sims[:, :, keep] - rec[None][:, :, keep])  # [K, T, A']
     return float(d.mean(axis=1).min(axis=0).mean())
 
 
@@ -216,7 +229,7 @@ def speeds(pos: np.ndarray, dt: float = STEP_DT) -> np.ndarray:
     Backward difference ``|p[t] - p[t-1]| / dt``; at an agent's first present step the forward
     difference; NaN when the agent is present at a single step only (or absent).
     """
-    d = np.linalg.norm(np.diff(pos, axis=0), axis=-1) / dt  # [T-1, A]
+    d = _norm(np.diff(pos, axis=0)) / dt  # [T-1, A]
     out = np.full(pos.shape[:2], np.nan)
     out[1:] = d
     first = np.isnan(out) & present(pos)
@@ -246,9 +259,9 @@ def headings(pos: np.ndarray, min_disp: float = 0.05) -> np.ndarray:
     d[:-1] = np.diff(pos, axis=0)
     d[-1] = d[-2] if len(pos) > 1 else np.nan
     # a vehicle's last present step looks back
-    last = present(pos) & ~np.isfinite(d).all(-1)
+    last = present(pos) & ~present(d)
     d[1:][last[1:]] = (pos[1:] - pos[:-1])[last[1:]]
-    n = np.linalg.norm(d, axis=-1)
+    n = _norm(d)
     ok = np.isfinite(n) & (n >= min_disp)
     h = np.where(ok[..., None], d / np.where(ok, n, 1.0)[..., None], np.nan)
     h = _ffill_time(h, ok)
@@ -264,7 +277,7 @@ def kinematics(pos: np.ndarray, dt: float = STEP_DT) -> dict[str, np.ndarray]:
     the difference of consecutive speeds, jerk of consecutive accelerations). Returns flat
     arrays of the finite samples, keyed ``speed``, ``acceleration``, ``jerk``.
     """
-    v = np.linalg.norm(velocities(pos, dt), axis=-1)
+    v = _norm(velocities(pos, dt))
     a = np.diff(v, axis=0) / dt
     j = np.diff(a, axis=0) / dt
     return {k: x[np.isfinite(x)] for k, x in (("speed", v), ("acceleration", a), ("jerk", j))}
@@ -418,7 +431,7 @@ def destination_reached_share(pos: np.ndarray, destination: np.ndarray,
     ok = seen if eligible is None else seen & eligible
     if not ok.any():
         return float("nan")
-    return float((np.linalg.norm(last[ok] - destination[ok], axis=-1) <= threshold).mean())
+    return float((_norm(last[ok] - destination[ok]) <= threshold).mean())
 
 
 def _box_corners(p: np.ndarray, h: np.ndarray, half_len: np.ndarray, half_wid: np.ndarray):
@@ -447,7 +460,7 @@ def collision_rate(pos: np.ndarray, vtype: np.ndarray | None = None) -> dict[str
     hl = np.asarray(VEHICLE_LENGTH_M)[vt] / 2
     hw = np.asarray(VEHICLE_WIDTH_M)[vt] / 2
     h = headings(pos)
-    m = present(pos) & np.isfinite(h).all(-1)
+    m = present(pos) & present(h)
     masked = np.where(m[..., None], pos, np.nan)
     ti, ii, jj = _same_step_pairs(masked, 2 * float(np.hypot(hl, hw).max()) if A else 1.0)
     hit = np.zeros((T, A), dtype=bool)
@@ -499,7 +512,7 @@ def _step_speeds(pos: np.ndarray, dt: float) -> np.ndarray:
     pos = np.asarray(pos, dtype=np.float64)
     if pos.shape[-3] < 2:
         return np.zeros(pos.shape[:-3] + (0,) + pos.shape[-2:-1])
-    return np.linalg.norm(np.diff(pos, axis=-3), axis=-1) / dt
+    return _norm(np.diff(pos, axis=-3)) / dt
 
 
 def overspeed_share(pos: np.ndarray, dt: float = STEP_DT,

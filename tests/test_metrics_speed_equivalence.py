@@ -140,3 +140,22 @@ def test_degenerate_inputs():
     # no steps at all: the reference's heading look-back raised IndexError; now empty
     gap, lead = M.leaders(np.zeros((0, 4, 2)))
     assert gap.shape == lead.shape == (0, 4)
+
+
+def test_present_equals_the_reduction_over_the_last_axis():
+    rng = np.random.default_rng(0)
+    vals = np.array([0.0, 1.5, np.nan, np.inf, -np.inf])
+    for shape in ((7, 5, 2), (3, 2), (2,), (0, 4, 2), (4, 3, 3), (6, 1)):
+        pos = rng.choice(vals, size=shape)
+        np.testing.assert_array_equal(M.present(pos), np.isfinite(pos).all(axis=-1))
+    assert M.present([[0.0, 1.0], [np.nan, 2.0]]).tolist() == [True, False]
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_norm_is_linalg_norm_bit_for_bit(dtype):
+    rng = np.random.default_rng(1)
+    for shape in ((50, 40, 2), (7, 2), (0, 2), (5, 3), (4, 6, 1)):
+        v = (rng.normal(0, 30, shape) * rng.choice([1e-8, 1.0, 1e6], shape)).astype(dtype)
+        v.flat[::7] = np.nan
+        v.flat[::11] = np.inf
+        assert M._norm(v).tobytes() == np.linalg.norm(v, axis=-1).tobytes()
