@@ -308,21 +308,6 @@ def _point_pairs(xy: np.ndarray, t: np.ndarray, radius: float, k: int | None = N
     return pairs[:, 0], pairs[:, 1]
 
 
-def _same_step_pairs(pos: np.ndarray, radius: float, k: int | None = None):
-    """Pairs of present agent-steps closer than ``radius`` m at the same step
-    (:func:`_point_pairs`). Returns ``(t, i, j)`` int arrays with agents ``i < j`` (possibly
-    repeated with ``k``)."""
-    t, a = np.nonzero(present(pos))
-    e = np.zeros(0, dtype=np.int64)
-    if len(t) < 2:
-        return e, e, e
-    p, q = _point_pairs(pos[t, a], t, radius, k)
-    if len(p) == 0:
-        return e, e, e
-    i, j = a[p], a[q]
-    return t[p], np.minimum(i, j), np.maximum(i, j)
-
-
 def leaders(pos: np.ndarray, vtype: np.ndarray | None = None, max_gap: float = 80.0,
             lateral_tol: float = 1.0, n_candidates: int = 16) -> tuple[np.ndarray, np.ndarray]:
     """Leader of every agent-step and the bumper-to-bumper gap (m) to it.
@@ -443,6 +428,24 @@ def _box_corners(p: np.ndarray, h: np.ndarray, half_len: np.ndarray, half_wid: n
             + sw * (half_wid[..., None, None] * n[..., None, :]))
 
 
+def _project(corners: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """[n, 4, 2] corners on [n, 4, 2] axes -> [n, axis, corner] projections:
+    ``np.einsum("nkd,nad->nak", corners, axes)`` bit for bit (two products and one sum),
+    about 2x faster."""
+    return (corners[:, None, :, 0] * axes[:, :, None, 0]
+            + corners[:, None, :, 1] * axes[:, :, None, 1])
+
+
+def _max4(v: np.ndarray) -> np.ndarray:
+    """``v.max(-1)`` of a last axis of length 4 (exact; ~5x faster than the reduction)."""
+    return np.maximum(np.maximum(v[..., 0], v[..., 1]), np.maximum(v[..., 2], v[..., 3]))
+
+
+def _min4(v: np.ndarray) -> np.ndarray:
+    """``v.min(-1)`` of a last axis of length 4 (exact)."""
+    return np.minimum(np.minimum(v[..., 0], v[..., 1]), np.minimum(v[..., 2], v[..., 3]))
+
+
 def collision_rate(pos: np.ndarray, vtype: np.ndarray | None = None) -> dict[str, float]:
     """Collision proxy: overlap of oriented vehicle boxes, evaluated independently per step.
 
@@ -461,20 +464,26 @@ def collision_rate(pos: np.ndarray, vtype: np.ndarray | None = None) -> dict[str
     hw = np.asarray(VEHICLE_WIDTH_M)[vt] / 2
     h = headings(pos)
     m = present(pos) & present(h)
-    masked = np.where(m[..., None], pos, np.nan)
-    ti, ii, jj = _same_step_pairs(masked, 2 * float(np.hypot(hl, hw).max()) if A else 1.0)
     hit = np.zeros((T, A), dtype=bool)
     n_pairs = 0
-    if len(ti):
-        hi, hj = h[ti, ii], h[ti, jj]
-        ci = _box_corners(pos[ti, ii], hi, hl[ii], hw[ii])  # [n, 4, 2]
-        cj = _box_corners(pos[ti, jj], hj, hl[jj], hw[jj])
+    t, a = np.nonzero(m)  # the agent-steps with a position and a heading ("points")
+    p = q = np.zeros(0, dtype=np.int64)
+    if len(t) >= 2:
+        # gathers from the compact point arrays (as in :func:`leaders`; same values)
+        xy, hd = pos[t, a], h[t, a]
+        p, q = _point_pairs(xy, t, 2 * float(np.hypot(hl, hw).max()))
+    if len(p):
+        low = a[p] < a[q]  # the lower agent index first, as (t, i < j) pairs
+        p, q = np.where(low, p, q), np.where(low, q, p)
+        ti, ii, jj = t[p], a[p], a[q]
+        hi, hj = hd[p], hd[q]
+        ci = _box_corners(xy[p], hi, hl[ii], hw[ii])  # [n, 4, 2]
+        cj = _box_corners(xy[q], hj, hl[jj], hw[jj])
         axes = np.stack([hi, np.stack([-hi[:, 1], hi[:, 0]], -1),
                          hj, np.stack([-hj[:, 1], hj[:, 0]], -1)], axis=1)  # [n, 4, 2]
-        pi = np.einsum("nkd,nad->nak", ci, axes)  # [n, axis, corner]
-        pj = np.einsum("nkd,nad->nak", cj, axes)
-        sep = (pi.max(-1) < pj.min(-1)) | (pj.max(-1) < pi.min(-1))
-        coll = ~sep.any(axis=1)
+        pi, pj = _project(ci, axes), _project(cj, axes)  # [n, axis, corner]
+        sep = (_max4(pi) < _min4(pj)) | (_max4(pj) < _min4(pi))  # [n, axis]
+        coll = ~(sep[:, 0] | sep[:, 1] | sep[:, 2] | sep[:, 3])
         n_pairs = int(coll.sum())
         hit[ti[coll], ii[coll]] = True
         hit[ti[coll], jj[coll]] = True

@@ -1,6 +1,6 @@
-"""The leader search's speed-up (gathers and column arithmetic on the compact present-point
-arrays instead of 2-D fancy indexing into [T, A, 2] and sums over a length-2 axis) gives
-bit-identical gaps and leaders, exact gap ties included.
+"""The leader search's and the collision proxy's speed-ups (gathers and column arithmetic on
+the compact present-point arrays instead of 2-D fancy indexing into [T, A, 2] and reductions
+over a length-2 axis) give bit-identical results, exact gap ties included.
 
 The replaced functions are kept below verbatim (only renamed, module names qualified) and
 compared on random scenes, on lanes of vehicles at equal spacing (many exact ties) and on
@@ -91,6 +91,50 @@ def _leaders_reference(pos: np.ndarray, vtype: np.ndarray | None = None, max_gap
     return out_gap, out_lead
 
 
+def _collision_rate_reference(pos: np.ndarray, vtype: np.ndarray | None = None) -> dict[str, float]:
+    """Collision proxy: overlap of oriented vehicle boxes, evaluated independently per step.
+
+    Boxes use ``features.VEHICLE_LENGTH_M / VEHICLE_WIDTH_M`` of ``vtype [A]`` (cars when not
+    given), centred on the position, oriented along :func:`headings`. Two boxes collide when no
+    separating axis exists among their 4 edge normals (SAT). Not sticky: an agent counts at the
+    steps it overlaps another only.
+
+    Returns ``rate`` (share of present agent-steps that overlap some other box),
+    ``pairs_per_step`` (mean number of overlapping pairs per step with anyone present) and
+    ``vehicles`` (share of agents involved at least once).
+    """
+    T, A = pos.shape[:2]
+    vt = np.zeros(A, dtype=np.int64) if vtype is None else np.asarray(vtype, dtype=np.int64)
+    hl = np.asarray(VEHICLE_LENGTH_M)[vt] / 2
+    hw = np.asarray(VEHICLE_WIDTH_M)[vt] / 2
+    h = M.headings(pos)
+    m = M.present(pos) & M.present(h)
+    masked = np.where(m[..., None], pos, np.nan)
+    ti, ii, jj = _same_step_pairs_reference(masked, 2 * float(np.hypot(hl, hw).max()) if A else 1.0)
+    hit = np.zeros((T, A), dtype=bool)
+    n_pairs = 0
+    if len(ti):
+        hi, hj = h[ti, ii], h[ti, jj]
+        ci = M._box_corners(pos[ti, ii], hi, hl[ii], hw[ii])  # [n, 4, 2]
+        cj = M._box_corners(pos[ti, jj], hj, hl[jj], hw[jj])
+        axes = np.stack([hi, np.stack([-hi[:, 1], hi[:, 0]], -1),
+                         hj, np.stack([-hj[:, 1], hj[:, 0]], -1)], axis=1)  # [n, 4, 2]
+        pi = np.einsum("nkd,nad->nak", ci, axes)  # [n, axis, corner]
+        pj = np.einsum("nkd,nad->nak", cj, axes)
+        sep = (pi.max(-1) < pj.min(-1)) | (pj.max(-1) < pi.min(-1))
+        coll = ~sep.any(axis=1)
+        n_pairs = int(coll.sum())
+        hit[ti[coll], ii[coll]] = True
+        hit[ti[coll], jj[coll]] = True
+    n_present = int(m.sum())
+    steps_with = int(m.any(axis=1).sum())
+    return {
+        "rate": hit.sum() / n_present if n_present else float("nan"),
+        "pairs_per_step": n_pairs / steps_with if steps_with else float("nan"),
+        "vehicles": float(hit.any(0)[m.any(0)].mean()) if m.any() else float("nan"),
+    }
+
+
 def _assert_same(pos, vtype=None, **kw):
     gap, lead = M.leaders(pos, vtype, **kw)
     ref_gap, ref_lead = _leaders_reference(pos, vtype, **kw)
@@ -159,3 +203,36 @@ def test_norm_is_linalg_norm_bit_for_bit(dtype):
         v.flat[::7] = np.nan
         v.flat[::11] = np.inf
         assert M._norm(v).tobytes() == np.linalg.norm(v, axis=-1).tobytes()
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_collision_rate_random_and_dense_scenes(seed):
+    rng = np.random.default_rng(10 + seed)
+    T, A = int(rng.integers(2, 30)), int(rng.integers(2, 50))
+    pos = _moving(rng, T, A, spread=float(rng.choice([8.0, 25.0, 200.0])))
+    vtype = rng.integers(0, len(VEHICLE_LENGTH_M), A)
+    for vt in (vtype, None):
+        got, ref = M.collision_rate(pos, vt), _collision_rate_reference(pos, vt)
+        assert got.keys() == ref.keys()
+        for k in got:
+            assert np.array_equal(got[k], ref[k], equal_nan=True), k
+    if seed == 0:  # dense enough that boxes overlap: the comparison is not vacuous
+        assert M.collision_rate(pos, vtype)["rate"] > 0
+
+
+def test_collision_rate_degenerate():
+    for pos in (np.full((4, 3, 2), np.nan), np.zeros((3, 0, 2)), np.zeros((2, 1, 2))):
+        got, ref = M.collision_rate(pos), _collision_rate_reference(pos)
+        for k in got:
+            assert np.array_equal(got[k], ref[k], equal_nan=True), k
+
+
+def test_box_projections_and_extremes_bit_for_bit():
+    rng = np.random.default_rng(3)
+    corners = rng.normal(0, 50, (500, 4, 2)) * rng.choice([1e-6, 1.0, 1e4], (500, 4, 2))
+    axes = rng.normal(0, 1, (500, 4, 2))
+    proj = M._project(corners, axes)
+    assert proj.tobytes() == np.einsum("nkd,nad->nak", corners, axes).tobytes()
+    proj.flat[::13] = np.nan  # NaN propagates as in the reductions
+    assert M._max4(proj).tobytes() == proj.max(-1).tobytes()
+    assert M._min4(proj).tobytes() == proj.min(-1).tobytes()
