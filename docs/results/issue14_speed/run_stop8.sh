@@ -23,13 +23,14 @@ cd REPO
 # 6. training throughput at the paper size with the matmul FLOP count (training_stop8.log)
 .venv/bin/python benchmarks/bench_training.py --only paper --steps 8 --rollout off \
     --threads 2 --count-flops
-# 7. the metric rewrites change no score: evaluate dumps at fb7fc04 (OLD, a worktree) and at 43429f3
+# 7. the metric rewrites change no score: evaluate dumps at fb7fc04 (OLD, a worktree) and at 43429f3 / 1c00752
 .venv/bin/python docs/results/issue14_speed/tree_python.py OLD docs/results/issue14_speed/dump_scores.py \
     BENCH/demo/cache/town BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt BENCH/bench_eval_out old.json
 .venv/bin/python docs/results/issue14_speed/dump_scores.py \
     BENCH/demo/cache/town BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt BENCH/bench_eval_out new.json
 cmp old.json new.json
-# 8. evaluation speed after the metric rewrites (eval_stop8c.log; eval_stop8b.log: after the leader search only)
+# 8. evaluation speed after each metric rewrite (eval_stop8b.log at ad254de, eval_stop8c.log at 43429f3,
+#    eval_stop8d.log at 1c00752)
 .venv/bin/python benchmarks/bench_eval.py --cache BENCH/demo/cache/town \
     --ckpt BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt --scenes 4 --rollouts 20 \
     --long-seconds 800 --long-seeds 3 --out BENCH/bench_eval_out
