@@ -299,13 +299,61 @@ def _long_window(period, horizon: int) -> tuple[int, int]:
     return start, min(horizon, period.n_total_steps - start - 1)
 
 
+RECORD_CACHE_BUDGET_MB = 1024.0
+"""Upper bound on the record-side long-term quantities (:class:`RecordSide`) kept for reuse
+by the other methods and seeds of one evaluation; windows beyond it are recomputed."""
+
+
+class RecordSide:
+    """The record-side quantities of the long-term protocol, computed once per test-period
+    window and shared by every method and seed of one evaluation: the recorded grid, its
+    on-road edge assignment and (``extended``) its leader gaps.
+
+    Keyed by period id, steps and agents (compared exactly), so a reuse is bit-identical to a
+    recomputation; a window whose agents differ (another method's window) is recomputed. The
+    kept arrays are read-only and bounded by ``budget_mb`` in total.
+    """
+
+    def __init__(self, budget_mb: float | None = None):
+        budget_mb = RECORD_CACHE_BUDGET_MB if budget_mb is None else budget_mb
+        self.budget = float(budget_mb) * 2**20
+        self.used = 0
+        self.hits = 0
+        self._entries: dict[tuple, tuple] = {}
+
+    def get(self, pid: str, period, steps: np.ndarray, agents: np.ndarray, edge_fn,
+            vtype: np.ndarray, extended: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """``(rec [T, A, 2], edges_rec [T, A], gaps_rec [T, A] or None)`` of the window."""
+        steps, agents = np.asarray(steps), np.asarray(agents)
+        key = (pid, int(steps[0]) if len(steps) else -1, len(steps), len(agents), bool(extended))
+        hit = self._entries.get(key)
+        if (hit is not None and np.array_equal(hit[0], steps) and np.array_equal(hit[1], agents)
+                and np.array_equal(hit[2], vtype)):
+            self.hits += 1
+            return hit[3:]
+        rec = M.recorded_grid(period, steps, agents)
+        edges = M.assign_edges(rec, edge_fn, M.ON_EDGE_TOLERANCE_M)
+        gaps = M.leader_gaps(rec, vtype) if extended else None
+        arrays = [a for a in (rec, edges, gaps) if a is not None]
+        size = sum(a.nbytes for a in arrays)
+        if key not in self._entries and self.used + size <= self.budget:
+            for a in arrays:
+                a.flags.writeable = False  # shared by later methods: nobody may change them
+            self._entries[key] = (steps.copy(), agents.copy(), np.asarray(vtype).copy(),
+                                  rec, edges, gaps)
+            self.used += size
+        return rec, edges, gaps
+
+
 class _LongTermScores:
     """One seed's long-term protocol, period by period: :meth:`add` scores a period's
     rollout (and keeps its per-edge maps and, for the first period, the figure samples in
     ``result``), :meth:`finish` returns the mean over periods."""
 
-    def __init__(self, net, cfg: EvalConfig, result: MethodResult, log, tag: str = ""):
+    def __init__(self, net, cfg: EvalConfig, result: MethodResult, log, tag: str = "",
+                 record: RecordSide | None = None):
         self.net, self.cfg, self.result, self.log, self.tag = net, cfg, result, log, tag
+        self.record = record if record is not None else RecordSide(budget_mb=0)
         self.area = net.area_mask(cfg.area)
         self.lane_len = np.asarray(net.edge_lane_length, dtype=np.float64)
         self.scores: list[dict] = []
@@ -319,14 +367,15 @@ class _LongTermScores:
                                                 self.lane_len)
         sim = np.asarray(ro.pos, dtype=np.float64)
         agents = np.asarray(ro.agents)
-        rec = M.recorded_grid(period, ro.steps, agents)
         last = np.asarray(period.first_step + period.n_steps - 1)[agents]
-        # the edge queries and leader gaps once, for the scores, maps and samples below
+        # the edge queries and leader gaps once, for the scores, maps and samples below; the
+        # record's side once per window for all methods and seeds (self.record)
         vtype = np.asarray(period.vtype)[agents]
+        rec, edges_rec, gaps_rec = self.record.get(pid, period, ro.steps, agents, edge_fn,
+                                                   vtype, cfg.extended)
         near = M.nearest_edges(sim, edge_fn)
         edges_sim = M.on_road_edges(*near)
-        edges_rec = M.assign_edges(rec, edge_fn, M.ON_EDGE_TOLERANCE_M)
-        gaps = (M.leader_gaps(sim, vtype), M.leader_gaps(rec, vtype)) if cfg.extended else None
+        gaps = (M.leader_gaps(sim, vtype), gaps_rec) if cfg.extended else None
         s = M.long_term_scores(sim, rec, net, edge_fn, lane_len, self.area, vtype=vtype,
                                destination=np.asarray(period.destination)[agents],
                                eligible=last <= start + n, extended=cfg.extended,
@@ -386,16 +435,18 @@ def _long_periods(cache, cfg: EvalConfig):
 
 
 def evaluate_long(cache, rollout: RolloutFn, cfg: EvalConfig, seed: int, net,
-                  result: MethodResult, log=print) -> dict:
-    """Long-term protocol on every test period; fills ``result.maps`` / ``rec_maps`` too."""
-    acc = _LongTermScores(net, cfg, result, log or (lambda *_: None))
+                  result: MethodResult, log=print, record: RecordSide | None = None) -> dict:
+    """Long-term protocol on every test period; fills ``result.maps`` / ``rec_maps`` too.
+    ``record``: record-side quantities shared with other methods and seeds (:class:`RecordSide`)."""
+    acc = _LongTermScores(net, cfg, result, log or (lambda *_: None), record=record)
     for pid, period, start, n in _long_periods(cache, cfg):
         acc.add(pid, period, _timed(rollout, period, start, n, seed, result.runtime), start, n)
     return acc.finish(cache)
 
 
 def evaluate_long_seeds(cache, rollout: RolloutFn, cfg: EvalConfig, seeds: list[int], net,
-                        results: dict[int, MethodResult], log=print) -> dict[int, dict]:
+                        results: dict[int, MethodResult], log=print,
+                        record: RecordSide | None = None) -> dict[int, dict]:
     """:func:`evaluate_long` for one or several seeds with the rollouts stepped together:
     the long-term rollouts of every test period and seed run as episodes of one simulator
     state (``rollout.episodes``, :meth:`~lasil_pyg.sim.simulator.Simulator.run_episodes`),
@@ -405,7 +456,8 @@ def evaluate_long_seeds(cache, rollout: RolloutFn, cfg: EvalConfig, seeds: list[
     samples, maps and figure samples; returns ``{seed: scores}``."""
     log = log or (lambda *_: None)
     seeds = [int(x) for x in seeds]
-    accs = {x: _LongTermScores(net, cfg, results[x], log, f", seed {x}") for x in seeds}
+    record = record if record is not None else RecordSide()
+    accs = {x: _LongTermScores(net, cfg, results[x], log, f", seed {x}", record) for x in seeds}
     jobs = [(pid, period, start, n, x) for pid, period, start, n in _long_periods(cache, cfg)
             for x in seeds]
     # [T, V, 2] float32 + [T, V] bool per rollout, on the device and again in numpy
@@ -469,6 +521,7 @@ def evaluate_methods(cache, methods: dict[str, RolloutFn], net, protocol: str = 
     results: dict = {}
     details: dict = {}
     cache_fp = cache_fingerprint(cache) if store is not None else None
+    record = RecordSide()  # the record's side of the long-term scores, for every method
     for name, fn in methods.items():
         results[name] = {"short": {}, "long": {}}
         details[name] = []
@@ -486,7 +539,7 @@ def evaluate_methods(cache, methods: dict[str, RolloutFn], net, protocol: str = 
             log(f"[{name}] seeds {todo}: long-term protocol, the rollouts of all test periods "
                 f"and seeds stepped together")
             t0 = time.perf_counter()
-            long_done = evaluate_long_seeds(cache, fn, cfg, todo, net, fresh, log)
+            long_done = evaluate_long_seeds(cache, fn, cfg, todo, net, fresh, log, record)
             log(f"[{name}] long-term protocol of {len(todo)} seed(s) done in "
                 f"{time.perf_counter() - t0:.0f} s")
         for seed in seeds:
@@ -505,7 +558,7 @@ def evaluate_methods(cache, methods: dict[str, RolloutFn], net, protocol: str = 
                 r.long = long_done[seed]
             elif protocol in ("long", "all"):
                 log(f"[{name}] seed {seed}: long-term protocol")
-                r.long = evaluate_long(cache, fn, cfg, seed, net, r, log)
+                r.long = evaluate_long(cache, fn, cfg, seed, net, r, log, record)
             log(f"[{name}] seed {seed} done in {time.perf_counter() - t0:.0f} s")
             if digest is not None:
                 store.save(name, seed, digest, r)

@@ -269,3 +269,59 @@ def test_long_term_queries_each_position_set_once(grid_cache, monkeypatch):
     for k in ("density", "speed"):
         np.testing.assert_array_equal(result.maps[k], result.rec_maps[k])
     assert np.nansum(result.rec_maps["density"]) > 0
+
+
+def _cv(net):
+    from lasil_pyg.sim.policies import ConstantVelocityPolicy
+    from lasil_pyg.sim.simulator import SimConfig, Simulator
+
+    def rollout(period, start, n, seed):
+        return Simulator(period, net, ConstantVelocityPolicy(), SimConfig(seed=seed)).run(start, n)
+
+    return rollout
+
+
+def test_record_side_is_computed_once_per_window_for_all_methods_and_seeds(grid_cache,
+                                                                           monkeypatch):
+    """The record's grid, edges and leader gaps of a test-period window are computed once per
+    evaluation and reused by every method and seed (same scores as recomputing them)."""
+    cache, net = grid_cache
+    n_periods = len(cache.period_ids("test"))
+    calls = []
+    nearest_edge = net.nearest_edge
+    monkeypatch.setattr(net, "nearest_edge", lambda p: (calls.append(len(p)), nearest_edge(p))[1])
+    cfg = ev.EvalConfig(n_scenes=1, n_rollouts=1, short_s=8.0, long_s=40.0, batched=False)
+    methods = {"log": _replay(net), "cv": _cv(net)}
+    shared, _ = ev.evaluate_methods(cache, methods, net, "long", [0, 1], cfg, log=None)
+    # 2 methods x 2 seeds simulations per period + the record once per period
+    assert len(calls) == (2 * 2 + 1) * n_periods
+    calls.clear()
+    monkeypatch.setattr(ev, "RECORD_CACHE_BUDGET_MB", 0.0)  # nothing kept: all recomputed
+    alone, _ = ev.evaluate_methods(cache, methods, net, "long", [0, 1], cfg, log=None)
+    assert len(calls) == 2 * 2 * 2 * n_periods
+    assert json.dumps(shared, sort_keys=True) == json.dumps(alone, sort_keys=True)
+    assert shared["log"]["long"]["density_rmse"] == [0.0, 0.0]
+    assert shared["cv"]["long"]["density_rmse"][0] > 0
+
+
+def test_record_side_entries_are_exact_and_read_only(grid_cache):
+    cache, net = grid_cache
+    pid = cache.period_ids("test")[0]
+    period = cache.period(pid)
+    steps, agents = np.arange(0, 30), np.arange(period.n_vehicles)
+    vtype = np.asarray(period.vtype)
+    record = ev.RecordSide()
+    rec, edges, gaps = record.get(pid, period, steps, agents, net.nearest_edge, vtype, True)
+    again = record.get(pid, period, steps, agents, net.nearest_edge, vtype, True)
+    assert record.hits == 1 and all(a is b for a, b in zip(again, (rec, edges, gaps)))
+    with pytest.raises(ValueError, match="read-only"):
+        rec[0, 0, 0] = 1.0
+    # another window's agents (same period, steps and count): recomputed, not reused
+    other = record.get(pid, period, steps, agents[::-1], net.nearest_edge, vtype[::-1], True)
+    assert record.hits == 1
+    np.testing.assert_array_equal(other[0], rec[:, ::-1])
+    # a budget too small for the window: computed each time, never kept
+    small = ev.RecordSide(budget_mb=0.0)
+    small.get(pid, period, steps, agents, net.nearest_edge, vtype, False)
+    assert small.used == 0 and small.get(pid, period, steps, agents, net.nearest_edge,
+                                         vtype, False)[2] is None and small.hits == 0
