@@ -30,7 +30,7 @@ cd REPO
     BENCH/demo/cache/town BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt BENCH/bench_eval_out new.json
 cmp old.json new.json
 # 8. evaluation speed after each metric rewrite (eval_stop8b.log at ad254de, eval_stop8c.log at 43429f3,
-#    eval_stop8d.log at 1c00752)
+#    eval_stop8d.log at 1c00752, eval_stop8e.log at 63dfd1b)
 .venv/bin/python benchmarks/bench_eval.py --cache BENCH/demo/cache/town \
     --ckpt BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt --scenes 4 --rollouts 20 \
     --long-seconds 800 --long-seeds 3 --out BENCH/bench_eval_out
