@@ -453,7 +453,8 @@ def evaluate_long_seeds(cache, rollout: RolloutFn, cfg: EvalConfig, seeds: list[
     in batches of at most :data:`LONG_REPLICA_BUDGET_MB` of recorded positions, each scored
     (and dropped) as its batch ends. Each rollout is the one a one-at-a-time run makes, up
     to floating-point summation order. ``results[seed]`` receives the seed's runtime
-    samples, maps and figure samples; returns ``{seed: scores}``."""
+    samples, maps and figure samples; returns ``{seed: scores}``. ``record`` (default: a
+    new :class:`RecordSide`, shared by the seeds) may be shared with other methods too."""
     log = log or (lambda *_: None)
     seeds = [int(x) for x in seeds]
     record = record if record is not None else RecordSide()

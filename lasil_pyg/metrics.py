@@ -308,6 +308,19 @@ def _point_pairs(xy: np.ndarray, t: np.ndarray, radius: float, k: int | None = N
     return pairs[:, 0], pairs[:, 1]
 
 
+def _agent_ordered_pairs(xy: np.ndarray, t: np.ndarray, a: np.ndarray, radius: float,
+                         k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_point_pairs` of the points ``(t, a)`` (agent ``a [n]`` at step ``t [n]``,
+    positions ``xy [n, 2]``), each pair as ``(lo, hi)`` with agent ``a[lo] < a[hi]``: the
+    order in which the metrics meet candidates (it breaks exact ties). Empty for < 2 points."""
+    if len(t) < 2:
+        e = np.zeros(0, dtype=np.int64)
+        return e, e
+    p, q = _point_pairs(xy, t, radius, k)
+    low = a[p] < a[q]
+    return np.where(low, p, q), np.where(low, q, p)
+
+
 def leaders(pos: np.ndarray, vtype: np.ndarray | None = None, max_gap: float = 80.0,
             lateral_tol: float = 1.0, n_candidates: int = 16) -> tuple[np.ndarray, np.ndarray]:
     """Leader of every agent-step and the bumper-to-bumper gap (m) to it.
@@ -333,11 +346,9 @@ def leaders(pos: np.ndarray, vtype: np.ndarray | None = None, max_gap: float = 8
     # gathers and column arithmetic on the compact [n] point arrays: 2-D fancy indexing into
     # [T, A, 2] and sums over a length-2 axis cost several times more (same values)
     xy, hd = pos[t, a], headings(pos)[t, a]
-    p, q = _point_pairs(xy, t, max_gap + 2 * max(VEHICLE_LENGTH_M), k=n_candidates)
-    # both directions of every pair: follower, candidate leader; the lower agent index is the
-    # follower in the first half (the candidates' order, which breaks exact gap ties)
-    low = a[p] < a[q]
-    lo, hi = np.where(low, p, q), np.where(low, q, p)
+    lo, hi = _agent_ordered_pairs(xy, t, a, max_gap + 2 * max(VEHICLE_LENGTH_M),
+                                  k=n_candidates)
+    # both directions of every pair: follower, candidate leader (lower agent first)
     fp, lp = np.concatenate([lo, hi]), np.concatenate([hi, lo])
     f, l = a[fp], a[lp]
     hf0, hf1 = hd[fp, 0], hd[fp, 1]
@@ -467,14 +478,10 @@ def collision_rate(pos: np.ndarray, vtype: np.ndarray | None = None) -> dict[str
     hit = np.zeros((T, A), dtype=bool)
     n_pairs = 0
     t, a = np.nonzero(m)  # the agent-steps with a position and a heading ("points")
-    p = q = np.zeros(0, dtype=np.int64)
-    if len(t) >= 2:
-        # gathers from the compact point arrays (as in :func:`leaders`; same values)
-        xy, hd = pos[t, a], h[t, a]
-        p, q = _point_pairs(xy, t, 2 * float(np.hypot(hl, hw).max()))
+    # gathers from the compact point arrays (as in :func:`leaders`; same values)
+    xy, hd = pos[t, a], h[t, a]
+    p, q = _agent_ordered_pairs(xy, t, a, 2 * float(np.hypot(hl, hw).max()) if A else 1.0)
     if len(p):
-        low = a[p] < a[q]  # the lower agent index first, as (t, i < j) pairs
-        p, q = np.where(low, p, q), np.where(low, q, p)
         ti, ii, jj = t[p], a[p], a[q]
         hi, hj = hd[p], hd[q]
         ci = _box_corners(xy[p], hi, hl[ii], hw[ii])  # [n, 4, 2]
