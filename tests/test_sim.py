@@ -409,3 +409,59 @@ def test_reset_step_drive_the_simulator_like_run(toy):
     pos = hold.rollout().pos
     np.testing.assert_allclose(pos[1][s0.slots.numpy()], cur.numpy(), atol=1e-3)
     assert s1.step == 31
+
+
+def _bits(t: torch.Tensor) -> np.ndarray:
+    return t.contiguous().view(torch.int32).numpy()
+
+
+@pytest.mark.parametrize("case", ["one", "replicas", "periods"])
+def test_light_table_lookup_is_the_per_step_light_state_bit_for_bit(toy_mod, case):
+    """The run's precomputed light states (Simulator._light_table) read back exactly what the
+    per-step light_state call computes, sign of zero included, for every step of the run,
+    edges with and without a light, unknown edges (-1, >= E), one episode, replicas and
+    episodes of two periods with their own schedules, clocks and negative green starts."""
+    from dataclasses import replace
+
+    period, road = toy_mod
+    gen = np.random.default_rng(7)
+    n_e = len(period.lights.cycle)
+    cycle = np.where(gen.random(n_e) < 0.5, gen.choice([45.0, 90.0], n_e), 0.0)
+    lights = replace(period.lights, cycle=cycle, green_start=gen.uniform(-60, 60, n_e),
+                     green_duration=gen.uniform(0, 40, n_e))  # unlit edges keep a duration
+    period = replace(period, lights=lights)
+    other = replace(period, period_id="other", lights=replace(
+        lights, green_start=lights.green_start + 17.3, cycle=np.roll(cycle, 3)))
+    sim = Simulator(period, road, ConstantVelocityPolicy())
+    episodes = {"one": [Episode(period, 20, 40)],
+                "replicas": [Episode(period, 20, 40, 0), Episode(period, 20, 40, 1)],
+                "periods": [Episode(period, 20, 40), Episode(other, 33, 25),
+                            Episode(period, 7, 31)]}[case]
+    sim.reset_episodes(episodes)
+    assert sim._light_lookup is not None
+    idx = torch.arange(len(sim.agents))
+    for k in range(0, 41):
+        edge = torch.as_tensor(gen.integers(-3, n_e + 3, len(idx)))
+        got = sim._light_of(idx, edge, 20 + k)
+        lookup, sim._light_lookup = sim._light_lookup, None
+        want = sim._light_of(idx, edge, 20 + k)
+        sim._light_lookup = lookup
+        np.testing.assert_array_equal(_bits(got), _bits(want))
+    # a schedule the exactness argument does not cover gets no table (per-step calls)
+    bad = replace(period, lights=replace(lights, green_duration=-lights.green_duration - 1))
+    sim = Simulator(bad, road, ConstantVelocityPolicy())
+    sim.reset(20, 5)
+    assert sim._light_lookup is None
+
+
+def test_light_table_respects_its_budget(toy_mod, monkeypatch):
+    from lasil_pyg.sim import simulator as sim_mod
+
+    period, road = toy_mod
+    monkeypatch.setattr(sim_mod, "LIGHT_TABLE_BUDGET_MB", 0.0)
+    a = Simulator(period, road, NoisyCV()).run(10, 30)
+    assert Simulator(period, road, NoisyCV())._light_table([Episode(period, 10, 30)], 31) is None
+    monkeypatch.undo()
+    b = Simulator(period, road, NoisyCV()).run(10, 30)
+    np.testing.assert_array_equal(a.pos, b.pos)
+    np.testing.assert_array_equal(a.active, b.active)

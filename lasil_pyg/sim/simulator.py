@@ -65,6 +65,9 @@ from lasil_pyg.sim.policies import Observation, Policy
 from lasil_pyg.sim.postprocess import PlanPostprocessor
 from lasil_pyg.sim_config import SimConfig
 
+LIGHT_TABLE_BUDGET_MB = 64.0
+"""Upper bound on a run's precomputed light states (:meth:`Simulator._light_table`); a
+longer run or a larger network computes them step by step instead."""
 REASONS = ("not_removed", "goal", "end_of_route", "end_of_log")
 """Removal reason codes: ``Rollout.removal_code`` indexes this tuple."""
 STAGES = ("scene", "neighbours", "policy", "projection", "lqr", "bookkeeping")
@@ -348,6 +351,7 @@ class Simulator:
         ``i`` in replica ``r``); the route arrays are stored once per distinct window
         (period, start, length) and addressed through ``self._row`` (slot -> route row)."""
         dev = self.device
+        self._light_lookup = None  # the run's light table: reset_episodes builds it
         windows: dict[tuple, dict] = {}
         parts, route_parts, n_rows = [], [], 0
         for ep in episodes:
@@ -512,6 +516,7 @@ class Simulator:
         n_max = max(int(ep.n_steps) for ep in episodes)
         T = n_max + 1
         self._start, self._n_steps, self._k = int(episodes[0].start_step), n_max, 0
+        self._light_lookup = self._light_table(episodes, T)
         self._ep_start = [int(ep.start_step) for ep in episodes]
         self._ep_n = [int(ep.n_steps) for ep in episodes]
         self._ending: dict[int, list[int]] = {}
@@ -755,9 +760,73 @@ class Simulator:
                         info={"active": int(idx.numel()), "entered": n_enter,
                               "exited": int(exited.sum())})
 
+    def _light_table(self, episodes: list[Episode], n_steps: int
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, int] | None:
+        """The light state of every signalised edge at every step of the run, computed once.
+
+        One block per distinct episode clock and schedule (period, start step): block ``g``
+        row ``k * (L + 1) + j`` is :func:`~lasil_pyg.scene.gathers.light_state` of the
+        ``j``-th of the ``L`` edges with a light in some episode's schedule at step
+        ``start + k`` (row ``L``: every other edge, "no light", which ``light_state`` gives
+        as ``(LIGHT_NONE, 0, 0, 0)`` for any edge without a light when the cycles and green
+        durations are >= 0 and finite: checked here, else no table). The same function of
+        the same float64 inputs, elementwise, so a lookup equals the per-step call bit for
+        bit (tested), for ~6 ops per step instead of ~25.
+
+        Returns ``(table [rows, 4] float32, edge -> j [E + 1] long (index E: edges outside
+        [0, E)), slot block offsets [V] long or None for one block, L + 1)``, or None above
+        :data:`LIGHT_TABLE_BUDGET_MB` (the per-step call runs then)."""
+        dev, dt = self.device, float(self.period.dt)
+        groups: dict[tuple, int] = {}
+        for ep in episodes:
+            groups.setdefault((id(ep.period), int(ep.start_step)), len(groups))
+        periods = {id(ep.period): ep.period for ep in episodes}
+        schedules = {pid: LightArrays.of(q.lights, dev) for pid, q in periods.items()}
+        n_edges = len(next(iter(schedules.values())).table)
+        for q in schedules.values():  # cycles and green durations >= 0 (see above), finite
+            if not bool(q.table.isfinite().all() & (q.table[:, 0::2] >= 0).all()):
+                return None
+        lit = torch.zeros(n_edges, dtype=torch.bool, device=dev)
+        for sched in schedules.values():
+            lit |= sched.table[:, 0] > 0
+        lit_edges = torch.nonzero(lit).squeeze(1)
+        width = len(lit_edges) + 1
+        rows = n_steps * width
+        if len(groups) * rows * 16 > LIGHT_TABLE_BUDGET_MB * 2**20:
+            return None
+        slot = torch.full((n_edges + 1,), width - 1, dtype=torch.long, device=dev)
+        slot[lit_edges] = torch.arange(width - 1, device=dev)
+        edge = torch.cat([lit_edges, lit_edges.new_tensor([-1])])  # -1: "no light"
+        table = torch.empty(len(groups) * rows, 4, device=dev)
+        chunk = max(1, (1 << 18) // width)  # steps per call: bounded temporaries
+        for (pid, start), g in groups.items():
+            for k0 in range(0, n_steps, chunk):
+                k1 = min(n_steps, k0 + chunk)
+                k = torch.arange(k0, k1, device=dev).repeat_interleave(width)
+                t = (k + start).to(torch.float64) * dt  # as the per-step call's step * dt
+                lo = g * rows + k0 * width
+                table[lo:lo + len(k)] = schedules[pid].state(edge.repeat(k1 - k0), t)
+        base = None
+        if len(groups) > 1:
+            g = torch.tensor([groups[(id(ep.period), int(ep.start_step))] for ep in episodes])
+            sizes = torch.tensor([hi - lo for lo, hi in self._ep_slots])
+            base = (torch.repeat_interleave(g, sizes) * rows).to(dev)
+        return table, slot, base, width
+
     def _light_of(self, idx: torch.Tensor, edge: torch.Tensor, s: int) -> torch.Tensor:
         """[N, 4] light state of slots ``idx`` on ``edge`` at the first episode's step ``s``,
-        each by its own episode's clock and period schedule."""
+        each by its own episode's clock and period schedule (from the run's table where
+        there is one, :meth:`_light_table`)."""
+        lookup = getattr(self, "_light_lookup", None)  # built by reset, dropped by _setup
+        k = s - self._start if lookup is not None else -1
+        if lookup is not None and 0 <= k < self._n_steps + 1:
+            table, slot, base, width = lookup
+            n_edges = len(slot) - 1
+            known = (edge >= 0) & (edge < n_edges)
+            row = slot.index_select(0, torch.where(known, edge, n_edges)).add_(k * width)
+            if base is not None:
+                row.add_(base.index_select(0, idx))
+            return table.index_select(0, row)
         dt = self.period.dt
         if self._slot_start is None:
             t = s * dt
