@@ -375,13 +375,15 @@ class _LongTermScores:
                                                    vtype, cfg.extended)
         near = M.nearest_edges(sim, edge_fn)
         edges_sim = M.on_road_edges(*near)
-        gaps = (M.leader_gaps(sim, vtype), gaps_rec) if cfg.extended else None
+        # the simulation's headings once, for its leader search and its collision proxy
+        heading = M.headings(sim) if cfg.extended else None
+        gaps = (M.leader_gaps(sim, vtype, heading=heading), gaps_rec) if cfg.extended else None
         s = M.long_term_scores(sim, rec, net, edge_fn, lane_len, self.area, vtype=vtype,
                                destination=np.asarray(period.destination)[agents],
                                eligible=last <= start + n, extended=cfg.extended,
                                sim_nearest=near, rec_edges=edges_rec,
                                sim_gaps=None if gaps is None else gaps[0],
-                               rec_gaps=None if gaps is None else gaps[1])
+                               rec_gaps=None if gaps is None else gaps[1], sim_heading=heading)
         counters = getattr(ro, "counters", {}) or {}
         s["nan_guard"] = float(counters.get("nan_guard", 0))
         # vehicles of the record that never appear in the simulation (SUMO insertion failures)

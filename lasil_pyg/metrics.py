@@ -322,7 +322,8 @@ def _agent_ordered_pairs(xy: np.ndarray, t: np.ndarray, a: np.ndarray, radius: f
 
 
 def leaders(pos: np.ndarray, vtype: np.ndarray | None = None, max_gap: float = 80.0,
-            lateral_tol: float = 1.0, n_candidates: int = 16) -> tuple[np.ndarray, np.ndarray]:
+            lateral_tol: float = 1.0, n_candidates: int = 16,
+            heading: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Leader of every agent-step and the bumper-to-bumper gap (m) to it.
 
     The leader of ``i`` is the nearest present agent ``j`` ahead along ``i``'s heading
@@ -330,7 +331,8 @@ def leaders(pos: np.ndarray, vtype: np.ndarray | None = None, max_gap: float = 8
     half widths plus ``lateral_tol`` and whose heading is within 45° of ``i``'s, with a gap
     below ``max_gap``. The gap is the longitudinal offset minus the two half lengths
     (``features.VEHICLE_LENGTH_M``; cars when ``vtype [A]`` is not given). Candidates are
-    each agent's ``n_candidates`` nearest others at the same step.
+    each agent's ``n_candidates`` nearest others at the same step. ``heading`` [T, A, 2]:
+    :func:`headings` of ``pos`` when the caller has it already (not recomputed).
 
     Returns ``(gap [T, A] float, NaN without leader; leader [T, A] int, -1 without)``.
     """
@@ -345,7 +347,7 @@ def leaders(pos: np.ndarray, vtype: np.ndarray | None = None, max_gap: float = 8
         return out_gap, out_lead
     # gathers and column arithmetic on the compact [n] point arrays: 2-D fancy indexing into
     # [T, A, 2] and sums over a length-2 axis cost several times more (same values)
-    xy, hd = pos[t, a], headings(pos)[t, a]
+    xy, hd = pos[t, a], (headings(pos) if heading is None else heading)[t, a]
     lo, hi = _agent_ordered_pairs(xy, t, a, max_gap + 2 * max(VEHICLE_LENGTH_M),
                                   k=n_candidates)
     # both directions of every pair: follower, candidate leader (lower agent first)
@@ -372,9 +374,9 @@ def leaders(pos: np.ndarray, vtype: np.ndarray | None = None, max_gap: float = 8
 
 
 def leader_gaps(pos: np.ndarray, vtype: np.ndarray | None = None, max_gap: float = 80.0,
-                lateral_tol: float = 1.0) -> np.ndarray:
+                lateral_tol: float = 1.0, heading: np.ndarray | None = None) -> np.ndarray:
     """[T, A] bumper-to-bumper gap (m) to the leader (see :func:`leaders`); NaN without."""
-    return leaders(pos, vtype, max_gap, lateral_tol)[0]
+    return leaders(pos, vtype, max_gap, lateral_tol, heading=heading)[0]
 
 
 DEFAULT_BINS: dict[str, np.ndarray] = {
@@ -457,13 +459,15 @@ def _min4(v: np.ndarray) -> np.ndarray:
     return np.minimum(np.minimum(v[..., 0], v[..., 1]), np.minimum(v[..., 2], v[..., 3]))
 
 
-def collision_rate(pos: np.ndarray, vtype: np.ndarray | None = None) -> dict[str, float]:
+def collision_rate(pos: np.ndarray, vtype: np.ndarray | None = None,
+                   heading: np.ndarray | None = None) -> dict[str, float]:
     """Collision proxy: overlap of oriented vehicle boxes, evaluated independently per step.
 
     Boxes use ``features.VEHICLE_LENGTH_M / VEHICLE_WIDTH_M`` of ``vtype [A]`` (cars when not
     given), centred on the position, oriented along :func:`headings`. Two boxes collide when no
     separating axis exists among their 4 edge normals (SAT). Not sticky: an agent counts at the
-    steps it overlaps another only.
+    steps it overlaps another only. ``heading`` [T, A, 2]: :func:`headings` of ``pos`` when
+    the caller has it already.
 
     Returns ``rate`` (share of present agent-steps that overlap some other box),
     ``pairs_per_step`` (mean number of overlapping pairs per step with anyone present) and
@@ -473,7 +477,7 @@ def collision_rate(pos: np.ndarray, vtype: np.ndarray | None = None) -> dict[str
     vt = np.zeros(A, dtype=np.int64) if vtype is None else np.asarray(vtype, dtype=np.int64)
     hl = np.asarray(VEHICLE_LENGTH_M)[vt] / 2
     hw = np.asarray(VEHICLE_WIDTH_M)[vt] / 2
-    h = headings(pos)
+    h = headings(pos) if heading is None else heading
     m = present(pos) & present(h)
     hit = np.zeros((T, A), dtype=bool)
     n_pairs = 0
@@ -631,7 +635,8 @@ def long_term_scores(sim: np.ndarray, rec: np.ndarray, surface, edge_fn,
                      extended: bool = True,
                      sim_nearest: tuple[np.ndarray, np.ndarray] | None = None,
                      rec_edges: np.ndarray | None = None, sim_gaps: np.ndarray | None = None,
-                     rec_gaps: np.ndarray | None = None) -> dict[str, float]:
+                     rec_gaps: np.ndarray | None = None,
+                     sim_heading: np.ndarray | None = None) -> dict[str, float]:
     """Long-term metrics of one rollout ``sim [T, A, 2]`` against the record ``rec [T, A, 2]``.
 
     Paper metrics: ``density_rmse`` (veh/km), ``speed_rmse`` (m/s; speeds from
@@ -648,7 +653,9 @@ def long_term_scores(sim: np.ndarray, rec: np.ndarray, surface, edge_fn,
     passes ``sim_nearest`` (:func:`nearest_edges` of ``sim``) and ``rec_edges``
     (:func:`assign_edges` of ``rec`` with :data:`ON_EDGE_TOLERANCE_M`) instead of having
     them computed twice; ``edge_fn`` is then not called. Likewise ``sim_gaps`` /
-    ``rec_gaps`` (:func:`leader_gaps` of ``sim`` / ``rec`` with ``vtype``).
+    ``rec_gaps`` (:func:`leader_gaps` of ``sim`` / ``rec`` with ``vtype``) and
+    ``sim_heading`` (:func:`headings` of ``sim``, shared by the leader search and the
+    collision proxy).
     """
     E = len(lane_length_m)
     area = np.ones(E, dtype=bool) if area is None else np.asarray(area, dtype=bool)
@@ -671,7 +678,9 @@ def long_term_scores(sim: np.ndarray, rec: np.ndarray, surface, edge_fn,
     if not extended:
         return out
     ks, kr = kinematics(sim, dt), kinematics(rec, dt)
-    ks["gap"] = leader_gaps(sim, vtype) if sim_gaps is None else sim_gaps
+    if sim_heading is None:
+        sim_heading = headings(sim)  # one for the leader search and the collision proxy
+    ks["gap"] = leader_gaps(sim, vtype, heading=sim_heading) if sim_gaps is None else sim_gaps
     kr["gap"] = leader_gaps(rec, vtype) if rec_gaps is None else rec_gaps
     for name, bins in DEFAULT_BINS.items():
         a, b = ks[name], kr[name]
@@ -679,6 +688,6 @@ def long_term_scores(sim: np.ndarray, rec: np.ndarray, surface, edge_fn,
         out[f"w1_{name}"], out[f"jsd_{name}"] = dd["w1"], dd["jsd"]
     if destination is not None:
         out["reached"] = destination_reached_share(sim, destination, eligible)
-    out["collision"] = collision_rate(sim, vtype)["rate"]
+    out["collision"] = collision_rate(sim, vtype, heading=sim_heading)["rate"]
     out["stuck"] = float(stuck_vehicles(sim, dt))
     return out

@@ -239,9 +239,9 @@ def test_long_term_rollouts_step_together_and_score_as_one_at_a_time(tmp_path, m
 
 
 def test_long_term_queries_each_position_set_once(grid_cache, monkeypatch):
-    """The long-term protocol asks for the nearest edges and the leader gaps of the
-    simulation and of the record once per test period (scores, maps and samples share them);
-    a replay's maps and samples equal the record's."""
+    """The long-term protocol asks for the nearest edges, the leader gaps and the headings of
+    the simulation and of the record once per test period (scores, maps, samples, leader
+    search and collision proxy share them); a replay's maps and samples equal the record's."""
     cache, net = grid_cache
     calls = []
     nearest_edge = net.nearest_edge
@@ -259,11 +259,18 @@ def test_long_term_queries_each_position_set_once(grid_cache, monkeypatch):
         return leader_gaps(*a, **k)
 
     monkeypatch.setattr(ev.M, "leader_gaps", counted_gaps)
+    heading_calls = []
+    headings = ev.M.headings
+    monkeypatch.setattr(ev.M, "headings", lambda *a, **k: (heading_calls.append(1),
+                                                           headings(*a, **k))[1])
     cfg = ev.EvalConfig(n_scenes=1, n_rollouts=1, short_s=8.0, long_s=40.0)
     result = ev.MethodResult()
     scores = ev.evaluate_long(cache, _replay(net), cfg, 0, net, result, log=None)
     assert len(calls) == 2 * len(cache.period_ids("test"))
     assert len(gap_calls) == 2 * len(cache.period_ids("test"))
+    # the simulation's headings once for its leader search and collision proxy, the record's
+    # once for its leader search
+    assert len(heading_calls) == 2 * len(cache.period_ids("test"))
     np.testing.assert_array_equal(result.samples["gap"], result.samples["rec_gap"])
     assert scores["density_rmse"] == 0.0
     for k in ("density", "speed"):
