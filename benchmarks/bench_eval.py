@@ -23,6 +23,10 @@ episodes of one simulator; SUMO one rollout at a time), and the learned method o
 at a time too (``--no-batched``). The long-term lines also print the mean number of
 vehicles at once of each method and of the recording in the same windows: a method that keeps
 its vehicles in the network longer simulates (and scores) more agent-steps.
+
+``--repeats R`` runs every protocol's methods R times, in turn (SUMO, learned, ..., SUMO,
+learned, ...), and prints each round's ratios and then their median and range: on a shared
+machine one round's ratio moves by 10-20% with the load.
 """
 
 from __future__ import annotations
@@ -48,7 +52,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="also time the long-term protocol with rollouts this long (0: no)")
     ap.add_argument("--long-seeds", type=int, default=1,
                     help="evaluation seeds of the long-term timing (seeds 0 .. K-1)")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="rounds of every protocol's methods, in turn (median and range)")
     a = ap.parse_args(argv)
+    if a.repeats < 1:
+        ap.error(f"--repeats must be >= 1, got {a.repeats}")
     import os
 
     import torch
@@ -70,37 +78,52 @@ def main(argv: list[str] | None = None) -> int:
             ("learned, separate sims", separate, cfg)]
     if not a.skip_one_at_a_time:
         runs.append(("learned, one at a time", learned, replace(cfg, batched=False)))
-    times = {}
     print(f"load average before: {os.getloadavg()[0]:.2f}", flush=True)
-    for name, fn, c in runs:
-        t0, c0 = time.perf_counter(), time.process_time()
-        ev.evaluate_short(cache, fn, c, a.seed, net, log=None)
-        times[name] = (time.perf_counter() - t0, time.process_time() - c0)
-        print(f"{name:>24}: {times[name][0]:7.1f} s wall, {times[name][1]:7.1f} s CPU "
-              f"({a.scenes} scenes x {a.rollouts} rollouts of {cfg.short_s:g} s; load "
-              f"{os.getloadavg()[0]:.2f})", flush=True)
-    _ratios(times, "SUMO")
+    rounds = []
+    for r in range(a.repeats):
+        times = {}
+        for name, fn, c in runs:
+            t0, c0 = time.perf_counter(), time.process_time()
+            ev.evaluate_short(cache, fn, c, a.seed, net, log=None)
+            times[name] = (time.perf_counter() - t0, time.process_time() - c0)
+            print(f"{name:>24}: {times[name][0]:7.1f} s wall, {times[name][1]:7.1f} s CPU "
+                  f"({a.scenes} scenes x {a.rollouts} rollouts of {cfg.short_s:g} s; load "
+                  f"{os.getloadavg()[0]:.2f}){_round(r, a.repeats)}", flush=True)
+        _ratios(times, "SUMO")
+        rounds.append(times)
+    _summary(rounds, "SUMO", "short term")
     if a.long_seconds > 0:
         lcfg = replace(cfg, long_s=float(a.long_seconds))
         for k in sorted({1, a.long_seeds}):
-            long_times = {}
             seeds = list(range(a.seed, a.seed + k))
             long_runs = [("SUMO, long term", sumo, lcfg), ("learned, long term", learned, lcfg),
                          ("learned, long, one at a time", learned, replace(lcfg, batched=False))]
-            for name, fn, c in long_runs:
-                t0, c0 = time.perf_counter(), time.process_time()
-                _, details = ev.evaluate_methods(cache, {name: fn}, net, "long", seeds, c,
-                                                 log=None)
-                long_times[name] = (time.perf_counter() - t0, time.process_time() - c0)
-                at_once = np.mean([agents for r in details[name] for agents, _ in r.runtime])
-                print(f"{name:>24}: {long_times[name][0]:7.1f} s wall, "
-                      f"{long_times[name][1]:7.1f} s CPU ({k} seed(s) x one "
-                      f"{a.long_seconds:g} s rollout per test period, {at_once:.0f} vehicles "
-                      f"at once; load {os.getloadavg()[0]:.2f})", flush=True)
-            print(f"recorded: {_recorded_at_once(cache, lcfg):.0f} vehicles at once in the "
-                  f"same windows (the work differs where a method keeps vehicles longer)")
-            _ratios(long_times, "SUMO, long term")
+            rounds = []
+            for r in range(a.repeats):
+                long_times = {}
+                for name, fn, c in long_runs:
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    _, details = ev.evaluate_methods(cache, {name: fn}, net, "long", seeds, c,
+                                                     log=None)
+                    long_times[name] = (time.perf_counter() - t0, time.process_time() - c0)
+                    at_once = np.mean([agents for x in details[name] for agents, _ in x.runtime])
+                    print(f"{name:>24}: {long_times[name][0]:7.1f} s wall, "
+                          f"{long_times[name][1]:7.1f} s CPU ({k} seed(s) x one "
+                          f"{a.long_seconds:g} s rollout per test period, {at_once:.0f} "
+                          f"vehicles at once; load {os.getloadavg()[0]:.2f})"
+                          f"{_round(r, a.repeats)}", flush=True)
+                if r == 0:
+                    print(f"recorded: {_recorded_at_once(cache, lcfg):.0f} vehicles at once in "
+                          f"the same windows (the work differs where a method keeps vehicles "
+                          f"longer)")
+                _ratios(long_times, "SUMO, long term")
+                rounds.append(long_times)
+            _summary(rounds, "SUMO, long term", f"long term, {k} seed(s)")
     return 0
+
+
+def _round(r: int, repeats: int) -> str:
+    return f" [round {r + 1}/{repeats}]" if repeats > 1 else ""
 
 
 def _ratios(times: dict, base: str) -> None:
@@ -108,6 +131,18 @@ def _ratios(times: dict, base: str) -> None:
     for name, (tw, tc) in times.items():
         if name != base:
             print(f"{name} / {base}: {tw / w:.2f}x the wall time, {tc / c:.2f}x the CPU time")
+
+
+def _summary(rounds: list[dict], base: str, label: str) -> None:
+    """Median and range over the rounds of each method's wall-time ratio to ``base``."""
+    if len(rounds) < 2:
+        return
+    for name in rounds[0]:
+        if name == base:
+            continue
+        q = [t[name][0] / t[base][0] for t in rounds]
+        print(f"{label}, {name} / {base} over {len(q)} rounds: median {np.median(q):.2f}x "
+              f"(range {min(q):.2f}-{max(q):.2f}x) the wall time")
 
 
 def _recorded_at_once(cache, cfg) -> float:
