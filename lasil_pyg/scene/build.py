@@ -13,6 +13,8 @@ empty tensors; models return empty outputs for them.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -22,7 +24,15 @@ from lasil_pyg.constants import VEHICLE_TYPES
 from lasil_pyg.scene import graph as _graph
 from lasil_pyg.scene.frames import _headings, _plain, frame_to_world
 from lasil_pyg.scene.gathers import as_tensor, light_block, period_tensors, waypoint_stride
-from lasil_pyg.scene.layout import FeatureLayout, SceneConfig
+from lasil_pyg.scene.layout import LIGHT_BLOCK, FeatureLayout, SceneConfig
+
+try:  # the optional compiled frame features (setup.py builds them where it can)
+    from lasil_pyg.scene import _frame_kernel as _KERNEL
+except ImportError:  # not built (no C compiler at install time): the torch ops
+    _KERNEL = None
+
+PURE_SCENE_ENV = "LASIL_PYG_PURE_SCENE"
+"""Set to ``1`` to make :func:`build_scene` use its torch ops, not the compiled kernel."""
 
 
 # ------------------------------------------------------------------------- building
@@ -171,6 +181,12 @@ def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypo
         bad = torch.nonzero(~pmask[:, -1]).flatten()[:5].tolist()
         raise ValueError(f"build_scene: past_mask[:, -1] is False for agents {bad} (rows); "
                          "the current position must be observed")
+    inputs = (past_w, pmask, fut_w, fmask, wp_w, wp_width, dest_w, light, vt)
+    if n and frame_kernel_applies(cfg.layout, *inputs):
+        fut_all = fut_w is not None and bool(fmask.all())
+        data = _build_compiled(*inputs, past_all, fut_all, cfg, agent_t, generator, batch)
+        if data is not None:
+            return data  # else a non-finite input: the torch ops below name it
     # x / y planes of past (masked junk ignored), future (zero where masked), waypoints,
     # destination: one float64 buffer, every frame transform in one pass over it
     world = _planar([past_w, F if fut_w is None else fut_w, wp_w, dest_w.unsqueeze(1)], n,
@@ -210,6 +226,84 @@ def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypo
     return Data(past=feats["past"], past_mask=pmask, ctx=feats["ctx"], future=feats["future"],
                 future_mask=fmask, origin=origin.float(), heading=heading.float(), agent=agent_t,
                 vtype=vt, edge_index=edge_index, edge_attr=feats["edge_attr"], num_nodes=n)
+
+
+def frame_kernel_applies(layout: FeatureLayout, past_w: Tensor, pmask: Tensor,
+                         fut_w: Tensor | None, fmask: Tensor, wp_w: Tensor, wp_width: Tensor,
+                         dest_w: Tensor, light: Tensor, vt: Tensor) -> bool:
+    """Whether :func:`build_scene` computes these inputs' frame features and context in the
+    compiled kernel (``lasil_pyg/scene/_frame_kernel.c``, bit-identical to its torch ops):
+    the kernel is built, :data:`PURE_SCENE_ENV` is not set (to anything but ``""`` or
+    ``"0"``), every input is a CPU tensor, the points (past, future, waypoints) are float32
+    or float64 of one dtype, no input needs gradients, and the layout's context is the
+    standard one (type one-hot of every vehicle type, waypoints, light block, destination)."""
+    if _KERNEL is None or os.environ.get(PURE_SCENE_ENV, "") not in ("", "0"):
+        return False
+    points = [past_w, wp_w] + ([] if fut_w is None else [fut_w])
+    tensors = points + [pmask, fmask, wp_width, dest_w, light, vt]
+    if any(t.device.type != "cpu" for t in tensors):
+        return False
+    if past_w.dtype not in (torch.float32, torch.float64) or any(
+            t.dtype != past_w.dtype for t in points):
+        return False
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+        return False
+    widths = layout.ctx_widths
+    return (list(widths) == ["type", "waypoints", "light", "destination"]
+            and widths["type"] == len(VEHICLE_TYPES) and widths["light"] == LIGHT_BLOCK
+            and widths["destination"] == 2 and widths["waypoints"] == 3 * layout.n_waypoints)
+
+
+def _numpy(t: Tensor | None) -> np.ndarray | None:
+    return None if t is None else t.contiguous().numpy()
+
+
+def _build_compiled(past_w: Tensor, pmask: Tensor, fut_w: Tensor | None, fmask: Tensor,
+                    wp_w: Tensor, wp_width: Tensor, dest_w: Tensor, light: Tensor, vt: Tensor,
+                    past_all: bool, fut_all: bool, cfg: SceneConfig, agent_t: Tensor,
+                    generator, batch: Tensor | None) -> Data | None:
+    """:func:`build_scene` from its checked inputs with the compiled frame features (same
+    values bit for bit: tested against the torch ops), or None when an input is not finite
+    (nothing drawn from ``generator`` then; the torch ops raise the error naming it)."""
+    f64 = torch.float64
+    n = past_w.shape[0]
+    P, F = cfg.n_past, cfg.n_future
+    arrays = [_numpy(past_w), None if past_all else _numpy(pmask), _numpy(fut_w),
+              None if fut_w is None or fut_all else _numpy(fmask), _numpy(wp_w),
+              _numpy(wp_width), _numpy(dest_w), _numpy(light)]
+    if not _KERNEL.finite(*arrays):
+        return None
+    origin = past_w[:, -1].to(f64)  # the current positions
+    if cfg.origin_noise_std > 0:
+        groups = generator if isinstance(generator, list) else [(generator, 0, n)]
+        noise = torch.cat([torch.randn(hi - lo, 2, generator=g, dtype=torch.float32)
+                           for g, lo, hi in groups])
+        origin = origin + cfg.origin_noise_std * noise.to(f64)
+
+    def past_planes() -> Tensor:  # the torch path's past, for degenerate headings (rare)
+        world = _planar([past_w, F if fut_w is None else fut_w, wp_w, dest_w.unsqueeze(1)], n,
+                        past_w.device)
+        past_p = world[:, :, :P]
+        if not past_all:
+            past_p.copy_(torch.where(pmask, past_p, past_p[:, :, -1:]))
+        return past_p.permute(1, 2, 0)
+
+    heading = _headings(origin, dest_w, past_planes, pmask)
+    edge_index = _graph.neighbour_graph(origin, cfg.radius, cfg.max_neighbors, cfg.self_loop,
+                                        batch=batch)
+    f32 = torch.float32
+    past = torch.empty(n, P, 2, dtype=f32)
+    fut = torch.empty(n, F, 2, dtype=f32)
+    ctx = torch.empty(n, cfg.layout.ctx_dim, dtype=f32)
+    fut_mode = 0 if fut_w is None else (1 if fut_all else 2)
+    _KERNEL.frames(*arrays, _numpy(vt), origin.contiguous().numpy(),
+                   heading.contiguous().numpy(), past.numpy(), fut.numpy(), ctx.numpy(),
+                   len(VEHICLE_TYPES), not past_all, fut_mode)
+    edge_attr = _graph.edge_features(origin, heading, edge_index, cfg.layout.edge_heading,
+                                     dtype=f32)
+    return Data(past=past, past_mask=pmask, ctx=ctx, future=fut, future_mask=fmask,
+                origin=origin.float(), heading=heading.float(), agent=agent_t, vtype=vt,
+                edge_index=edge_index, edge_attr=edge_attr, num_nodes=n)
 
 
 def scene_from_period(period, step: int, cfg: SceneConfig, generator: torch.Generator | None = None,

@@ -74,8 +74,9 @@ def _headings(origin: Tensor, dest: Tensor, past: Tensor, past_mask: Tensor) -> 
     """[N, 2] unit heading towards ``dest``; degenerate cases documented in the module.
 
     ``origin``, ``dest`` [N, 2], ``past`` [N, P, 2] (masked entries already replaced, any
-    strides), ``past_mask`` [N, P]. The displacement fallback is worked out only for the rows
-    that need it (destination within 1 m: rare), each row on its own as before.
+    strides; or a function returning it, called only when needed), ``past_mask`` [N, P].
+    The displacement fallback is worked out only for the rows that need it (destination
+    within 1 m: rare), each row on its own as before.
     """
     d = dest - origin
     norm = d.norm(dim=-1, keepdim=True)
@@ -83,6 +84,7 @@ def _headings(origin: Tensor, dest: Tensor, past: Tensor, past_mask: Tensor) -> 
     deg = ~(norm[:, 0] > _DEGENERATE_DEST_M)  # NaN counts as degenerate, as in a where
     if bool(deg.any()):
         rows = torch.nonzero(deg).squeeze(1)
+        past = past() if callable(past) else past
         out[rows] = _displacement_heading(past[rows], past_mask[rows])
     return out
 

@@ -1,0 +1,377 @@
+/* Compiled frame features of a scene (optional; see lasil_pyg/scene/build.py).
+ *
+ * frames(past, pmask, fut, fmask, wp, width, dest, light, vtype, origin, heading,
+ *        out_past, out_fut, out_ctx, n_types, past_masked, fut_mode)
+ * computes what build_scene's torch ops compute from the world-frame inputs of N agents
+ * (the planes of _planar, the masked-past and masked-future rules, _frame_features without
+ * the edge features, the one-hot type and light_block), for C-contiguous buffers:
+ *
+ *   past [N, P, 2], fut [N, F, 2] (or None), wp [N, W, 2]: float32 or float64, one type;
+ *   pmask [N, P], fmask [N, F]: bool (or None where unused);
+ *   width [N, W], dest [N, 2], light [N, 4], origin [N, 2], heading [N, 2]: float64;
+ *   vtype [N]: int64 in [0, n_types);
+ *   out_past [N, P, 2], out_fut [N, F, 2], out_ctx [N, n_types + 3 W + 8]: float32, the
+ *   context's blocks in the layout's order (type, waypoints (x, y, width), light, dest).
+ *
+ * Per point p (as float64) of agent i with origin o and heading (c, s):
+ *
+ *   d = p - o; x = d.x * c + d.y * s; y = d.y * c - d.x * s,
+ *
+ * each operation rounded once in float64 (the torch ops: sub_, two products, add_ / sub_
+ * with alpha 1), then multiplied by the point's mask where the torch path multiplies
+ * (past_masked: past points, a masked one replaced by the current position first;
+ * fut_mode 0: no future, zeros times 0; 1: all observed, no product; 2: a masked future
+ * point set to 0 first, then times its mask), then rounded to float32. So the outputs are
+ * bit-identical to the torch path (signed zeros included): no FMA contraction
+ * (-ffp-contract=off, setup.py), no -ffast-math, FLT_EVAL_METHOD 0.
+ * The light code is round-half-even of light[i, 0] (nearbyint, as torch.round), truncated
+ * to an integer and clamped to [0, 2], as light_block does.
+ *
+ * finite(past, pmask, fut, fmask, wp, width, dest, light) -> bool: whether every value
+ * build_scene's finiteness test looks at is finite (past points after the masked-point
+ * replacement, futures after the masked-point zeroing, waypoints, widths, destinations,
+ * light states); the caller runs the torch path (which names the bad input) otherwise.
+ */
+
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <float.h>
+#include <math.h>
+#include <stdint.h>
+
+#if !defined(FLT_EVAL_METHOD) || FLT_EVAL_METHOD != 0
+#error "the frame kernel needs FLT_EVAL_METHOD 0 (the torch path is used without it)"
+#endif
+#ifdef __FAST_MATH__
+#error "the frame kernel must not be built with -ffast-math (bit-identity)"
+#endif
+#ifdef __clang__
+#pragma clang fp contract(off)
+#elif !defined(__GNUC__) /* GCC: -ffp-contract=off (setup.py) */
+#pragma STDC FP_CONTRACT OFF
+#endif
+
+#define LIGHT_CODES 3
+
+typedef struct {
+    Py_buffer v;
+    int held;
+} Buf;
+
+/* obj as a C-contiguous buffer of ndim dimensions and item size `item` (0: 4 or 8, a
+ * float); kind 'f' (float), 'b' (bool), 'q' (int64). None allowed where `optional`. */
+static int get(PyObject *obj, Buf *b, int ndim, Py_ssize_t item, char kind, int writable,
+               int optional, const char *name)
+{
+    b->held = 0;
+    if (obj == Py_None) {
+        if (optional)
+            return 0;
+        PyErr_Format(PyExc_ValueError, "frames: %s is required", name);
+        return -1;
+    }
+    int flags = PyBUF_FORMAT | PyBUF_C_CONTIGUOUS | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, &b->v, flags) < 0)
+        return -1;
+    b->held = 1;
+    const char *f = b->v.format;
+    if (f != NULL && (f[0] == '<' || f[0] == '=' || f[0] == '@'))
+        f++;
+    int ok = b->v.ndim == ndim && f != NULL && f[1] == '\0';
+    if (ok && kind == 'f')
+        ok = (f[0] == 'f' && b->v.itemsize == 4 && item != 8) ||
+             (f[0] == 'd' && b->v.itemsize == 8 && item != 4);
+    else if (ok && kind == 'b')
+        ok = f[0] == '?' && b->v.itemsize == 1;
+    else if (ok)
+        ok = (f[0] == 'q' || f[0] == 'l') && b->v.itemsize == 8;
+    if (!ok) {
+        PyErr_Format(PyExc_ValueError, "frames: %s must be a C-contiguous %s array of %d "
+                     "dimensions", name, kind == 'f' ? "float" : kind == 'b' ? "bool" : "int64",
+                     ndim);
+        return -1;
+    }
+    return 0;
+}
+
+static void release(Buf *b, int n)
+{
+    for (int i = 0; i < n; i++)
+        if (b[i].held)
+            PyBuffer_Release(&b[i].v);
+}
+
+/* element j of a float32 (is64 0) or float64 buffer, as float64 (exact) */
+static inline double ld(const void *p, Py_ssize_t j, int is64)
+{
+    return is64 ? ((const double *)p)[j] : (double)((const float *)p)[j];
+}
+
+/* the frame coordinates of (px, py) for origin (ox, oy), heading (c, s) */
+static inline void to_frame(double px, double py, double ox, double oy, double c, double s,
+                            double *x, double *y)
+{
+    double dx = px - ox, dy = py - oy;
+    double cx = dx * c, sy = dy * s; /* loc[0] = c dx, sw[1] = s dy */
+    double cy = dy * c, sx = dx * s; /* loc[1] = c dy, sw[0] = s dx */
+    *x = cx + sy;
+    *y = cy - sx;
+}
+
+static void frames_run(const void *past, const uint8_t *pm, const void *fut, const uint8_t *fm,
+                       const void *wp, const double *width, const double *dest,
+                       const double *light, const int64_t *vtype, const double *origin,
+                       const double *heading, float *op, float *of, float *oc, Py_ssize_t n,
+                       Py_ssize_t P, Py_ssize_t F, Py_ssize_t W, Py_ssize_t n_types, int is64,
+                       int past_masked, int fut_mode)
+{
+    const Py_ssize_t C = n_types + 3 * W + LIGHT_CODES + 3 + 2;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const double ox = origin[2 * i], oy = origin[2 * i + 1];
+        const double c = heading[2 * i], s = heading[2 * i + 1];
+        double x, y;
+        /* past: a masked point is the current position, then times the mask */
+        const Py_ssize_t cur = (i * P + P - 1) * 2;
+        for (Py_ssize_t k = 0; k < P; k++) {
+            Py_ssize_t j = (i * P + k) * 2;
+            int keep = !past_masked || pm[i * P + k];
+            Py_ssize_t at = keep ? j : cur;
+            to_frame(ld(past, at, is64), ld(past, at + 1, is64), ox, oy, c, s, &x, &y);
+            if (past_masked) {
+                double m = keep ? 1.0 : 0.0;
+                x = x * m;
+                y = y * m;
+            }
+            op[j] = (float)x;
+            op[j + 1] = (float)y;
+        }
+        /* future: 0: none (zeros, times 0); 1: all observed; 2: masked ones 0, times mask */
+        for (Py_ssize_t k = 0; k < F; k++) {
+            Py_ssize_t j = (i * F + k) * 2;
+            int obs = fut_mode == 1 || (fut_mode == 2 && fm[i * F + k]);
+            double px = obs ? ld(fut, j, is64) : 0.0, py = obs ? ld(fut, j + 1, is64) : 0.0;
+            to_frame(px, py, ox, oy, c, s, &x, &y);
+            if (fut_mode != 1) {
+                double m = obs ? 1.0 : 0.0;
+                x = x * m;
+                y = y * m;
+            }
+            of[j] = (float)x;
+            of[j + 1] = (float)y;
+        }
+        float *row = oc + i * C;
+        /* type one-hot */
+        for (Py_ssize_t t = 0; t < n_types; t++)
+            row[t] = t == vtype[i] ? 1.0f : 0.0f;
+        /* waypoints (x, y, width) */
+        float *w = row + n_types;
+        for (Py_ssize_t k = 0; k < W; k++) {
+            Py_ssize_t j = (i * W + k) * 2;
+            to_frame(ld(wp, j, is64), ld(wp, j + 1, is64), ox, oy, c, s, &x, &y);
+            w[3 * k] = (float)x;
+            w[3 * k + 1] = (float)y;
+            w[3 * k + 2] = (float)width[i * W + k];
+        }
+        /* light: one-hot code + the three times */
+        float *l = w + 3 * W;
+        double code_f = nearbyint(light[4 * i]);
+        /* torch's float -> int64 conversion of an out-of-range value gives INT64_MIN here */
+        int64_t code = (code_f >= -9.2233720368547758e18 && code_f < 9.2233720368547758e18)
+                           ? (int64_t)code_f : INT64_MIN;
+        code = code < 0 ? 0 : (code > LIGHT_CODES - 1 ? LIGHT_CODES - 1 : code);
+        for (int t = 0; t < LIGHT_CODES; t++)
+            l[t] = t == code ? 1.0f : 0.0f;
+        for (int t = 0; t < 3; t++)
+            l[LIGHT_CODES + t] = (float)light[4 * i + 1 + t];
+        /* destination */
+        float *d = l + LIGHT_CODES + 3;
+        to_frame(dest[2 * i], dest[2 * i + 1], ox, oy, c, s, &x, &y);
+        d[0] = (float)x;
+        d[1] = (float)y;
+    }
+}
+
+static int finite_run(const void *past, const uint8_t *pm, const void *fut, const uint8_t *fm,
+                      const void *wp, const double *width, const double *dest,
+                      const double *light, Py_ssize_t n, Py_ssize_t P, Py_ssize_t F,
+                      Py_ssize_t W, int is64)
+{
+    for (Py_ssize_t i = 0; i < n; i++) {
+        for (Py_ssize_t k = 0; k < P; k++) {
+            if (pm != NULL && !pm[i * P + k])
+                continue; /* replaced by the current position, itself tested */
+            Py_ssize_t j = (i * P + k) * 2;
+            if (!isfinite(ld(past, j, is64)) || !isfinite(ld(past, j + 1, is64)))
+                return 0;
+        }
+        if (fut != NULL)
+            for (Py_ssize_t k = 0; k < F; k++) {
+                if (fm != NULL && !fm[i * F + k])
+                    continue; /* zeroed */
+                Py_ssize_t j = (i * F + k) * 2;
+                if (!isfinite(ld(fut, j, is64)) || !isfinite(ld(fut, j + 1, is64)))
+                    return 0;
+            }
+        for (Py_ssize_t k = 0; k < 2 * W; k++)
+            if (!isfinite(ld(wp, i * 2 * W + k, is64)))
+                return 0;
+        for (Py_ssize_t k = 0; k < W; k++)
+            if (!isfinite(width[i * W + k]))
+                return 0;
+        if (!isfinite(dest[2 * i]) || !isfinite(dest[2 * i + 1]))
+            return 0;
+        for (int k = 0; k < 4; k++)
+            if (!isfinite(light[4 * i + k]))
+                return 0;
+    }
+    return 1;
+}
+
+/* the shared inputs: past, pmask, fut, fmask, wp, width, dest, light -> b[0..7]; sizes */
+static int inputs(PyObject **o, Buf *b, Py_ssize_t *n, Py_ssize_t *P, Py_ssize_t *F,
+                  Py_ssize_t *W, int *is64)
+{
+    for (int a = 0; a < 8; a++)
+        b[a].held = 0;
+    static const char *names[8] = {"past", "pmask", "fut", "fmask", "wp", "width", "dest",
+                                   "light"};
+    if (get(o[0], &b[0], 3, 0, 'f', 0, 0, names[0]) < 0)
+        return 0;
+    Py_ssize_t item = b[0].v.itemsize;
+    static const int ndim[8] = {3, 2, 3, 2, 3, 2, 2, 2};
+    static const char kind[8] = {'f', 'b', 'f', 'b', 'f', 'f', 'f', 'f'};
+    static const int optional[8] = {0, 1, 1, 1, 0, 0, 0, 0};
+    for (int a = 1; a < 8; a++) {
+        Py_ssize_t it = (a == 2 || a == 4) ? item : (kind[a] == 'f' ? 8 : 1);
+        if (get(o[a], &b[a], ndim[a], it, kind[a], 0, optional[a], names[a]) < 0)
+            return a;
+    }
+    *n = b[0].v.shape[0];
+    *P = b[0].v.shape[1];
+    *W = b[4].v.shape[1];
+    *F = b[2].held ? b[2].v.shape[1] : (b[3].held ? b[3].v.shape[1] : 0);
+    *is64 = item == 8;
+    int ok = b[0].v.shape[2] == 2 && *P >= 1 && b[4].v.shape[0] == *n && b[4].v.shape[2] == 2 &&
+             b[5].v.shape[0] == *n && b[5].v.shape[1] == *W && b[6].v.shape[0] == *n &&
+             b[6].v.shape[1] == 2 && b[7].v.shape[0] == *n && b[7].v.shape[1] == 4;
+    if (ok && b[1].held)
+        ok = b[1].v.shape[0] == *n && b[1].v.shape[1] == *P;
+    if (ok && b[2].held)
+        ok = b[2].v.shape[0] == *n && b[2].v.shape[2] == 2;
+    if (ok && b[3].held)
+        ok = b[3].v.shape[0] == *n && b[3].v.shape[1] == *F;
+    if (!ok) {
+        PyErr_SetString(PyExc_ValueError, "frames: past [N, P, 2], pmask [N, P], fut "
+                        "[N, F, 2], fmask [N, F], wp [N, W, 2], width [N, W], dest [N, 2], "
+                        "light [N, 4]");
+        return 8;
+    }
+    return -1; /* all 8 held as asked */
+}
+
+static PyObject *finite_py(PyObject *self, PyObject *args)
+{
+    PyObject *o[8];
+    Buf b[8];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOOOOO:finite", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
+                          &o[6], &o[7]))
+        return NULL;
+    Py_ssize_t n, P, F, W;
+    int is64;
+    if (inputs(o, b, &n, &P, &F, &W, &is64) >= 0) {
+        release(b, 8);
+        return NULL;
+    }
+    int ok;
+    Py_BEGIN_ALLOW_THREADS
+    ok = finite_run(b[0].v.buf, b[1].held ? b[1].v.buf : NULL, b[2].held ? b[2].v.buf : NULL,
+                    b[3].held ? b[3].v.buf : NULL, b[4].v.buf, b[5].v.buf, b[6].v.buf,
+                    b[7].v.buf, n, P, F, W, is64);
+    Py_END_ALLOW_THREADS
+    release(b, 8);
+    return PyBool_FromLong(ok);
+}
+
+static PyObject *frames_py(PyObject *self, PyObject *args)
+{
+    PyObject *o[14];
+    Py_ssize_t n_types;
+    int past_masked, fut_mode;
+    Buf b[14];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOOOOOnpi:frames", &o[0], &o[1], &o[2], &o[3],
+                          &o[4], &o[5], &o[6], &o[7], &o[8], &o[9], &o[10], &o[11], &o[12],
+                          &o[13], &n_types, &past_masked, &fut_mode))
+        return NULL;
+    Py_ssize_t n, P, F, W;
+    int is64;
+    for (int a = 8; a < 14; a++)
+        b[a].held = 0;
+    if (inputs(o, b, &n, &P, &F, &W, &is64) >= 0) {
+        release(b, 14);
+        return NULL;
+    }
+    int got = 8;
+    const char *names[6] = {"vtype", "origin", "heading", "out_past", "out_fut", "out_ctx"};
+    const int ndim[6] = {1, 2, 2, 3, 3, 2};
+    const char kind[6] = {'q', 'f', 'f', 'f', 'f', 'f'};
+    const Py_ssize_t item[6] = {8, 8, 8, 4, 4, 4};
+    for (; got < 14; got++)
+        if (get(o[got], &b[got], ndim[got - 8], item[got - 8], kind[got - 8], got >= 11, 0,
+                names[got - 8]) < 0) {
+            release(b, 14);
+            return NULL;
+        }
+    if (!b[2].held && !b[3].held) /* no future: its length is the output's */
+        F = b[12].v.shape[1];
+    const Py_ssize_t C = n_types + 3 * W + LIGHT_CODES + 3 + 2;
+    int ok = n_types >= 1 && fut_mode >= 0 && fut_mode <= 2 &&
+             (fut_mode == 0 || b[2].held) && (fut_mode != 2 || b[3].held) &&
+             (!past_masked || b[1].held) && b[8].v.shape[0] == n && b[9].v.shape[0] == n &&
+             b[9].v.shape[1] == 2 && b[10].v.shape[0] == n && b[10].v.shape[1] == 2 &&
+             b[11].v.shape[0] == n && b[11].v.shape[1] == P && b[11].v.shape[2] == 2 &&
+             b[12].v.shape[0] == n && b[12].v.shape[1] == F && b[12].v.shape[2] == 2 &&
+             b[13].v.shape[0] == n && b[13].v.shape[1] == C;
+    const int64_t *vt = b[8].v.buf;
+    for (Py_ssize_t i = 0; ok && i < n; i++)
+        ok = vt[i] >= 0 && vt[i] < n_types;
+    if (!ok) {
+        PyErr_SetString(PyExc_ValueError, "frames: vtype [N] in [0, n_types), origin and "
+                        "heading [N, 2], out_past [N, P, 2], out_fut [N, F, 2], out_ctx "
+                        "[N, n_types + 3 W + 8], a future for fut_mode 1 / 2 and its mask "
+                        "for 2, pmask with past_masked");
+        release(b, 14);
+        return NULL;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    frames_run(b[0].v.buf, b[1].held ? b[1].v.buf : NULL, b[2].held ? b[2].v.buf : NULL,
+               b[3].held ? b[3].v.buf : NULL, b[4].v.buf, b[5].v.buf, b[6].v.buf, b[7].v.buf,
+               vt, b[9].v.buf, b[10].v.buf, b[11].v.buf, b[12].v.buf, b[13].v.buf, n, P, F, W,
+               n_types, is64, past_masked, fut_mode);
+    Py_END_ALLOW_THREADS
+    release(b, 14);
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef methods[] = {
+    {"frames", frames_py, METH_VARARGS,
+     "frames(past, pmask, fut, fmask, wp, width, dest, light, vtype, origin, heading, "
+     "out_past, out_fut, out_ctx, n_types, past_masked, fut_mode): build_scene's frame "
+     "features and context, written into the outputs (see the file's header)."},
+    {"finite", finite_py, METH_VARARGS,
+     "finite(past, pmask, fut, fmask, wp, width, dest, light) -> bool: build_scene's "
+     "finiteness test."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT,
+    .m_name = "_frame_kernel",
+    .m_doc = "Compiled frame features of a scene (see lasil_pyg.scene.build).",
+    .m_size = -1,
+    .m_methods = methods,
+};
+
+PyMODINIT_FUNC PyInit__frame_kernel(void) { return PyModule_Create(&module); }

@@ -1,0 +1,216 @@
+"""The compiled frame features of ``build_scene`` (``lasil_pyg/scene/_frame_kernel.c``).
+
+Every scene it builds must be bit-identical to the torch ops' (the path that runs on a GPU,
+with gradients, or with ``LASIL_PYG_PURE_SCENE=1``): past, future, context, origin, heading
+and edge features, signed zeros included; the same errors for bad inputs, and nothing drawn
+from the generator before them. Tests that need the compiled module skip when it is not
+built; the fallback tests run either way.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from lasil_pyg.constants import VEHICLE_TYPES
+from lasil_pyg.scene import build as B
+from lasil_pyg.scene import build_scene
+from lasil_pyg.scene.layout import SceneConfig
+
+needs_kernel = pytest.mark.skipif(
+    B._KERNEL is None, reason="lasil_pyg.scene._frame_kernel is not built (no C compiler "
+    "when the package was installed; `python setup.py build_ext --inplace` builds it)")
+
+FIELDS = ("past", "past_mask", "ctx", "future", "future_mask", "origin", "heading", "agent",
+          "vtype", "edge_index", "edge_attr")
+
+
+def _bits(t: torch.Tensor) -> torch.Tensor:
+    ints = {torch.float32: torch.int32, torch.float64: torch.int64}.get(t.dtype)
+    return t.contiguous().view(ints) if ints is not None else t
+
+
+def _assert_same(a, b) -> None:
+    for f in FIELDS:
+        x, y = getattr(a, f), getattr(b, f)
+        assert x.shape == y.shape and x.dtype == y.dtype, f
+        assert torch.equal(_bits(x), _bits(y)), f
+
+
+def _inputs(seed: int, n: int = 40, dtype=torch.float32, masked_past: bool = True,
+            future: str = "partial", degenerate: bool = True, cfg: SceneConfig | None = None):
+    """Random world-frame inputs of ``n`` agents in a 300 m square, with masked past points
+    holding NaN junk, futures none / all / partially observed (NaN junk where masked), a few
+    agents whose destination is within 1 m (the displacement heading), light codes with
+    halves (round half to even) and unknown times."""
+    cfg = cfg or SceneConfig()
+    g = torch.Generator().manual_seed(seed)
+    P, F, W = cfg.n_past, cfg.n_future, cfg.n_waypoints
+    cur = torch.rand(n, 1, 2, generator=g, dtype=torch.float64) * 300
+    step = torch.randn(n, 1, 2, generator=g, dtype=torch.float64) * 1.5
+    k = torch.arange(-P + 1, 1, dtype=torch.float64).view(1, P, 1)
+    past = (cur + k * step + 0.1 * torch.randn(n, P, 2, generator=g, dtype=torch.float64))
+    pmask = torch.ones(n, P, dtype=torch.bool)
+    if masked_past:
+        pmask[:, :-1] = torch.rand(n, P - 1, generator=g) > 0.3
+        past[~pmask] = float("nan")  # junk where masked: never read
+    kf = torch.arange(1, F + 1, dtype=torch.float64).view(1, F, 1)
+    fut = cur + kf * step
+    fmask = None
+    if future == "none":
+        fut = None
+    elif future == "partial":
+        fmask = torch.rand(n, F, generator=g) > 0.4
+        fut[~fmask] = float("nan")
+    wp = cur + torch.arange(1, W + 1, dtype=torch.float64).view(1, W, 1) * 3 * step.sign()
+    width = 3 + torch.rand(n, W, generator=g) * 4
+    dest = wp[:, -1] + torch.randn(n, 2, generator=g, dtype=torch.float64)
+    if degenerate:
+        dest[:3] = cur[:3, 0] + 0.3  # within 1 m of the origin
+        past[2] = cur[2]  # ... and no displacement either: heading (1, 0)
+    light = torch.stack([torch.tensor([0.0, 1.0, 2.0, 0.5, 1.5, 2.5, 3.7, -1.0])[
+        torch.randint(0, 8, (n,), generator=g)], torch.rand(n, generator=g) * 60,
+        torch.rand(n, generator=g) * 90, torch.rand(n, generator=g) * 40], 1).float()
+    vtype = torch.randint(0, len(VEHICLE_TYPES), (n,), generator=g)
+
+    def cast(t):
+        return None if t is None else t.to(dtype)
+
+    return dict(past_world=cast(past), past_mask=pmask, vtype=vtype, dest_world=dest.float(),
+                waypoints_world=cast(wp), waypoint_width=width.float(), light_state=light,
+                cfg=cfg, future_world=cast(fut), future_mask=fmask)
+
+
+def _both(monkeypatch, seeds=(0,), **kwargs):
+    """(kernel, torch) scenes of the same inputs and generator seeds."""
+    def build(pure: bool, seed: int):
+        with monkeypatch.context() as m:
+            if pure:
+                m.setenv(B.PURE_SCENE_ENV, "1")
+            gen = torch.Generator().manual_seed(seed)
+            return build_scene(generator=gen, **kwargs), gen.initial_seed(), torch.rand(
+                1, generator=gen)
+
+    out = []
+    for seed in seeds:
+        ker, tor = build(False, seed), build(True, seed)
+        out.append((ker, tor))
+    return out
+
+
+@needs_kernel
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("future", ["none", "all", "partial"])
+@pytest.mark.parametrize("masked_past", [False, True])
+def test_kernel_scenes_are_the_torch_scenes_bit_for_bit(monkeypatch, dtype, future,
+                                                        masked_past):
+    calls = []
+    frames = B._KERNEL.frames
+
+    class Counting:
+        finite = B._KERNEL.finite
+
+        @staticmethod
+        def frames(*a):
+            calls.append(1)
+            return frames(*a)
+
+    monkeypatch.setattr(B, "_KERNEL", Counting)
+    for noise in (0.0, 2.0):
+        cfg = SceneConfig(origin_noise_std=noise)
+        kw = _inputs(3, dtype=dtype, masked_past=masked_past, future=future, cfg=cfg)
+        for (ker, _, after_k), (tor, _, after_t) in _both(monkeypatch, (0, 5), **kw):
+            _assert_same(ker, tor)
+            assert torch.equal(after_k, after_t)  # the same draws from the generator
+    assert len(calls) == 4  # the kernel ran (2 noise settings x 2 seeds)
+
+
+@needs_kernel
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 60), future=st.sampled_from(
+    ["none", "all", "partial"]), noise=st.sampled_from([0.0, 0.5]),
+    edge_heading=st.booleans())
+def test_kernel_scenes_equal_torch_scenes_on_random_inputs(seed, n, future, noise,
+                                                           edge_heading):
+    mp = pytest.MonkeyPatch()
+    try:
+        cfg = SceneConfig(origin_noise_std=noise, edge_heading=edge_heading, n_waypoints=7,
+                          n_past=4, n_future=3)
+        kw = _inputs(seed, n=n, future=future, cfg=cfg, degenerate=n > 3)
+        (ker, _, a), (tor, _, b) = _both(mp, (seed,), **kw)[0]
+        _assert_same(ker, tor)
+        assert torch.equal(a, b)
+    finally:
+        mp.undo()
+
+
+@needs_kernel
+def test_replica_groups_draw_their_own_noise_as_the_torch_path(monkeypatch):
+    kw = _inputs(11, n=30, cfg=SceneConfig(origin_noise_std=1.0))
+    batch = torch.repeat_interleave(torch.arange(3), torch.tensor([10, 12, 8]))
+
+    def build(pure: bool):
+        gens = [torch.Generator().manual_seed(s) for s in (1, 2, 3)]
+        groups = [(gens[0], 0, 10), (gens[1], 10, 22), (gens[2], 22, 30)]
+        with monkeypatch.context() as m:
+            if pure:
+                m.setenv(B.PURE_SCENE_ENV, "1")
+            return build_scene(generator=groups, batch=batch, **kw)
+
+    _assert_same(build(False), build(True))
+
+
+@pytest.mark.parametrize("field", ["past_world", "future_world", "waypoints_world",
+                                   "waypoint_width", "dest_world", "light_state"])
+def test_non_finite_inputs_raise_the_torch_error_and_draw_nothing(monkeypatch, field):
+    kw = _inputs(4, n=12, future="all", cfg=SceneConfig(origin_noise_std=1.0))
+    bad = kw[field].clone()
+    bad.view(-1)[-1] = float("inf")  # the last agent's last value: never a masked one
+    kw[field] = bad
+    messages = []
+    for pure in (False, True):
+        gen = torch.Generator().manual_seed(0)
+        with monkeypatch.context() as m:
+            if pure:
+                m.setenv(B.PURE_SCENE_ENV, "1")
+            with pytest.raises(ValueError, match="NaN or inf") as err:
+                build_scene(generator=gen, **kw)
+        messages.append(str(err.value))
+        assert torch.equal(torch.rand(3, generator=gen),
+                           torch.rand(3, generator=torch.Generator().manual_seed(0)))
+    assert messages[0] == messages[1] and field in messages[0]
+
+
+def test_kernel_does_not_apply_where_the_torch_path_must_run():
+    kw = _inputs(1, n=5, future="all")
+    cfg = kw["cfg"]
+    args = [kw["past_world"], kw["past_mask"], kw["future_world"], kw["future_mask"]
+            if kw["future_mask"] is not None else torch.ones(5, cfg.n_future, dtype=torch.bool),
+            kw["waypoints_world"], kw["waypoint_width"].double(), kw["dest_world"].double(),
+            kw["light_state"].double(), kw["vtype"]]
+    applies = B.frame_kernel_applies(cfg.layout, *args)
+    assert applies == (B._KERNEL is not None)
+    # gradients through the points, mixed point dtypes: the torch ops
+    grad = [args[0].clone().requires_grad_(True)] + args[1:]
+    assert not B.frame_kernel_applies(cfg.layout, *grad)
+    mixed = args[:4] + [args[4].double()] + args[5:]
+    assert not B.frame_kernel_applies(cfg.layout, *mixed)
+
+
+@needs_kernel
+def test_empty_scene_and_env_switch(monkeypatch):
+    kw = _inputs(2, n=1, future="none", degenerate=False)
+    empty = {k: (v[:0] if isinstance(v, torch.Tensor) else v) for k, v in kw.items()}
+    data = build_scene(**empty)
+    assert data.num_nodes == 0 and data.ctx.shape == (0, kw["cfg"].layout.ctx_dim)
+    monkeypatch.setenv(B.PURE_SCENE_ENV, "1")
+    assert not B.frame_kernel_applies(kw["cfg"].layout, kw["past_world"], kw["past_mask"],
+                                      None, torch.zeros(1, 10, dtype=torch.bool),
+                                      kw["waypoints_world"], kw["waypoint_width"].double(),
+                                      kw["dest_world"].double(), kw["light_state"].double(),
+                                      kw["vtype"])
+    np.testing.assert_array_equal(build_scene(**kw).past.numpy(),
+                                  build_scene(**kw).past.numpy())
