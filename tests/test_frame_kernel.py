@@ -214,3 +214,73 @@ def test_empty_scene_and_env_switch(monkeypatch):
                                       kw["vtype"])
     np.testing.assert_array_equal(build_scene(**kw).past.numpy(),
                                   build_scene(**kw).past.numpy())
+
+
+def _routes(seed: int, n_rows: int = 12):
+    """Ragged routes of 1 m points with repeated points (exact distance ties), a one-point
+    route and a U-turn, as RouteArrays."""
+    from lasil_pyg.scene.gathers import RouteArrays
+
+    g = torch.Generator().manual_seed(seed)
+    parts, lengths = [], []
+    for r in range(n_rows):
+        m = 1 if r == 0 else int(torch.randint(2, 60, (1,), generator=g))
+        heading = torch.rand(1, generator=g) * 6.3
+        step = torch.cat([heading.cos(), heading.sin()])
+        pts = torch.cumsum(step.expand(m, 2).clone(), 0) + torch.rand(2, generator=g) * 100
+        if r == 1 and m > 4:
+            pts[m // 2:] = pts[: m - m // 2].flip(0)  # a U-turn: back along itself
+        if r == 2 and m > 3:
+            pts[1] = pts[2]  # a repeated point: two candidates at the same distance
+        parts.append(pts.float())
+        lengths.append(m)
+    length = torch.tensor(lengths)
+    start = torch.cumsum(length, 0) - length
+    xy = torch.cat(parts)
+    return RouteArrays(xy.contiguous(), torch.full((len(xy),), 3.5), torch.zeros(len(xy),
+                       dtype=torch.long), start, length)
+
+
+@needs_kernel
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 80), window=st.sampled_from([0, 3, 20]),
+       route_ds=st.sampled_from([1.0, 0.7, 2.5]), special=st.booleans())
+def test_compiled_advance_is_the_torch_advance(seed, n, window, route_ds, special):
+    """RouteArrays.advance in the kernel equals its torch ops: progress at and past route
+    ends, positions on repeated points (ties), far away, NaN positions and distances."""
+    from lasil_pyg.scene import gathers
+
+    routes = _routes(seed)
+    g = torch.Generator().manual_seed(seed + 1)
+    rows = torch.randint(0, len(routes.length), (n,), generator=g)
+    prog = (torch.rand(n, generator=g) * (routes.length[rows] + 3).float()).long()
+    here = routes.point_at(rows, prog)
+    pos = here + torch.randn(n, 2, generator=g) * torch.tensor([0.5, 3.0])[
+        torch.randint(0, 2, (n,), generator=g)].unsqueeze(1)
+    moved = torch.rand(n, generator=g) * 6
+    if special:
+        pos[0] = float("nan")
+        moved[-1] = float("nan")
+        moved[n // 2] = float("inf")
+        pos[n // 3] = routes.xy[routes.start[2] + 1]  # on a repeated point
+    got = routes.advance(rows, prog, pos, moved, route_ds, window)
+    mp = pytest.MonkeyPatch()
+    try:
+        mp.setenv(gathers.PURE_SCENE_ENV, "1")
+        assert not routes._advance_compiled(rows, prog, pos, moved)
+        want = routes.advance(rows, prog, pos, moved, route_ds, window)
+    finally:
+        mp.undo()
+    assert routes._advance_compiled(rows, prog, pos, moved)
+    assert got.dtype == want.dtype == torch.long
+    assert torch.equal(got, want)
+
+
+def test_advance_falls_back_to_torch_where_the_kernel_does_not_apply():
+    routes = _routes(0)
+    rows, prog = torch.tensor([3, 4]), torch.tensor([1, 2])
+    pos, moved = routes.point_at(rows, prog), torch.tensor([1.0, 2.0])
+    assert not routes._advance_compiled(rows, prog, pos.double(), moved)
+    assert not routes._advance_compiled(rows.int(), prog, pos, moved)
+    with torch.enable_grad():
+        assert not routes._advance_compiled(rows, prog, pos.requires_grad_(True), moved)

@@ -1,4 +1,6 @@
-/* Compiled frame features of a scene (optional; see lasil_pyg/scene/build.py).
+/* Compiled scene gathers (optional): the frame features of build_scene
+ * (lasil_pyg/scene/build.py) and the route-progress rule (RouteArrays.advance,
+ * lasil_pyg/scene/gathers.py).
  *
  * frames(past, pmask, fut, fmask, wp, width, dest, light, vtype, origin, heading,
  *        out_past, out_fut, out_ctx, n_types, past_masked, fut_mode)
@@ -26,6 +28,15 @@
  * (-ffp-contract=off, setup.py), no -ffast-math, FLT_EVAL_METHOD 0.
  * The light code is round-half-even of light[i, 0] (nearbyint, as torch.round), truncated
  * to an integer and clamped to [0, 2], as light_block does.
+ *
+ * advance(xy, start, length, rows, prog, pos, moved, route_ds, window, out) computes
+ * RouteArrays.advance (the route-progress rule of the simulator and of prepare): xy [M, 2]
+ * float32 route points, start / length [R], rows / prog [N] int64, pos [N, 2] and moved [N]
+ * float32, out [N] int64 (may be prog). Per agent, candidate j = 0 .. window is the flat
+ * point min(start + prog + j, start + length - 1); its squared distance d = (x - px)^2 +
+ * (y - py)^2 in float32 (two squares, one sum), +inf unless (float)j <= ceilf(moved /
+ * (float)route_ds) + 3; the result is the candidate of least d (the first one; the first NaN
+ * if some d is NaN, as torch's min(dim).indices) minus start. Bit-identical to the torch ops.
  *
  * finite(past, pmask, fut, fmask, wp, width, dest, light) -> bool: whether every value
  * build_scene's finiteness test looks at is finite (past points after the masked-point
@@ -355,7 +366,88 @@ static PyObject *frames_py(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
+static void advance_run(const float *xy, const int64_t *start, const int64_t *length,
+                        const int64_t *rows, const int64_t *prog, const float *pos,
+                        const float *moved, float ds, Py_ssize_t window, int64_t *out,
+                        Py_ssize_t n)
+{
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const int64_t first = start[rows[i]], last = first + length[rows[i]] - 1;
+        const float px = pos[2 * i], py = pos[2 * i + 1];
+        const float reach = ceilf(moved[i] / ds) + 3.0f;
+        const int64_t base = first + prog[i];
+        int64_t best = base < last ? base : last;
+        float least = 0.0f;
+        for (Py_ssize_t j = 0; j <= window; j++) {
+            const int64_t c = base + j < last ? base + j : last;
+            float d;
+            if ((float)j <= reach) {
+                float dx = xy[2 * c] - px, dy = xy[2 * c + 1] - py;
+                dx = dx * dx;
+                dy = dy * dy;
+                d = dx + dy;
+            } else {
+                d = INFINITY;
+            }
+            if (j == 0 || (least == least && !(d >= least))) { /* less, or the first NaN */
+                least = d;
+                best = c;
+            }
+        }
+        out[i] = best - first;
+    }
+}
+
+static PyObject *advance_py(PyObject *self, PyObject *args)
+{
+    PyObject *o[8];
+    double ds;
+    Py_ssize_t window;
+    Buf b[8];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOOOOdnO:advance", &o[0], &o[1], &o[2], &o[3], &o[4],
+                          &o[5], &o[6], &ds, &window, &o[7]))
+        return NULL;
+    static const int ndim[8] = {2, 1, 1, 1, 1, 2, 1, 1};
+    static const char kind[8] = {'f', 'q', 'q', 'q', 'q', 'f', 'f', 'q'};
+    static const char *names[8] = {"xy", "start", "length", "rows", "prog", "pos", "moved",
+                                   "out"};
+    for (int a = 0; a < 8; a++)
+        b[a].held = 0;
+    for (int a = 0; a < 8; a++)
+        if (get(o[a], &b[a], ndim[a], kind[a] == 'f' ? 4 : 8, kind[a], a == 7, 0,
+                names[a]) < 0) {
+            release(b, 8);
+            return NULL;
+        }
+    const Py_ssize_t n = b[3].v.shape[0], r = b[1].v.shape[0], m = b[0].v.shape[0];
+    int ok = b[0].v.shape[1] == 2 && b[2].v.shape[0] == r && b[4].v.shape[0] == n &&
+             b[5].v.shape[0] == n && b[5].v.shape[1] == 2 && b[6].v.shape[0] == n &&
+             b[7].v.shape[0] == n && window >= 0;
+    const int64_t *st = b[1].v.buf, *len = b[2].v.buf, *rw = b[3].v.buf, *pg = b[4].v.buf;
+    for (Py_ssize_t i = 0; ok && i < n; i++) { /* every candidate inside xy */
+        ok = rw[i] >= 0 && rw[i] < r && len[rw[i]] >= 1 && st[rw[i]] >= 0 &&
+             st[rw[i]] + len[rw[i]] <= m && pg[i] >= 0;
+    }
+    if (!ok) {
+        PyErr_SetString(PyExc_ValueError, "advance: xy [M, 2], start / length [R] (routes "
+                        "inside xy, length >= 1), rows [N] in [0, R), prog [N] >= 0, pos "
+                        "[N, 2], moved [N], out [N], window >= 0");
+        release(b, 8);
+        return NULL;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    advance_run(b[0].v.buf, st, len, rw, pg, b[5].v.buf, b[6].v.buf, (float)ds, window,
+                b[7].v.buf, n);
+    Py_END_ALLOW_THREADS
+    release(b, 8);
+    return Py_NewRef(o[7]);
+}
+
 static PyMethodDef methods[] = {
+    {"advance", advance_py, METH_VARARGS,
+     "advance(xy, start, length, rows, prog, pos, moved, route_ds, window, out) -> out: "
+     "RouteArrays.advance, written into out (see the file's header)."},
     {"frames", frames_py, METH_VARARGS,
      "frames(past, pmask, fut, fmask, wp, width, dest, light, vtype, origin, heading, "
      "out_past, out_fut, out_ctx, n_types, past_masked, fut_mode): build_scene's frame "
@@ -369,7 +461,7 @@ static PyMethodDef methods[] = {
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT,
     .m_name = "_frame_kernel",
-    .m_doc = "Compiled frame features of a scene (see lasil_pyg.scene.build).",
+    .m_doc = "Compiled scene gathers: build_scene's frame features, RouteArrays.advance.",
     .m_size = -1,
     .m_methods = methods,
 };

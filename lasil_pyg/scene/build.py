@@ -23,7 +23,13 @@ from torch_geometric.data import Batch, Data
 from lasil_pyg.constants import VEHICLE_TYPES
 from lasil_pyg.scene import graph as _graph
 from lasil_pyg.scene.frames import _headings, _plain, frame_to_world
-from lasil_pyg.scene.gathers import as_tensor, light_block, period_tensors, waypoint_stride
+from lasil_pyg.scene.gathers import (
+    PURE_SCENE_ENV,
+    as_tensor,
+    light_block,
+    period_tensors,
+    waypoint_stride,
+)
 from lasil_pyg.scene.layout import LIGHT_BLOCK, FeatureLayout, SceneConfig
 
 try:  # the optional compiled frame features (setup.py builds them where it can)
@@ -31,8 +37,6 @@ try:  # the optional compiled frame features (setup.py builds them where it can)
 except ImportError:  # not built (no C compiler at install time): the torch ops
     _KERNEL = None
 
-PURE_SCENE_ENV = "LASIL_PYG_PURE_SCENE"
-"""Set to ``1`` to make :func:`build_scene` use its torch ops, not the compiled kernel."""
 
 
 # ------------------------------------------------------------------------- building

@@ -8,7 +8,9 @@ policy is trained on and what it sees in simulation are the same computation, no
 implementations kept equal by tests.
 
 Pure tensor code on any device, no per-vehicle Python loop, importing nothing of the package
-but :mod:`lasil_pyg.constants`: a period is read through its attributes (a
+but :mod:`lasil_pyg.constants` (and the optional compiled ``lasil_pyg.scene._frame_kernel``,
+which :meth:`RouteArrays.advance` uses on the CPU: bit-identical, ``LASIL_PYG_PURE_SCENE=1``
+forces the torch ops): a period is read through its attributes (a
 :class:`~lasil_pyg.data.cache.PeriodData` or anything with the same fields).
 
 Route arrays (:class:`RouteArrays`) are ragged: row ``r``'s polyline is
@@ -19,6 +21,7 @@ Route arrays (:class:`RouteArrays`) are ragged: row ``r``'s polyline is
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from dataclasses import dataclass
 
@@ -27,6 +30,15 @@ import torch
 from torch import Tensor
 
 from lasil_pyg.constants import LIGHT_CODES, LIGHT_GREEN, LIGHT_NONE, LIGHT_RED
+
+PURE_SCENE_ENV = "LASIL_PYG_PURE_SCENE"
+"""Set to ``1`` to make :func:`~lasil_pyg.scene.build.build_scene` and
+:meth:`RouteArrays.advance` use their torch ops, not the compiled kernel."""
+
+try:  # the optional compiled route-progress rule (setup.py builds it where it can)
+    from lasil_pyg.scene import _frame_kernel as _KERNEL
+except ImportError:  # not built: the torch ops
+    _KERNEL = None
 
 __all__ = ["LightArrays", "PeriodTensors", "RouteArrays", "as_tensor", "light_block",
            "light_state", "period_tensors", "waypoint_stride"]
@@ -240,7 +252,17 @@ class RouteArrays:
         m) and never more than ``window``. Bounding the search by the distance driven keeps
         the progress from jumping to a later part of the route that passes close by (a
         U-turn, a loop round a block); it never goes back. Ties: the nearer index.
+
+        On the CPU without gradients (float32 points and positions, int64 indices) the
+        compiled kernel computes it, bit-identical (``tests/test_frame_kernel.py``).
         """
+        if self._advance_compiled(rows, prog, pos, moved):
+            out = torch.empty(prog.shape[0], dtype=torch.long)
+            _KERNEL.advance(self.xy.numpy(), self.start.numpy(), self.length.numpy(),
+                            rows.contiguous().numpy(), prog.contiguous().numpy(),
+                            pos.contiguous().numpy(), moved.contiguous().numpy(),
+                            float(route_ds), int(window), out.numpy())
+            return out
         first, last = self._bounds(rows)
         k = torch.arange(0, int(window) + 1, device=prog.device)
         # flat candidates start + min(prog + k, length - 1) (prog + k is never clamped below)
@@ -253,6 +275,19 @@ class RouteArrays:
         d.masked_fill_(~(k.to(d.dtype) <= reach[:, None]), math.inf)
         # min(dim).indices = argmin's first least index (NaN as least), much cheaper on CPU
         return cand.gather(1, d.min(dim=1, keepdim=True).indices).squeeze(1).sub_(first)
+
+    def _advance_compiled(self, rows: Tensor, prog: Tensor, pos: Tensor, moved: Tensor) -> bool:
+        """Whether :meth:`advance` runs in the compiled kernel (see there)."""
+        if _KERNEL is None or os.environ.get(PURE_SCENE_ENV, "") not in ("", "0"):
+            return False
+        ts = (self.xy, self.start, self.length, rows, prog, pos, moved)
+        if any(t.device.type != "cpu" for t in ts) or not (
+                self.xy.dtype == pos.dtype == moved.dtype == torch.float32
+                and self.start.dtype == self.length.dtype == rows.dtype == prog.dtype
+                == torch.long and self.xy.is_contiguous() and self.start.is_contiguous()
+                and self.length.is_contiguous()):
+            return False
+        return not (torch.is_grad_enabled() and (pos.requires_grad or moved.requires_grad))
 
     def follow(self, pos: Tensor, point_row: Tensor, first: Tensor, prog0: Tensor,
                route_ds: float, window: int) -> Tensor:

@@ -4,18 +4,19 @@ rollouts (one seed, the test periods as episodes of one simulator state).
 ``lights``: ``LIGHT_TABLE_BUDGET_MB = 0`` (the per-step ``light_state`` call) against the
 default budget (the run's light table): wall time in ``Simulator._light_of`` per step and
 the table's build time (``ab_lights.log``).
-``scene``: ``LASIL_PYG_PURE_SCENE=1`` (build_scene's torch ops) against the compiled frame
-kernel: wall time in ``Observation.scene`` per step, neighbour search included
-(``ab_scene.log``).
+``scene``: build_scene's torch ops against the compiled frame kernel: wall time in
+``Observation.scene`` per step, neighbour search included (``ab_scene.log``; run before the
+progress kernel, with ``LASIL_PYG_PURE_SCENE=1`` as the switch, which now switches both).
+``progress``: ``RouteArrays.advance``'s torch ops against the compiled rule: wall time in
+``Simulator._update_progress`` per step (``ab_progress.log``).
 Both print the rollouts' thread CPU time per step and whether the positions are
 bit-identical.
 
-Usage: ``python ab_stop9.py {lights,scene} CACHE CKPT [--reps 3]`` (``CACHE`` = the demo's
+Usage: ``python ab_stop9.py {lights,scene,progress} CACHE CKPT [--reps 3]`` (``CACHE`` = the demo's
 ``cache/town``, ``CKPT`` = ``runs/demo_lasil/checkpoints/last.ckpt``).
 """
 
 import argparse
-import os
 import time
 from dataclasses import replace
 
@@ -26,6 +27,7 @@ from lasil_pyg import evaluate as ev
 from lasil_pyg.data.cache import Cache
 from lasil_pyg.roads.network import RoadNetwork
 from lasil_pyg.scene import build as build_mod
+from lasil_pyg.scene import gathers
 from lasil_pyg.sim import policies
 from lasil_pyg.sim import simulator as sim_mod
 
@@ -49,15 +51,19 @@ def set_lights(variant: str) -> None:
 
 
 def set_scene(variant: str) -> None:
-    if variant == "torch ops":
-        os.environ[build_mod.PURE_SCENE_ENV] = "1"
-    else:
-        os.environ.pop(build_mod.PURE_SCENE_ENV, None)
+    build_mod._KERNEL = None if variant == "torch ops" else FRAME_KERNEL
+
+
+def set_progress(variant: str) -> None:
+    gathers._KERNEL = None if variant == "torch ops" else FRAME_KERNEL
+
+
+FRAME_KERNEL = build_mod._KERNEL
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=["lights", "scene"])
+    ap.add_argument("what", choices=["lights", "scene", "progress"])
     ap.add_argument("cache")
     ap.add_argument("ckpt")
     ap.add_argument("--reps", type=int, default=3)
@@ -69,9 +75,12 @@ def main() -> None:
             "_light_of"
         timed(sim_mod.Simulator, "_light_of", acc)
         timed(sim_mod.Simulator, "_light_table", build)
-    else:
+    elif a.what == "scene":
         variants, switch, part = ["torch ops", "kernel"], set_scene, "scene"
         timed(policies.Observation, "scene", acc)
+    else:
+        variants, switch, part = ["torch ops", "kernel"], set_progress, "_update_progress"
+        timed(sim_mod.Simulator, "_update_progress", acc)
     cache = Cache(a.cache)
     net = RoadNetwork.load(cache.network_path)
     cfg = replace(ev.EvalConfig(), long_s=800.0)
