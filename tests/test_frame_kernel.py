@@ -284,3 +284,46 @@ def test_advance_falls_back_to_torch_where_the_kernel_does_not_apply():
     assert not routes._advance_compiled(rows.int(), prog, pos, moved)
     with torch.enable_grad():
         assert not routes._advance_compiled(rows, prog, pos.requires_grad_(True), moved)
+
+
+@needs_kernel
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(0, 50), stride=st.integers(1, 4),
+       n_wp=st.integers(1, 12), back=st.integers(0, 8), ahead=st.integers(0, 70))
+def test_compiled_route_gathers_are_the_torch_gathers(seed, n, stride, n_wp, back, ahead):
+    """RouteArrays.points / waypoints in the kernel: the same points, widths and edges as the
+    torch gathers, offsets before the start and past the end of a route included."""
+    from lasil_pyg.scene import gathers
+
+    routes = _routes(seed)
+    g = torch.Generator().manual_seed(seed)
+    routes.width = torch.rand(len(routes.xy), generator=g) * 5
+    routes.edge = torch.randint(-1, 40, (len(routes.xy),), generator=g)
+    rows = torch.randint(0, len(routes.length), (n,), generator=g)
+    prog = (torch.rand(n, generator=g) * (routes.length[rows] + 5).float()).long()
+    k = torch.arange(-back, ahead + 1) * stride
+    got = routes.points(rows, prog, k), routes.waypoints(rows, prog, n_wp, stride)
+    mp = pytest.MonkeyPatch()
+    try:
+        mp.setenv(gathers.PURE_SCENE_ENV, "1")
+        assert not routes._gather_compiled(rows, prog, k)
+        want = routes.points(rows, prog, k), routes.waypoints(rows, prog, n_wp, stride)
+    finally:
+        mp.undo()
+    assert routes._gather_compiled(rows, prog, k)
+    for a, b in zip(got[0] + got[1], want[0] + want[1]):
+        assert a.shape == b.shape and a.dtype == b.dtype
+        assert torch.equal(_bits(a), _bits(b))
+
+
+def test_route_gathers_fall_back_to_torch_for_other_dtypes():
+    routes = _routes(1)
+    rows, prog, k = torch.tensor([3]), torch.tensor([2]), torch.arange(3)
+    other = type(routes)(routes.xy.double(), routes.width, routes.edge, routes.start,
+                         routes.length)
+    assert not other._gather_compiled(rows, prog, k)
+    xy, width = other.points(rows, prog, k)
+    assert xy.dtype == torch.float64 and torch.equal(xy.float(), routes.points(rows, prog, k)[0])
+    int_edges = type(routes)(routes.xy, routes.width, routes.edge.int(), routes.start,
+                             routes.length)
+    assert not int_edges._gather_compiled(rows, prog, k)

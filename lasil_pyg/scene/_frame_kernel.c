@@ -38,6 +38,13 @@
  * (float)route_ds) + 3; the result is the candidate of least d (the first one; the first NaN
  * if some d is NaN, as torch's min(dim).indices) minus start. Bit-identical to the torch ops.
  *
+ * route_points(xy, width, edge, start, length, rows, prog, k, out_xy, out_width, out_edge)
+ * gathers RouteArrays.points / waypoints: xy [M, 2] and width [M] float32, edge [M] int64,
+ * start / length [R], rows / prog [N], k [K] int64; out_xy [N, K, 2], out_width [N, K]
+ * float32 and (or None) out_edge [N] int64: for agent i and offset k_j the flat point
+ * clamp(start + prog + k_j, start, start + length - 1) (its bits copied), and the edge of
+ * min(start + prog, start + length - 1).
+ *
  * finite(past, pmask, fut, fmask, wp, width, dest, light) -> bool: whether every value
  * build_scene's finiteness test looks at is finite (past points after the masked-point
  * replacement, futures after the masked-point zeroing, waypoints, widths, destinations,
@@ -50,6 +57,7 @@
 #include <float.h>
 #include <math.h>
 #include <stdint.h>
+#include <string.h>
 
 #if !defined(FLT_EVAL_METHOD) || FLT_EVAL_METHOD != 0
 #error "the frame kernel needs FLT_EVAL_METHOD 0 (the torch path is used without it)"
@@ -444,7 +452,70 @@ static PyObject *advance_py(PyObject *self, PyObject *args)
     return Py_NewRef(o[7]);
 }
 
+static PyObject *route_points_py(PyObject *self, PyObject *args)
+{
+    PyObject *o[11];
+    Buf b[11];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOO:route_points", &o[0], &o[1], &o[2], &o[3], &o[4],
+                          &o[5], &o[6], &o[7], &o[8], &o[9], &o[10]))
+        return NULL;
+    static const int ndim[11] = {2, 1, 1, 1, 1, 1, 1, 1, 3, 2, 1};
+    static const char kind[11] = {'f', 'f', 'q', 'q', 'q', 'q', 'q', 'q', 'f', 'f', 'q'};
+    static const char *names[11] = {"xy", "width", "edge", "start", "length", "rows", "prog",
+                                    "k", "out_xy", "out_width", "out_edge"};
+    for (int a = 0; a < 11; a++)
+        b[a].held = 0;
+    for (int a = 0; a < 11; a++)
+        if (get(o[a], &b[a], ndim[a], kind[a] == 'f' ? 4 : 8, kind[a], a >= 8, a == 10,
+                names[a]) < 0) {
+            release(b, 11);
+            return NULL;
+        }
+    const Py_ssize_t m = b[0].v.shape[0], r = b[3].v.shape[0], n = b[5].v.shape[0];
+    const Py_ssize_t K = b[7].v.shape[0];
+    int ok = b[0].v.shape[1] == 2 && b[1].v.shape[0] == m && b[2].v.shape[0] == m &&
+             b[4].v.shape[0] == r && b[6].v.shape[0] == n && b[8].v.shape[0] == n &&
+             b[8].v.shape[1] == K && b[8].v.shape[2] == 2 && b[9].v.shape[0] == n &&
+             b[9].v.shape[1] == K && (!b[10].held || b[10].v.shape[0] == n);
+    const int64_t *st = b[3].v.buf, *len = b[4].v.buf, *rw = b[5].v.buf, *pg = b[6].v.buf;
+    for (Py_ssize_t i = 0; ok && i < n; i++)
+        ok = rw[i] >= 0 && rw[i] < r && len[rw[i]] >= 1 && st[rw[i]] >= 0 &&
+             st[rw[i]] + len[rw[i]] <= m;
+    if (!ok) {
+        PyErr_SetString(PyExc_ValueError, "route_points: xy [M, 2], width / edge [M], start / "
+                        "length [R] (routes inside xy, length >= 1), rows / prog [N] (rows in "
+                        "[0, R)), k [K], out_xy [N, K, 2], out_width [N, K], out_edge [N]");
+        release(b, 11);
+        return NULL;
+    }
+    const float *xy = b[0].v.buf;
+    const float *w = b[1].v.buf;
+    const int64_t *edge = b[2].v.buf, *k = b[7].v.buf;
+    float *oxy = b[8].v.buf;
+    float *ow = b[9].v.buf;
+    int64_t *oe = b[10].held ? b[10].v.buf : NULL;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const int64_t first = st[rw[i]], last = first + len[rw[i]] - 1, at = first + pg[i];
+        for (Py_ssize_t j = 0; j < K; j++) {
+            int64_t f = at + k[j];
+            f = f < first ? first : (f > last ? last : f);
+            memcpy(oxy + 2 * (i * K + j), xy + 2 * f, 2 * sizeof(float)); /* the bits */
+            ow[i * K + j] = w[f];
+        }
+        if (oe != NULL)
+            oe[i] = edge[at < last ? at : last];
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 11);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
+    {"route_points", route_points_py, METH_VARARGS,
+     "route_points(xy, width, edge, start, length, rows, prog, k, out_xy, out_width, out_edge):"
+     " RouteArrays.points / waypoints, written into the outputs (see the file's header)."},
     {"advance", advance_py, METH_VARARGS,
      "advance(xy, start, length, rows, prog, pos, moved, route_ds, window, out) -> out: "
      "RouteArrays.advance, written into out (see the file's header)."},

@@ -210,8 +210,11 @@ class RouteArrays:
     def points(self, rows: Tensor, prog: Tensor, k: Tensor) -> tuple[Tensor, Tensor]:
         """Centre-line points ``[N, K, 2]`` and widths ``[N, K]`` at ``prog + k`` (clamped).
 
-        ``index_select`` on flat indices: much cheaper than 2-D advanced indexing on CPU.
+        ``index_select`` on flat indices: much cheaper than 2-D advanced indexing on CPU;
+        on the CPU the compiled kernel gathers them (the same bits).
         """
+        if self._gather_compiled(rows, prog, k):
+            return self._gather(rows, prog, k, with_edge=False)[:2]
         flat = self.index(rows, prog, k)
         return self._xy_at(flat), self.width.index_select(0, flat.view(-1)).view(flat.shape)
 
@@ -235,8 +238,10 @@ class RouteArrays:
         Waypoint ``k`` is ``(k + 1) * stride`` route points ahead, clamped to the route's end.
         Returns ``xy [N, n, 2]``, ``width [N, n]`` and ``edge [N]`` (the edge at ``prog``).
         """
-        first, last = self._bounds(rows)
         k = torch.arange(int(stride), (n + 1) * int(stride), int(stride), device=prog.device)
+        if self._gather_compiled(rows, prog, k):
+            return self._gather(rows, prog, k, with_edge=True)
+        first, last = self._bounds(rows)
         flat = self._flat(first, last, prog, k)
         here = torch.minimum(first + prog, last)
         return (self._xy_at(flat), self.width.index_select(0, flat.view(-1)).view(flat.shape),
@@ -275,6 +280,30 @@ class RouteArrays:
         d.masked_fill_(~(k.to(d.dtype) <= reach[:, None]), math.inf)
         # min(dim).indices = argmin's first least index (NaN as least), much cheaper on CPU
         return cand.gather(1, d.min(dim=1, keepdim=True).indices).squeeze(1).sub_(first)
+
+    def _gather_compiled(self, rows: Tensor, prog: Tensor, k: Tensor) -> bool:
+        """Whether :meth:`points` / :meth:`waypoints` gather in the compiled kernel: built,
+        not switched off, CPU tensors, float32 points and widths, int64 indices and edges."""
+        if _KERNEL is None or os.environ.get(PURE_SCENE_ENV, "") not in ("", "0"):
+            return False
+        ts = (self.xy, self.width, self.edge, self.start, self.length, rows, prog, k)
+        return (all(t.device.type == "cpu" for t in ts)
+                and self.xy.dtype == self.width.dtype == torch.float32
+                and all(t.dtype == torch.long for t in ts[2:])
+                and all(t.is_contiguous() for t in ts[:5]))
+
+    def _gather(self, rows: Tensor, prog: Tensor, k: Tensor, with_edge: bool
+                ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """The compiled gather of :meth:`points` (+ the edge at ``prog``, :meth:`waypoints`)."""
+        n, K = rows.shape[0], k.shape[0]
+        xy = torch.empty(n, K, 2)
+        width = torch.empty(n, K)
+        edge = torch.empty(n, dtype=torch.long) if with_edge else None
+        _KERNEL.route_points(self.xy.numpy(), self.width.numpy(), self.edge.numpy(),
+                             self.start.numpy(), self.length.numpy(), rows.contiguous().numpy(),
+                             prog.contiguous().numpy(), k.contiguous().numpy(), xy.numpy(),
+                             width.numpy(), None if edge is None else edge.numpy())
+        return xy, width, edge
 
     def _advance_compiled(self, rows: Tensor, prog: Tensor, pos: Tensor, moved: Tensor) -> bool:
         """Whether :meth:`advance` runs in the compiled kernel (see there)."""

@@ -8,12 +8,16 @@ the table's build time (``ab_lights.log``).
 ``Observation.scene`` per step, neighbour search included (``ab_scene.log``; run before the
 progress kernel, with ``LASIL_PYG_PURE_SCENE=1`` as the switch, which now switches both).
 ``progress``: ``RouteArrays.advance``'s torch ops against the compiled rule: wall time in
-``Simulator._update_progress`` per step (``ab_progress.log``).
+``Simulator._update_progress`` per step (``ab_progress.log``; run before the gathers kernel,
+so the scene's waypoints are torch gathers in both variants).
+``gathers``: ``RouteArrays.points`` / ``waypoints`` (the waypoints of the observation, the
+projection's corridor) as torch gathers against the compiled ones: wall time in
+``Simulator.waypoints`` + ``Simulator.corridor`` per step (``ab_gathers.log``).
 Both print the rollouts' thread CPU time per step and whether the positions are
 bit-identical.
 
-Usage: ``python ab_stop9.py {lights,scene,progress} CACHE CKPT [--reps 3]`` (``CACHE`` = the demo's
-``cache/town``, ``CKPT`` = ``runs/demo_lasil/checkpoints/last.ckpt``).
+Usage: ``python ab_stop9.py {lights,scene,progress,gathers} CACHE CKPT [--reps 3]``
+(``CACHE`` = the demo's ``cache/town``, ``CKPT`` = ``runs/demo_lasil/checkpoints/last.ckpt``).
 """
 
 import argparse
@@ -63,7 +67,7 @@ FRAME_KERNEL = build_mod._KERNEL
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=["lights", "scene", "progress"])
+    ap.add_argument("what", choices=["lights", "scene", "progress", "gathers"])
     ap.add_argument("cache")
     ap.add_argument("ckpt")
     ap.add_argument("--reps", type=int, default=3)
@@ -78,9 +82,13 @@ def main() -> None:
     elif a.what == "scene":
         variants, switch, part = ["torch ops", "kernel"], set_scene, "scene"
         timed(policies.Observation, "scene", acc)
-    else:
+    elif a.what == "progress":
         variants, switch, part = ["torch ops", "kernel"], set_progress, "_update_progress"
         timed(sim_mod.Simulator, "_update_progress", acc)
+    else:  # the gathers switch also switches advance: time only the gathers
+        variants, switch, part = ["torch ops", "kernel"], set_progress, "waypoints+corridor"
+        timed(sim_mod.Simulator, "waypoints", acc)
+        timed(sim_mod.Simulator, "corridor", acc)
     cache = Cache(a.cache)
     net = RoadNetwork.load(cache.network_path)
     cfg = replace(ev.EvalConfig(), long_s=800.0)
