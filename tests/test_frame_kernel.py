@@ -327,3 +327,29 @@ def test_route_gathers_fall_back_to_torch_for_other_dtypes():
     int_edges = type(routes)(routes.xy, routes.width, routes.edge.int(), routes.start,
                              routes.length)
     assert not int_edges._gather_compiled(rows, prog, k)
+
+
+@needs_kernel
+def test_kernel_refuses_indices_outside_the_routes():
+    """The C functions check every index they would read (an error, not a stray read)."""
+    routes = _routes(2)
+    rows, prog = torch.tensor([len(routes.length)]), torch.tensor([0])  # one row too far
+    pos, moved = torch.zeros(1, 2), torch.ones(1)
+    arrays = [routes.xy.numpy(), routes.start.numpy(), routes.length.numpy()]
+    with pytest.raises(ValueError, match="rows"):
+        B._KERNEL.advance(*arrays, rows.numpy(), prog.numpy(), pos.numpy(), moved.numpy(),
+                          1.0, 3, torch.empty(1, dtype=torch.long).numpy())
+    with pytest.raises(ValueError, match="prog"):
+        B._KERNEL.advance(*arrays, torch.tensor([1]).numpy(), torch.tensor([-1]).numpy(),
+                          pos.numpy(), moved.numpy(), 1.0, 3,
+                          torch.empty(1, dtype=torch.long).numpy())
+    k = torch.arange(3)
+    with pytest.raises(ValueError, match="route_points"):
+        B._KERNEL.route_points(routes.xy.numpy(), routes.width.numpy(), routes.edge.numpy(),
+                               routes.start.numpy(), routes.length.numpy(), rows.numpy(),
+                               prog.numpy(), k.numpy(), torch.empty(1, 3, 2).numpy(),
+                               torch.empty(1, 3).numpy(), None)
+    with pytest.raises(ValueError, match="float"):  # a float64 buffer where float32 is due
+        B._KERNEL.advance(routes.xy.double().numpy(), *arrays[1:], torch.tensor([1]).numpy(),
+                          prog.numpy(), pos.numpy(), moved.numpy(), 1.0, 3,
+                          torch.empty(1, dtype=torch.long).numpy())

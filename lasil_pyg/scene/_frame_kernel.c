@@ -374,6 +374,17 @@ static PyObject *frames_py(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
+/* every agent's route row in [0, r), inside the m points, of length >= 1; prog >= 0 */
+static int routes_ok(const int64_t *st, const int64_t *len, const int64_t *rw,
+                     const int64_t *pg, Py_ssize_t n, Py_ssize_t r, Py_ssize_t m)
+{
+    for (Py_ssize_t i = 0; i < n; i++)
+        if (rw[i] < 0 || rw[i] >= r || len[rw[i]] < 1 || st[rw[i]] < 0 ||
+            st[rw[i]] + len[rw[i]] > m || (pg != NULL && pg[i] < 0))
+            return 0;
+    return 1;
+}
+
 static void advance_run(const float *xy, const int64_t *start, const int64_t *length,
                         const int64_t *rows, const int64_t *prog, const float *pos,
                         const float *moved, float ds, Py_ssize_t window, int64_t *out,
@@ -433,10 +444,7 @@ static PyObject *advance_py(PyObject *self, PyObject *args)
              b[5].v.shape[0] == n && b[5].v.shape[1] == 2 && b[6].v.shape[0] == n &&
              b[7].v.shape[0] == n && window >= 0;
     const int64_t *st = b[1].v.buf, *len = b[2].v.buf, *rw = b[3].v.buf, *pg = b[4].v.buf;
-    for (Py_ssize_t i = 0; ok && i < n; i++) { /* every candidate inside xy */
-        ok = rw[i] >= 0 && rw[i] < r && len[rw[i]] >= 1 && st[rw[i]] >= 0 &&
-             st[rw[i]] + len[rw[i]] <= m && pg[i] >= 0;
-    }
+    ok = ok && routes_ok(st, len, rw, pg, n, r, m);
     if (!ok) {
         PyErr_SetString(PyExc_ValueError, "advance: xy [M, 2], start / length [R] (routes "
                         "inside xy, length >= 1), rows [N] in [0, R), prog [N] >= 0, pos "
@@ -479,9 +487,7 @@ static PyObject *route_points_py(PyObject *self, PyObject *args)
              b[8].v.shape[1] == K && b[8].v.shape[2] == 2 && b[9].v.shape[0] == n &&
              b[9].v.shape[1] == K && (!b[10].held || b[10].v.shape[0] == n);
     const int64_t *st = b[3].v.buf, *len = b[4].v.buf, *rw = b[5].v.buf, *pg = b[6].v.buf;
-    for (Py_ssize_t i = 0; ok && i < n; i++)
-        ok = rw[i] >= 0 && rw[i] < r && len[rw[i]] >= 1 && st[rw[i]] >= 0 &&
-             st[rw[i]] + len[rw[i]] <= m;
+    ok = ok && routes_ok(st, len, rw, NULL, n, r, m);
     if (!ok) {
         PyErr_SetString(PyExc_ValueError, "route_points: xy [M, 2], width / edge [M], start / "
                         "length [R] (routes inside xy, length >= 1), rows / prog [N] (rows in "
