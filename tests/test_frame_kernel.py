@@ -353,3 +353,108 @@ def test_kernel_refuses_indices_outside_the_routes():
         B._KERNEL.advance(routes.xy.double().numpy(), *arrays[1:], torch.tensor([1]).numpy(),
                           prog.numpy(), pos.numpy(), moved.numpy(), 1.0, 3,
                           torch.empty(1, dtype=torch.long).numpy())
+
+
+class _HalfStopped:
+    """Constant velocity for odd vehicles, standing still for even ones (they get stuck)."""
+
+    postprocess = True
+
+    def plan(self, obs):
+        from lasil_pyg.sim.policies import ConstantVelocityPolicy
+
+        cv = ConstantVelocityPolicy().plan(obs)
+        hold = (obs.agents % 2 == 0)[:, None, None]
+        return torch.where(hold, obs.past_world[:, -1:, :].expand_as(cv), cv)
+
+
+@needs_kernel
+@pytest.mark.parametrize("replicas", [1, 3])
+def test_compiled_bookkeeping_rollouts_are_the_torch_rollouts(monkeypatch, replicas):
+    """Whole rollouts with the compiled move bookkeeping (and the other kernels) equal the
+    torch ops' on every Rollout field, stuck vehicles and counters included."""
+    from lasil_pyg.data.toy import make_toy_period
+    from lasil_pyg.sim import simulator as sim_mod
+    from lasil_pyg.sim.simulator import SimConfig, Simulator
+
+    period, road = make_toy_period(n_vehicles=30, n_total_steps=260, seed=5)
+    cfg = SimConfig(stuck_after_s=20.0, goal_threshold=-1.0)
+    calls = []
+    bookkeep = B._KERNEL.bookkeep
+
+    class Counting:
+        norm2 = B._KERNEL.norm2
+
+        @staticmethod
+        def bookkeep(*a):
+            calls.append(1)
+            return bookkeep(*a)
+
+    def run(pure: bool):
+        with monkeypatch.context() as m:
+            if pure:
+                m.setenv(B.PURE_SCENE_ENV, "1")
+            else:
+                m.setattr(sim_mod, "_SCENE_KERNEL", Counting)
+            sim = Simulator(period, road, _HalfStopped(), cfg)
+            return sim.run_replicas(5, 200, list(range(replicas)))
+
+    got, want = run(False), run(True)
+    assert calls and sim_mod._NORM_FUSED[0] is not None
+    for g, w in zip(got, want):
+        for f in ("pos", "active", "removal_step", "removal_code", "entry_step", "stuck",
+                  "offroad", "cross_track"):
+            a, b = np.asarray(getattr(g, f)), np.asarray(getattr(w, f))
+            assert a.dtype == b.dtype and a.shape == b.shape, f
+            assert np.array_equal(a.view(np.uint8), b.view(np.uint8)), f
+        assert g.counters == w.counters
+        assert g.counters["stuck"] > 0 and g.stuck.any()
+
+
+@needs_kernel
+def test_norm_probe_picks_the_rounding_torch_uses():
+    from lasil_pyg.sim import simulator as sim_mod
+
+    fused = sim_mod._probe_norm2()
+    assert fused is not None
+    xy = torch.randn(333, 2) * 50
+    out = torch.empty(333)
+    B._KERNEL.norm2(xy.numpy(), out.numpy(), fused)
+    assert torch.equal(out.view(torch.int32), xy.norm(dim=1).view(torch.int32))
+
+
+@needs_kernel
+def test_bookkeep_outputs_are_the_torch_ops_bit_for_bit():
+    """The kernel's distance moved, standing-still times, stuck flags and shifted history
+    against the torch ops of Simulator._move on random states."""
+    from lasil_pyg.sim import simulator as sim_mod
+
+    g = torch.Generator().manual_seed(9)
+    v, p, n, dt = 50, 10, 31, 0.4
+    hist = torch.randn(v, p, 2, generator=g) * 100
+    mask = torch.rand(v, p, generator=g) > 0.3
+    still = (torch.rand(v, generator=g) * 70).float()
+    idx = torch.sort(torch.randperm(v, generator=g)[:n])[0]
+    cur = hist[idx, -1].clone()
+    step = torch.randn(n, 2, generator=g) * torch.logspace(-4, 1, n).unsqueeze(1)
+    new = cur + step
+    fused = sim_mod._probe_norm2()
+    h, m, s_, any_ = hist.clone(), mask.clone(), still.clone(), torch.zeros(v, dtype=torch.bool)
+    moved, stuck = torch.empty(n), torch.empty(n, dtype=torch.bool)
+    B._KERNEL.bookkeep(idx.numpy(), new.numpy(), cur.numpy(), h.numpy(), m.numpy(),
+                       s_.numpy(), any_.numpy(), moved.numpy(), stuck.numpy(), dt, 0.1,
+                       60.0 - 1e-6, fused)
+    want_moved = (new - cur).norm(dim=1)
+    speed = want_moved / dt
+    want_still = torch.where(speed < 0.1, still[idx] + dt, torch.zeros_like(speed))
+    want_stuck = want_still >= 60.0 - 1e-6
+    assert torch.equal(moved.view(torch.int32), want_moved.view(torch.int32))
+    assert torch.equal(s_[idx].view(torch.int32), want_still.view(torch.int32))
+    assert torch.equal(stuck, want_stuck) and bool(want_stuck.any())
+    assert torch.equal(any_, torch.zeros(v, dtype=torch.bool).index_fill_(0, idx[want_stuck],
+                                                                          True))
+    assert torch.equal(h[idx], torch.cat([hist[idx, 1:], new[:, None]], 1))
+    assert torch.equal(m[idx], torch.cat([mask[idx, 1:], torch.ones(n, 1, dtype=torch.bool)],
+                                         1))
+    rest = torch.ones(v, dtype=torch.bool).index_fill_(0, idx, False)
+    assert torch.equal(h[rest], hist[rest]) and torch.equal(s_[rest], still[rest])

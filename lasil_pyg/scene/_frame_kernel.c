@@ -1,6 +1,7 @@
-/* Compiled scene gathers (optional): the frame features of build_scene
- * (lasil_pyg/scene/build.py) and the route-progress rule (RouteArrays.advance,
- * lasil_pyg/scene/gathers.py).
+/* Compiled scene gathers and step bookkeeping (optional): the frame features of build_scene
+ * (lasil_pyg/scene/build.py), the route gathers and progress rule (RouteArrays.points /
+ * waypoints / advance, lasil_pyg/scene/gathers.py) and the simulator's move bookkeeping
+ * (lasil_pyg/sim/simulator.py).
  *
  * frames(past, pmask, fut, fmask, wp, width, dest, light, vtype, origin, heading,
  *        out_past, out_fut, out_ctx, n_types, past_masked, fut_mode)
@@ -44,6 +45,17 @@
  * float32 and (or None) out_edge [N] int64: for agent i and offset k_j the flat point
  * clamp(start + prog + k_j, start, start + length - 1) (its bits copied), and the edge of
  * min(start + prog, start + length - 1).
+ *
+ * bookkeep(idx, new, cur, hist, hist_mask, still, stuck_any, moved, stuck, dt, stuck_speed,
+ *          stuck_after, fused_norm) is the simulator's move bookkeeping (Simulator._move
+ * after the plan): idx [N] int64 slots, new / cur [N, 2] float32; in place on the state
+ * hist [V, P, 2] float32, hist_mask [V, P] bool, still [V] float32, stuck_any [V] bool;
+ * out moved [N] float32, stuck [N] bool. Per agent: its history shifted by one with new
+ * appended (mask True), moved = |new - cur| (sqrtf of fmaf(dy, dy, dx * dx) with fused_norm,
+ * as ATen's vectorised norm rounds it, else of dx * dx + dy * dy), speed = moved /
+ * (float)dt, still = speed < (float)stuck_speed ? still + (float)dt : 0, stuck = still >=
+ * (float)stuck_after (and stuck_any |= stuck). The caller checks which norm torch computes.
+ * norm2(xy [N, 2] float32, out [N] float32, fused_norm): that norm alone (the probe).
  *
  * finite(past, pmask, fut, fmask, wp, width, dest, light) -> bool: whether every value
  * build_scene's finiteness test looks at is finite (past points after the masked-point
@@ -518,7 +530,110 @@ static PyObject *route_points_py(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
+static inline float norm2f(float dx, float dy, int fused)
+{
+    return sqrtf(fused ? fmaf(dy, dy, dx * dx) : dx * dx + dy * dy);
+}
+
+static PyObject *norm2_py(PyObject *self, PyObject *args)
+{
+    PyObject *o[2];
+    int fused;
+    Buf b[2] = {{.held = 0}, {.held = 0}};
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOp:norm2", &o[0], &o[1], &fused))
+        return NULL;
+    if (get(o[0], &b[0], 2, 4, 'f', 0, 0, "xy") < 0 || get(o[1], &b[1], 1, 4, 'f', 1, 0,
+                                                           "out") < 0) {
+        release(b, 2);
+        return NULL;
+    }
+    const Py_ssize_t n = b[0].v.shape[0];
+    if (b[0].v.shape[1] != 2 || b[1].v.shape[0] != n) {
+        PyErr_SetString(PyExc_ValueError, "norm2: xy [N, 2], out [N]");
+        release(b, 2);
+        return NULL;
+    }
+    const float *xy = b[0].v.buf;
+    float *out = b[1].v.buf;
+    for (Py_ssize_t i = 0; i < n; i++)
+        out[i] = norm2f(xy[2 * i], xy[2 * i + 1], fused);
+    release(b, 2);
+    Py_RETURN_NONE;
+}
+
+static PyObject *bookkeep_py(PyObject *self, PyObject *args)
+{
+    PyObject *o[9];
+    double dt, stuck_speed, stuck_after;
+    int fused;
+    Buf b[9];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOdddp:bookkeep", &o[0], &o[1], &o[2], &o[3], &o[4],
+                          &o[5], &o[6], &o[7], &o[8], &dt, &stuck_speed, &stuck_after, &fused))
+        return NULL;
+    static const int ndim[9] = {1, 2, 2, 3, 2, 1, 1, 1, 1};
+    static const char kind[9] = {'q', 'f', 'f', 'f', 'b', 'f', 'b', 'f', 'b'};
+    static const Py_ssize_t item[9] = {8, 4, 4, 4, 1, 4, 1, 4, 1};
+    static const char *names[9] = {"idx", "new", "cur", "hist", "hist_mask", "still",
+                                   "stuck_any", "moved", "stuck"};
+    for (int a = 0; a < 9; a++)
+        b[a].held = 0;
+    for (int a = 0; a < 9; a++)
+        if (get(o[a], &b[a], ndim[a], item[a], kind[a], a >= 3, 0, names[a]) < 0) {
+            release(b, 9);
+            return NULL;
+        }
+    const Py_ssize_t n = b[0].v.shape[0], v = b[3].v.shape[0], P = b[3].v.shape[1];
+    int ok = b[1].v.shape[0] == n && b[1].v.shape[1] == 2 && b[2].v.shape[0] == n &&
+             b[2].v.shape[1] == 2 && b[3].v.shape[2] == 2 && P >= 1 && b[4].v.shape[0] == v &&
+             b[4].v.shape[1] == P && b[5].v.shape[0] == v && b[6].v.shape[0] == v &&
+             b[7].v.shape[0] == n && b[8].v.shape[0] == n;
+    const int64_t *idx = b[0].v.buf;
+    for (Py_ssize_t i = 0; ok && i < n; i++)
+        ok = idx[i] >= 0 && idx[i] < v;
+    if (!ok) {
+        PyErr_SetString(PyExc_ValueError, "bookkeep: idx [N] in [0, V), new / cur [N, 2], "
+                        "hist [V, P, 2], hist_mask [V, P], still / stuck_any [V], moved / "
+                        "stuck [N]");
+        release(b, 9);
+        return NULL;
+    }
+    const float *nw = b[1].v.buf, *cur = b[2].v.buf;
+    float *hist = b[3].v.buf, *still = b[5].v.buf, *moved = b[7].v.buf;
+    uint8_t *mask = b[4].v.buf, *any = b[6].v.buf, *stuck = b[8].v.buf;
+    const float fdt = (float)dt, fspeed = (float)stuck_speed, fafter = (float)stuck_after;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const Py_ssize_t s = idx[i];
+        float *h = hist + s * P * 2;
+        uint8_t *m = mask + s * P;
+        memmove(h, h + 2, (size_t)(P - 1) * 2 * sizeof(float));
+        memmove(m, m + 1, (size_t)(P - 1));
+        h[2 * (P - 1)] = nw[2 * i];
+        h[2 * (P - 1) + 1] = nw[2 * i + 1];
+        m[P - 1] = 1;
+        const float d = norm2f(nw[2 * i] - cur[2 * i], nw[2 * i + 1] - cur[2 * i + 1], fused);
+        moved[i] = d;
+        const float speed = d / fdt;
+        const float st = speed < fspeed ? still[s] + fdt : 0.0f;
+        still[s] = st;
+        stuck[i] = st >= fafter;
+        if (stuck[i])
+            any[s] = 1;
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 9);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
+    {"bookkeep", bookkeep_py, METH_VARARGS,
+     "bookkeep(idx, new, cur, hist, hist_mask, still, stuck_any, moved, stuck, dt, "
+     "stuck_speed, stuck_after, fused_norm): the simulator's move bookkeeping, in place (see "
+     "the file's header)."},
+    {"norm2", norm2_py, METH_VARARGS,
+     "norm2(xy, out, fused_norm): the 2-vector norms of xy [N, 2] float32 into out [N]."},
     {"route_points", route_points_py, METH_VARARGS,
      "route_points(xy, width, edge, start, length, rows, prog, k, out_xy, out_width, out_edge):"
      " RouteArrays.points / waypoints, written into the outputs (see the file's header)."},
@@ -538,7 +653,7 @@ static PyMethodDef methods[] = {
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT,
     .m_name = "_frame_kernel",
-    .m_doc = "Compiled scene gathers: build_scene's frame features, RouteArrays.advance.",
+    .m_doc = "Compiled scene gathers and step bookkeeping (see the file's header).",
     .m_size = -1,
     .m_methods = methods,
 };

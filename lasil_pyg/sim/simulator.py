@@ -65,6 +65,11 @@ from lasil_pyg.sim.policies import Observation, Policy
 from lasil_pyg.sim.postprocess import PlanPostprocessor
 from lasil_pyg.sim_config import SimConfig
 
+try:  # the optional compiled move bookkeeping (setup.py builds it where it can)
+    from lasil_pyg.scene import _frame_kernel as _SCENE_KERNEL
+except ImportError:  # not built: the torch ops
+    _SCENE_KERNEL = None
+
 LIGHT_TABLE_BUDGET_MB = 64.0
 """Upper bound on a run's precomputed light states (:meth:`Simulator._light_table`); a
 longer run or a larger network computes them step by step instead."""
@@ -908,25 +913,38 @@ class Simulator:
         if n_bad:
             self._count("nan_guard", idx[bad])
         self._count("agent_steps", idx)
-        # move: shift the history, append the new position (idx is unique and ascending:
-        # index_select / index_copy_ / index_fill_ do what x[idx] (=) does, for less)
-        hist, mask = self.hist.index_select(0, idx), self.hist_mask.index_select(0, idx)
-        self.hist.index_copy_(0, idx, torch.cat([hist[:, 1:], new[:, None]], dim=1))
-        self.hist_mask.index_copy_(0, idx, torch.cat([mask[:, 1:], torch.ones_like(mask[:, :1])],
-                                                     dim=1))
-        moved = (new - cur).norm(dim=1)
-        row, prog = self._update_progress(idx, new, moved)
+        fused = bookkeeping_kernel(self, idx, new, cur)
+        if fused is not None:  # the same bookkeeping, compiled (bit-identical, tested)
+            moved = torch.empty(idx.shape[0])
+            is_stuck = torch.empty(idx.shape[0], dtype=torch.bool)
+            _SCENE_KERNEL.bookkeep(idx.numpy(), new.contiguous().numpy(),
+                                   cur.contiguous().numpy(), self.hist.numpy(),
+                                   self.hist_mask.numpy(), self.still_s.numpy(),
+                                   self._stuck_any.numpy(), moved.numpy(), is_stuck.numpy(), dt,
+                                   float(cfg.stuck_speed), float(cfg.stuck_after_s) - 1e-6,
+                                   fused)
+            row, prog = self._update_progress(idx, new, moved)
+        else:
+            # move: shift the history, append the new position (idx is unique and ascending:
+            # index_select / index_copy_ / index_fill_ do what x[idx] (=) does, for less)
+            hist, mask = self.hist.index_select(0, idx), self.hist_mask.index_select(0, idx)
+            self.hist.index_copy_(0, idx, torch.cat([hist[:, 1:], new[:, None]], dim=1))
+            self.hist_mask.index_copy_(0, idx, torch.cat(
+                [mask[:, 1:], torch.ones_like(mask[:, :1])], dim=1))
+            moved = (new - cur).norm(dim=1)
+            row, prog = self._update_progress(idx, new, moved)
+            speed = moved / dt
+            still = torch.where(speed < cfg.stuck_speed, self.still_s.index_select(0, idx) + dt,
+                                torch.zeros_like(speed))
+            self.still_s.index_copy_(0, idx, still)
+            is_stuck = still >= cfg.stuck_after_s - 1e-6
         self._cross.append((new - self.routes.point_at(row, prog)).norm(dim=1))
         if self.n_replicas > 1:
             self._cross_slot.append(idx)
-        speed = moved / dt
-        still = torch.where(speed < cfg.stuck_speed, self.still_s.index_select(0, idx) + dt,
-                            torch.zeros_like(speed))
-        self.still_s.index_copy_(0, idx, still)
-        is_stuck = still >= cfg.stuck_after_s - 1e-6
         stuck = idx[is_stuck]
         self._count("stuck", stuck)
-        self._stuck_any.index_fill_(0, stuck, True)
+        if fused is None:
+            self._stuck_any.index_fill_(0, stuck, True)
         if self.surface is not None and not self._offroad_at_end:
             d = self.surface.distance_to_road(new.detach().cpu().numpy())
             off = idx[torch.as_tensor(np.asarray(d) > cfg.offroad_distance, device=self.device)]
@@ -938,6 +956,56 @@ class Simulator:
                 scene = obs._scene.clone().to("cpu")
                 self._scenes.append(scene if self.n_replicas == 1 else (scene, obs.batch.cpu()))
         timer.lap("bookkeeping")
+
+
+_NORM_FUSED: list = []  # [fused_norm] once probed: which 2-vector norm torch computes
+
+
+def bookkeeping_kernel(sim: Simulator, idx: torch.Tensor, new: torch.Tensor,
+                       cur: torch.Tensor) -> bool | None:
+    """The compiled move bookkeeping's ``fused_norm`` flag (``lasil_pyg/scene/
+    _frame_kernel.c``: history shift, distance moved, standing-still time, stuck flags), or
+    None where the torch ops run: the kernel is not built, ``LASIL_PYG_PURE_SCENE`` is set,
+    the state is not on the CPU in float32 / bool / int64, or neither norm rounding
+    reproduces torch's ``(new - cur).norm(dim=1)`` (probed once per process: ATen's
+    vectorised kernels round it as ``sqrt(fma(y, y, x * x))``, the scalar ones as
+    ``sqrt(x * x + y * y)``)."""
+    import os
+
+    from lasil_pyg.scene.gathers import PURE_SCENE_ENV
+
+    if _SCENE_KERNEL is None or os.environ.get(PURE_SCENE_ENV, "") not in ("", "0"):
+        return None
+    state = (sim.hist, sim.hist_mask, sim.still_s, sim._stuck_any)
+    if not (idx.device.type == "cpu" and sim.hist.device.type == "cpu"
+            and idx.dtype == torch.long and new.dtype == cur.dtype == torch.float32
+            and sim.hist.dtype == sim.still_s.dtype == torch.float32
+            and sim.hist_mask.dtype == sim._stuck_any.dtype == torch.bool
+            and all(t.is_contiguous() for t in state)):
+        return None
+    if not _NORM_FUSED:
+        _NORM_FUSED.append(_probe_norm2())
+    return _NORM_FUSED[0]
+
+
+def _probe_norm2() -> bool | None:
+    """The ``fused_norm`` flag whose norms equal torch's on a fixed probe (2-vectors of all
+    magnitudes, batch sizes that exercise vector bodies and scalar tails), or None unless
+    exactly one does."""
+    g = torch.Generator().manual_seed(0)
+    with torch.inference_mode(False), torch.no_grad():
+        agree = []
+        for fused in (True, False):
+            ok = True
+            for n in (1, 3, 7, 8, 17, 64, 257, 1000):
+                xy = torch.randn(n, 2, generator=g) * torch.logspace(-3, 3, n).unsqueeze(1)
+                want = xy.norm(dim=1)
+                got = torch.empty(n)
+                _SCENE_KERNEL.norm2(xy.numpy(), got.numpy(), fused)
+                ok = ok and torch.equal(got.view(torch.int32), want.view(torch.int32))
+            if ok:
+                agree.append(fused)
+    return agree[0] if len(agree) == 1 else None
 
 
 def agent_steps_per_second(rollout: Rollout) -> float:

@@ -13,11 +13,14 @@ so the scene's waypoints are torch gathers in both variants).
 ``gathers``: ``RouteArrays.points`` / ``waypoints`` (the waypoints of the observation, the
 projection's corridor) as torch gathers against the compiled ones: wall time in
 ``Simulator.waypoints`` + ``Simulator.corridor`` per step (``ab_gathers.log``).
+``bookkeeping``: the move bookkeeping (history shift, distance moved, standing-still time,
+stuck flags) as torch ops against the compiled one: the rollouts' ``bookkeeping`` stage per
+step (``ab_bookkeeping.log``).
 Both print the rollouts' thread CPU time per step and whether the positions are
 bit-identical.
 
-Usage: ``python ab_stop9.py {lights,scene,progress,gathers} CACHE CKPT [--reps 3]``
-(``CACHE`` = the demo's ``cache/town``, ``CKPT`` = ``runs/demo_lasil/checkpoints/last.ckpt``).
+Usage: ``python ab_stop9.py WHAT CACHE CKPT [--reps 3]`` (``WHAT``: one of the above;
+``CACHE`` = the demo's ``cache/town``, ``CKPT`` = ``runs/demo_lasil/checkpoints/last.ckpt``).
 """
 
 import argparse
@@ -58,6 +61,10 @@ def set_scene(variant: str) -> None:
     build_mod._KERNEL = None if variant == "torch ops" else FRAME_KERNEL
 
 
+def set_bookkeeping(variant: str) -> None:
+    sim_mod._SCENE_KERNEL = None if variant == "torch ops" else FRAME_KERNEL
+
+
 def set_progress(variant: str) -> None:
     gathers._KERNEL = None if variant == "torch ops" else FRAME_KERNEL
 
@@ -67,7 +74,7 @@ FRAME_KERNEL = build_mod._KERNEL
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=["lights", "scene", "progress", "gathers"])
+    ap.add_argument("what", choices=["lights", "scene", "progress", "gathers", "bookkeeping"])
     ap.add_argument("cache")
     ap.add_argument("ckpt")
     ap.add_argument("--reps", type=int, default=3)
@@ -85,6 +92,8 @@ def main() -> None:
     elif a.what == "progress":
         variants, switch, part = ["torch ops", "kernel"], set_progress, "_update_progress"
         timed(sim_mod.Simulator, "_update_progress", acc)
+    elif a.what == "bookkeeping":
+        variants, switch, part = ["torch ops", "kernel"], set_bookkeeping, "bookkeeping stage"
     else:  # the gathers switch also switches advance: time only the gathers
         variants, switch, part = ["torch ops", "kernel"], set_progress, "waypoints+corridor"
         timed(sim_mod.Simulator, "waypoints", acc)
@@ -105,6 +114,8 @@ def main() -> None:
             ros = learned.episodes(jobs)
             steps = ros[0].n_steps - 1
             res[v]["cpu_ms"].append(1e3 * (time.thread_time() - c0) / steps)
+            if a.what == "bookkeeping":
+                acc[0] = sum(r.timings["bookkeeping"] for r in ros)
             res[v]["part_us"].append(1e6 * acc[0] / steps)
             res[v]["build_ms"].append(1e3 * build[0])
             pos.setdefault(v, [r.pos for r in ros])
