@@ -84,6 +84,17 @@ def _inputs(seed: int, n: int = 40, dtype=torch.float32, masked_past: bool = Tru
                 cfg=cfg, future_world=cast(fut), future_mask=fmask)
 
 
+def _counting(name: str, calls: list):
+    """The compiled module with its function ``name`` counting its calls in ``calls``."""
+    import types
+
+    fn = getattr(B._KERNEL, name)
+    module = types.SimpleNamespace(**{k: getattr(B._KERNEL, k) for k in dir(B._KERNEL)
+                                      if not k.startswith("__")})
+    setattr(module, name, lambda *a: (calls.append(1), fn(*a))[1])
+    return module
+
+
 def _both(monkeypatch, seeds=(0,), **kwargs):
     """(kernel, torch) scenes of the same inputs and generator seeds."""
     def build(pure: bool, seed: int):
@@ -108,17 +119,7 @@ def _both(monkeypatch, seeds=(0,), **kwargs):
 def test_kernel_scenes_are_the_torch_scenes_bit_for_bit(monkeypatch, dtype, future,
                                                         masked_past):
     calls = []
-    frames = B._KERNEL.frames
-
-    class Counting:
-        finite = B._KERNEL.finite
-
-        @staticmethod
-        def frames(*a):
-            calls.append(1)
-            return frames(*a)
-
-    monkeypatch.setattr(B, "_KERNEL", Counting)
+    monkeypatch.setattr(B, "_KERNEL", _counting("frames", calls))
     for noise in (0.0, 2.0):
         cfg = SceneConfig(origin_noise_std=noise)
         kw = _inputs(3, dtype=dtype, masked_past=masked_past, future=future, cfg=cfg)
@@ -380,22 +381,14 @@ def test_compiled_bookkeeping_rollouts_are_the_torch_rollouts(monkeypatch, repli
     period, road = make_toy_period(n_vehicles=30, n_total_steps=260, seed=5)
     cfg = SimConfig(stuck_after_s=20.0, goal_threshold=-1.0)
     calls = []
-    bookkeep = B._KERNEL.bookkeep
-
-    class Counting:
-        norm2 = B._KERNEL.norm2
-
-        @staticmethod
-        def bookkeep(*a):
-            calls.append(1)
-            return bookkeep(*a)
+    counting = _counting("bookkeep", calls)
 
     def run(pure: bool):
         with monkeypatch.context() as m:
             if pure:
                 m.setenv(B.PURE_SCENE_ENV, "1")
             else:
-                m.setattr(sim_mod, "_SCENE_KERNEL", Counting)
+                m.setattr(sim_mod, "_SCENE_KERNEL", counting)
             sim = Simulator(period, road, _HalfStopped(), cfg)
             return sim.run_replicas(5, 200, list(range(replicas)))
 

@@ -133,6 +133,38 @@ static void release(Buf *b, int n)
             PyBuffer_Release(&b[i].v);
 }
 
+/* a ValueError with msg, every held buffer of b[0 .. n-1] released; NULL */
+static PyObject *refuse(Buf *b, int n, const char *msg)
+{
+    PyErr_SetString(PyExc_ValueError, msg);
+    release(b, n);
+    return NULL;
+}
+
+/* get() for objects o[0 .. n-1] described by a spec string of one letter per buffer
+ * ('f' float32, 'd' float64, 'b' bool, 'q' int64; upper case: writable; a trailing '?'
+ * after a letter: None allowed); 0, or -1 with every held buffer released (error set). */
+static int get_all(PyObject **o, Buf *b, int n, const int *ndim, const char *spec,
+                   const char *const *names)
+{
+    for (int a = 0; a < n; a++)
+        b[a].held = 0;
+    for (int a = 0; a < n; a++, spec++) {
+        char c = *spec;
+        int writable = c >= 'A' && c <= 'Z';
+        c = writable ? (char)(c - 'A' + 'a') : c;
+        int optional = spec[1] == '?';
+        spec += optional;
+        char kind = c == 'd' ? 'f' : c;
+        Py_ssize_t item = c == 'f' ? 4 : (c == 'd' || c == 'q' ? 8 : 1);
+        if (get(o[a], &b[a], ndim[a], item, kind, writable, optional, names[a]) < 0) {
+            release(b, n);
+            return -1;
+        }
+    }
+    return 0;
+}
+
 /* element j of a float32 (is64 0) or float64 buffer, as float64 (exact) */
 static inline double ld(const void *p, Py_ssize_t j, int is64)
 {
@@ -368,14 +400,11 @@ static PyObject *frames_py(PyObject *self, PyObject *args)
     const int64_t *vt = b[8].v.buf;
     for (Py_ssize_t i = 0; ok && i < n; i++)
         ok = vt[i] >= 0 && vt[i] < n_types;
-    if (!ok) {
-        PyErr_SetString(PyExc_ValueError, "frames: vtype [N] in [0, n_types), origin and "
+    if (!ok)
+        return refuse(b, 14, "frames: vtype [N] in [0, n_types), origin and "
                         "heading [N, 2], out_past [N, P, 2], out_fut [N, F, 2], out_ctx "
                         "[N, n_types + 3 W + 8], a future for fut_mode 1 / 2 and its mask "
                         "for 2, pmask with past_masked");
-        release(b, 14);
-        return NULL;
-    }
     Py_BEGIN_ALLOW_THREADS
     frames_run(b[0].v.buf, b[1].held ? b[1].v.buf : NULL, b[2].held ? b[2].v.buf : NULL,
                b[3].held ? b[3].v.buf : NULL, b[4].v.buf, b[5].v.buf, b[6].v.buf, b[7].v.buf,
@@ -440,30 +469,20 @@ static PyObject *advance_py(PyObject *self, PyObject *args)
                           &o[5], &o[6], &ds, &window, &o[7]))
         return NULL;
     static const int ndim[8] = {2, 1, 1, 1, 1, 2, 1, 1};
-    static const char kind[8] = {'f', 'q', 'q', 'q', 'q', 'f', 'f', 'q'};
-    static const char *names[8] = {"xy", "start", "length", "rows", "prog", "pos", "moved",
-                                   "out"};
-    for (int a = 0; a < 8; a++)
-        b[a].held = 0;
-    for (int a = 0; a < 8; a++)
-        if (get(o[a], &b[a], ndim[a], kind[a] == 'f' ? 4 : 8, kind[a], a == 7, 0,
-                names[a]) < 0) {
-            release(b, 8);
-            return NULL;
-        }
+    static const char *const names[8] = {"xy", "start", "length", "rows", "prog", "pos",
+                                         "moved", "out"};
+    if (get_all(o, b, 8, ndim, "fqqqqffQ", names) < 0)
+        return NULL;
     const Py_ssize_t n = b[3].v.shape[0], r = b[1].v.shape[0], m = b[0].v.shape[0];
     int ok = b[0].v.shape[1] == 2 && b[2].v.shape[0] == r && b[4].v.shape[0] == n &&
              b[5].v.shape[0] == n && b[5].v.shape[1] == 2 && b[6].v.shape[0] == n &&
              b[7].v.shape[0] == n && window >= 0;
     const int64_t *st = b[1].v.buf, *len = b[2].v.buf, *rw = b[3].v.buf, *pg = b[4].v.buf;
     ok = ok && routes_ok(st, len, rw, pg, n, r, m);
-    if (!ok) {
-        PyErr_SetString(PyExc_ValueError, "advance: xy [M, 2], start / length [R] (routes "
+    if (!ok)
+        return refuse(b, 8, "advance: xy [M, 2], start / length [R] (routes "
                         "inside xy, length >= 1), rows [N] in [0, R), prog [N] >= 0, pos "
                         "[N, 2], moved [N], out [N], window >= 0");
-        release(b, 8);
-        return NULL;
-    }
     Py_BEGIN_ALLOW_THREADS
     advance_run(b[0].v.buf, st, len, rw, pg, b[5].v.buf, b[6].v.buf, (float)ds, window,
                 b[7].v.buf, n);
@@ -481,17 +500,10 @@ static PyObject *route_points_py(PyObject *self, PyObject *args)
                           &o[5], &o[6], &o[7], &o[8], &o[9], &o[10]))
         return NULL;
     static const int ndim[11] = {2, 1, 1, 1, 1, 1, 1, 1, 3, 2, 1};
-    static const char kind[11] = {'f', 'f', 'q', 'q', 'q', 'q', 'q', 'q', 'f', 'f', 'q'};
-    static const char *names[11] = {"xy", "width", "edge", "start", "length", "rows", "prog",
-                                    "k", "out_xy", "out_width", "out_edge"};
-    for (int a = 0; a < 11; a++)
-        b[a].held = 0;
-    for (int a = 0; a < 11; a++)
-        if (get(o[a], &b[a], ndim[a], kind[a] == 'f' ? 4 : 8, kind[a], a >= 8, a == 10,
-                names[a]) < 0) {
-            release(b, 11);
-            return NULL;
-        }
+    static const char *const names[11] = {"xy", "width", "edge", "start", "length", "rows",
+                                          "prog", "k", "out_xy", "out_width", "out_edge"};
+    if (get_all(o, b, 11, ndim, "ffqqqqqqFFQ?", names) < 0)
+        return NULL;
     const Py_ssize_t m = b[0].v.shape[0], r = b[3].v.shape[0], n = b[5].v.shape[0];
     const Py_ssize_t K = b[7].v.shape[0];
     int ok = b[0].v.shape[1] == 2 && b[1].v.shape[0] == m && b[2].v.shape[0] == m &&
@@ -500,13 +512,10 @@ static PyObject *route_points_py(PyObject *self, PyObject *args)
              b[9].v.shape[1] == K && (!b[10].held || b[10].v.shape[0] == n);
     const int64_t *st = b[3].v.buf, *len = b[4].v.buf, *rw = b[5].v.buf, *pg = b[6].v.buf;
     ok = ok && routes_ok(st, len, rw, NULL, n, r, m);
-    if (!ok) {
-        PyErr_SetString(PyExc_ValueError, "route_points: xy [M, 2], width / edge [M], start / "
+    if (!ok)
+        return refuse(b, 11, "route_points: xy [M, 2], width / edge [M], start / "
                         "length [R] (routes inside xy, length >= 1), rows / prog [N] (rows in "
                         "[0, R)), k [K], out_xy [N, K, 2], out_width [N, K], out_edge [N]");
-        release(b, 11);
-        return NULL;
-    }
     const float *xy = b[0].v.buf;
     const float *w = b[1].v.buf;
     const int64_t *edge = b[2].v.buf, *k = b[7].v.buf;
@@ -573,17 +582,10 @@ static PyObject *bookkeep_py(PyObject *self, PyObject *args)
                           &o[5], &o[6], &o[7], &o[8], &dt, &stuck_speed, &stuck_after, &fused))
         return NULL;
     static const int ndim[9] = {1, 2, 2, 3, 2, 1, 1, 1, 1};
-    static const char kind[9] = {'q', 'f', 'f', 'f', 'b', 'f', 'b', 'f', 'b'};
-    static const Py_ssize_t item[9] = {8, 4, 4, 4, 1, 4, 1, 4, 1};
-    static const char *names[9] = {"idx", "new", "cur", "hist", "hist_mask", "still",
-                                   "stuck_any", "moved", "stuck"};
-    for (int a = 0; a < 9; a++)
-        b[a].held = 0;
-    for (int a = 0; a < 9; a++)
-        if (get(o[a], &b[a], ndim[a], item[a], kind[a], a >= 3, 0, names[a]) < 0) {
-            release(b, 9);
-            return NULL;
-        }
+    static const char *const names[9] = {"idx", "new", "cur", "hist", "hist_mask", "still",
+                                         "stuck_any", "moved", "stuck"};
+    if (get_all(o, b, 9, ndim, "qffFBFBFB", names) < 0)
+        return NULL;
     const Py_ssize_t n = b[0].v.shape[0], v = b[3].v.shape[0], P = b[3].v.shape[1];
     int ok = b[1].v.shape[0] == n && b[1].v.shape[1] == 2 && b[2].v.shape[0] == n &&
              b[2].v.shape[1] == 2 && b[3].v.shape[2] == 2 && P >= 1 && b[4].v.shape[0] == v &&
@@ -592,13 +594,10 @@ static PyObject *bookkeep_py(PyObject *self, PyObject *args)
     const int64_t *idx = b[0].v.buf;
     for (Py_ssize_t i = 0; ok && i < n; i++)
         ok = idx[i] >= 0 && idx[i] < v;
-    if (!ok) {
-        PyErr_SetString(PyExc_ValueError, "bookkeep: idx [N] in [0, V), new / cur [N, 2], "
+    if (!ok)
+        return refuse(b, 9, "bookkeep: idx [N] in [0, V), new / cur [N, 2], "
                         "hist [V, P, 2], hist_mask [V, P], still / stuck_any [V], moved / "
                         "stuck [N]");
-        release(b, 9);
-        return NULL;
-    }
     const float *nw = b[1].v.buf, *cur = b[2].v.buf;
     float *hist = b[3].v.buf, *still = b[5].v.buf, *moved = b[7].v.buf;
     uint8_t *mask = b[4].v.buf, *any = b[6].v.buf, *stuck = b[8].v.buf;
