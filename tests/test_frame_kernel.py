@@ -356,6 +356,32 @@ def test_kernel_refuses_indices_outside_the_routes():
                           torch.empty(1, dtype=torch.long).numpy())
 
 
+def _kernel_and_torch(monkeypatch, name: str, calls: list, run):
+    """``run()`` with the simulator's compiled module (its ``name`` counted in ``calls``),
+    then with LASIL_PYG_PURE_SCENE=1 (the torch ops)."""
+    from lasil_pyg.sim import simulator as sim_mod
+
+    with monkeypatch.context() as m:
+        m.setattr(sim_mod, "_SCENE_KERNEL", _counting(name, calls))
+        got = run()
+    with monkeypatch.context() as m:
+        m.setenv(B.PURE_SCENE_ENV, "1")
+        want = run()
+    return got, want
+
+
+def _assert_rollouts_equal(got, want) -> None:
+    """Every Rollout field byte for byte, and the counters."""
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        for f in ("pos", "active", "removal_step", "removal_code", "entry_step", "stuck",
+                  "offroad", "cross_track"):
+            a, b = np.asarray(getattr(g, f)), np.asarray(getattr(w, f))
+            assert a.dtype == b.dtype and a.shape == b.shape, f
+            assert np.array_equal(a.view(np.uint8), b.view(np.uint8)), f
+        assert g.counters == w.counters
+
+
 class _HalfStopped:
     """Constant velocity for odd vehicles, standing still for even ones (they get stuck)."""
 
@@ -381,26 +407,11 @@ def test_compiled_bookkeeping_rollouts_are_the_torch_rollouts(monkeypatch, repli
     period, road = make_toy_period(n_vehicles=30, n_total_steps=260, seed=5)
     cfg = SimConfig(stuck_after_s=20.0, goal_threshold=-1.0)
     calls = []
-    counting = _counting("bookkeep", calls)
-
-    def run(pure: bool):
-        with monkeypatch.context() as m:
-            if pure:
-                m.setenv(B.PURE_SCENE_ENV, "1")
-            else:
-                m.setattr(sim_mod, "_SCENE_KERNEL", counting)
-            sim = Simulator(period, road, _HalfStopped(), cfg)
-            return sim.run_replicas(5, 200, list(range(replicas)))
-
-    got, want = run(False), run(True)
+    got, want = _kernel_and_torch(monkeypatch, "bookkeep", calls, lambda: Simulator(
+        period, road, _HalfStopped(), cfg).run_replicas(5, 200, list(range(replicas))))
     assert calls and sim_mod._NORM_FUSED[0] is not None
-    for g, w in zip(got, want):
-        for f in ("pos", "active", "removal_step", "removal_code", "entry_step", "stuck",
-                  "offroad", "cross_track"):
-            a, b = np.asarray(getattr(g, f)), np.asarray(getattr(w, f))
-            assert a.dtype == b.dtype and a.shape == b.shape, f
-            assert np.array_equal(a.view(np.uint8), b.view(np.uint8)), f
-        assert g.counters == w.counters
+    _assert_rollouts_equal(got, want)
+    for g in got:
         assert g.counters["stuck"] > 0 and g.stuck.any()
 
 
@@ -451,3 +462,33 @@ def test_bookkeep_outputs_are_the_torch_ops_bit_for_bit():
                                          1))
     rest = torch.ones(v, dtype=torch.bool).index_fill_(0, idx, False)
     assert torch.equal(h[rest], hist[rest]) and torch.equal(s_[rest], still[rest])
+
+
+@needs_kernel
+@pytest.mark.parametrize("case", ["one", "episodes"])
+@pytest.mark.parametrize("goal", [8.0, -1.0])
+def test_compiled_arrival_rollouts_are_the_torch_rollouts(monkeypatch, case, goal):
+    """Entries, records and exits by goal and by the end of the route through the compiled
+    arrival equal the torch ops' on every Rollout field, for one episode and for episodes of
+    two periods with their own clocks (per-slot entry steps)."""
+    from dataclasses import replace
+
+    from lasil_pyg.data.toy import make_toy_period
+    from lasil_pyg.sim.policies import ConstantVelocityPolicy
+    from lasil_pyg.sim.simulator import Episode, SimConfig, Simulator
+
+    period, road = make_toy_period(n_vehicles=40, n_total_steps=300, seed=7)
+    other = replace(period, period_id="other")
+    calls = []
+    episodes = ([Episode(period, 0, 250)] if case == "one" else
+                [Episode(period, 0, 250), Episode(other, 37, 180, 1), Episode(period, 12, 90)])
+    got, want = _kernel_and_torch(monkeypatch, "arrive", calls, lambda: Simulator(
+        period, road, ConstantVelocityPolicy(), SimConfig(goal_threshold=goal)
+    ).run_episodes(episodes))
+    assert len(calls) >= 250
+    codes = set()
+    _assert_rollouts_equal(got, want)
+    for g in got:
+        codes |= set(np.unique(g.removal_code).tolist())
+    # exits by goal (a goal radius) or by the end of the route (none) happened
+    assert (1 if goal > 0 else 2) in codes

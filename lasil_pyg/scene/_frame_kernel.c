@@ -57,6 +57,22 @@
  * (float)stuck_after (and stuck_any |= stuck). The caller checks which norm torch computes.
  * norm2(xy [N, 2] float32, out [N] float32, fused_norm): that norm alone (the probe).
  *
+ * arrive(state, enter_step, slot_start, step, hist, dest, pos_k, act_k, removal_step,
+ *        removal_code, xy, start, length, row, prog, goal_threshold, fused_norm, entering,
+ *        exited, idx) -> (n_enter, n_idx) is the simulator's arrival at a step
+ * (Simulator._arrive without a policy that decides exits itself): over the V slots, in
+ * place on state [V] int8 (0 pending, 1 active, 2 removed), removal_step [V] int64 and
+ * removal_code [V] int8; pos_k [V, 2] float32 and act_k [V] bool (the step's record row)
+ * written; entering / exited [V] bool and idx [V] int64 (the first n_idx entries: the slots
+ * still active, ascending) out. A pending slot whose entry step (enter_step) is its step
+ * (step + slot_start[v], or step without slot_start) becomes active; an active slot records
+ * its current position hist[v, P - 1]; it is removed with code 1 (goal) where |current -
+ * dest| (the norm as above) <= (float)goal_threshold, else code 2 (end of route) where its
+ * progress is at its route's last point and its position is past that point along the
+ * route's final direction (((x - e.x) * (e.x - p.x) + (y - e.y) * (e.y - p.y)) > 0 with e the
+ * last point and p the one before it, or a one-point route), its removal step being its
+ * step. Route arrays as in advance; row / prog [V].
+ *
  * finite(past, pmask, fut, fmask, wp, width, dest, light) -> bool: whether every value
  * build_scene's finiteness test looks at is finite (past points after the masked-point
  * replacement, futures after the masked-point zeroing, waypoints, widths, destinations,
@@ -115,12 +131,14 @@ static int get(PyObject *obj, Buf *b, int ndim, Py_ssize_t item, char kind, int 
              (f[0] == 'd' && b->v.itemsize == 8 && item != 4);
     else if (ok && kind == 'b')
         ok = f[0] == '?' && b->v.itemsize == 1;
+    else if (ok && kind == 'i')
+        ok = f[0] == 'b' && b->v.itemsize == 1;
     else if (ok)
         ok = (f[0] == 'q' || f[0] == 'l') && b->v.itemsize == 8;
     if (!ok) {
         PyErr_Format(PyExc_ValueError, "frames: %s must be a C-contiguous %s array of %d "
-                     "dimensions", name, kind == 'f' ? "float" : kind == 'b' ? "bool" : "int64",
-                     ndim);
+                     "dimensions", name, kind == 'f' ? "float" : kind == 'b' ? "bool" :
+                     kind == 'i' ? "int8" : "int64", ndim);
         return -1;
     }
     return 0;
@@ -142,8 +160,9 @@ static PyObject *refuse(Buf *b, int n, const char *msg)
 }
 
 /* get() for objects o[0 .. n-1] described by a spec string of one letter per buffer
- * ('f' float32, 'd' float64, 'b' bool, 'q' int64; upper case: writable; a trailing '?'
- * after a letter: None allowed); 0, or -1 with every held buffer released (error set). */
+ * ('f' float32, 'd' float64, 'b' bool, 'i' int8, 'q' int64; upper case: writable; a
+ * trailing '?' after a letter: None allowed); 0, or -1 with every held buffer released
+ * (error set). */
 static int get_all(PyObject **o, Buf *b, int n, const int *ndim, const char *spec,
                    const char *const *names)
 {
@@ -156,7 +175,7 @@ static int get_all(PyObject **o, Buf *b, int n, const int *ndim, const char *spe
         int optional = spec[1] == '?';
         spec += optional;
         char kind = c == 'd' ? 'f' : c;
-        Py_ssize_t item = c == 'f' ? 4 : (c == 'd' || c == 'q' ? 8 : 1);
+        Py_ssize_t item = c == 'f' ? 4 : (c == 'd' || c == 'q' ? 8 : 1); /* b, i: 1 */
         if (get(o[a], &b[a], ndim[a], item, kind, writable, optional, names[a]) < 0) {
             release(b, n);
             return -1;
@@ -426,6 +445,17 @@ static int routes_ok(const int64_t *st, const int64_t *len, const int64_t *rw,
     return 1;
 }
 
+/* routes_ok over buffers b[xy], b[start], b[length], b[rows] and b[prog] (-1: none) */
+static int routes_in(const Buf *b, int xy, int start, int length, int rows, int prog)
+{
+    const Py_ssize_t r = b[start].v.shape[0];
+    return b[xy].v.shape[1] == 2 && b[length].v.shape[0] == r &&
+           (prog < 0 || b[prog].v.shape[0] == b[rows].v.shape[0]) &&
+           routes_ok(b[start].v.buf, b[length].v.buf, b[rows].v.buf,
+                     prog < 0 ? NULL : b[prog].v.buf, b[rows].v.shape[0], r,
+                     b[xy].v.shape[0]);
+}
+
 static void advance_run(const float *xy, const int64_t *start, const int64_t *length,
                         const int64_t *rows, const int64_t *prog, const float *pos,
                         const float *moved, float ds, Py_ssize_t window, int64_t *out,
@@ -473,12 +503,10 @@ static PyObject *advance_py(PyObject *self, PyObject *args)
                                          "moved", "out"};
     if (get_all(o, b, 8, ndim, "fqqqqffQ", names) < 0)
         return NULL;
-    const Py_ssize_t n = b[3].v.shape[0], r = b[1].v.shape[0], m = b[0].v.shape[0];
-    int ok = b[0].v.shape[1] == 2 && b[2].v.shape[0] == r && b[4].v.shape[0] == n &&
-             b[5].v.shape[0] == n && b[5].v.shape[1] == 2 && b[6].v.shape[0] == n &&
-             b[7].v.shape[0] == n && window >= 0;
+    const Py_ssize_t n = b[3].v.shape[0];
+    int ok = b[5].v.shape[0] == n && b[5].v.shape[1] == 2 && b[6].v.shape[0] == n &&
+             b[7].v.shape[0] == n && window >= 0 && routes_in(b, 0, 1, 2, 3, 4);
     const int64_t *st = b[1].v.buf, *len = b[2].v.buf, *rw = b[3].v.buf, *pg = b[4].v.buf;
-    ok = ok && routes_ok(st, len, rw, pg, n, r, m);
     if (!ok)
         return refuse(b, 8, "advance: xy [M, 2], start / length [R] (routes "
                         "inside xy, length >= 1), rows [N] in [0, R), prog [N] >= 0, pos "
@@ -504,14 +532,12 @@ static PyObject *route_points_py(PyObject *self, PyObject *args)
                                           "prog", "k", "out_xy", "out_width", "out_edge"};
     if (get_all(o, b, 11, ndim, "ffqqqqqqFFQ?", names) < 0)
         return NULL;
-    const Py_ssize_t m = b[0].v.shape[0], r = b[3].v.shape[0], n = b[5].v.shape[0];
-    const Py_ssize_t K = b[7].v.shape[0];
-    int ok = b[0].v.shape[1] == 2 && b[1].v.shape[0] == m && b[2].v.shape[0] == m &&
-             b[4].v.shape[0] == r && b[6].v.shape[0] == n && b[8].v.shape[0] == n &&
-             b[8].v.shape[1] == K && b[8].v.shape[2] == 2 && b[9].v.shape[0] == n &&
-             b[9].v.shape[1] == K && (!b[10].held || b[10].v.shape[0] == n);
+    const Py_ssize_t m = b[0].v.shape[0], n = b[5].v.shape[0], K = b[7].v.shape[0];
+    int ok = b[1].v.shape[0] == m && b[2].v.shape[0] == m && b[6].v.shape[0] == n &&
+             b[8].v.shape[0] == n && b[8].v.shape[1] == K && b[8].v.shape[2] == 2 &&
+             b[9].v.shape[0] == n && b[9].v.shape[1] == K &&
+             (!b[10].held || b[10].v.shape[0] == n) && routes_in(b, 0, 3, 4, 5, -1);
     const int64_t *st = b[3].v.buf, *len = b[4].v.buf, *rw = b[5].v.buf, *pg = b[6].v.buf;
-    ok = ok && routes_ok(st, len, rw, NULL, n, r, m);
     if (!ok)
         return refuse(b, 11, "route_points: xy [M, 2], width / edge [M], start / "
                         "length [R] (routes inside xy, length >= 1), rows / prog [N] (rows in "
@@ -626,7 +652,91 @@ static PyObject *bookkeep_py(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
+static PyObject *arrive_py(PyObject *self, PyObject *args)
+{
+    PyObject *o[19];
+    long long step;
+    double thr;
+    int fused;
+    Buf b[19];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOLOOOOOOOOOOOdpOOO:arrive", &o[0], &o[1], &o[2], &step,
+                          &o[3], &o[4], &o[5], &o[6], &o[7], &o[8], &o[9], &o[10], &o[11],
+                          &o[12], &o[13], &thr, &fused, &o[14], &o[15], &o[16]))
+        return NULL;
+    static const int ndim[17] = {1, 1, 1, 3, 2, 2, 1, 1, 1, 2, 1, 1, 1, 1, 1, 1, 1};
+    static const char *const names[17] = {
+        "state", "enter_step", "slot_start", "hist", "dest", "pos_k", "act_k",
+        "removal_step", "removal_code", "xy", "start", "length", "row", "prog", "entering",
+        "exited", "idx"};
+    if (get_all(o, b, 17, ndim, "Iqq?ffFBQIfqqqqBBQ", names) < 0)
+        return NULL;
+    const Py_ssize_t v = b[0].v.shape[0], P = b[3].v.shape[1];
+    int ok = b[1].v.shape[0] == v && (!b[2].held || b[2].v.shape[0] == v) &&
+             b[3].v.shape[0] == v && b[3].v.shape[2] == 2 && P >= 1 && b[4].v.shape[0] == v &&
+             b[4].v.shape[1] == 2 && b[5].v.shape[0] == v && b[5].v.shape[1] == 2 &&
+             b[6].v.shape[0] == v && b[7].v.shape[0] == v && b[8].v.shape[0] == v &&
+             b[12].v.shape[0] == v && b[14].v.shape[0] == v && b[15].v.shape[0] == v &&
+             b[16].v.shape[0] == v && routes_in(b, 9, 10, 11, 12, 13);
+    const int64_t *st = b[10].v.buf, *len = b[11].v.buf, *rw = b[12].v.buf, *pg = b[13].v.buf;
+    if (!ok)
+        return refuse(b, 17, "arrive: state / enter_step / slot_start / act_k / removal_step / "
+                      "removal_code / row / prog / entering / exited / idx [V], hist [V, P, 2], "
+                      "dest / pos_k [V, 2], xy [M, 2], start / length [R] (routes inside xy)");
+    int8_t *state = b[0].v.buf, *code = b[8].v.buf;
+    const int64_t *enter = b[1].v.buf, *slot_start = b[2].held ? b[2].v.buf : NULL;
+    const float *hist = b[3].v.buf, *dest = b[4].v.buf, *xy = b[9].v.buf;
+    float *pos = b[5].v.buf;
+    uint8_t *act = b[6].v.buf, *entering = b[14].v.buf, *exited = b[15].v.buf;
+    int64_t *rstep = b[7].v.buf, *idx = b[16].v.buf;
+    const float fthr = (float)thr;
+    Py_ssize_t n_enter = 0, n_idx = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < v; i++) {
+        const int64_t s_i = slot_start != NULL ? slot_start[i] + step : step;
+        entering[i] = state[i] == 0 && enter[i] == s_i;
+        if (entering[i]) {
+            state[i] = 1;
+            n_enter++;
+        }
+        const int active = state[i] == 1;
+        act[i] = (uint8_t)active;
+        exited[i] = 0;
+        if (!active)
+            continue;
+        const float x = hist[(i * P + P - 1) * 2], y = hist[(i * P + P - 1) * 2 + 1];
+        pos[2 * i] = x;
+        pos[2 * i + 1] = y;
+        const int goal = norm2f(x - dest[2 * i], y - dest[2 * i + 1], fused) <= fthr;
+        int eor = 0;
+        const int64_t first = st[rw[i]], last = first + len[rw[i]] - 1;
+        if (!goal && pg[i] >= last - first) {
+            const int64_t before = last - 1 > first ? last - 1 : first;
+            const float ex = xy[2 * last], ey = xy[2 * last + 1];
+            const float px = xy[2 * before], py = xy[2 * before + 1];
+            const float a = (x - ex) * (ex - px), c = (y - ey) * (ey - py);
+            eor = (a + c > 0) || last <= first;
+        }
+        if (goal || eor) {
+            state[i] = 2;
+            rstep[i] = s_i;
+            code[i] = goal ? 1 : 2;
+            exited[i] = 1;
+        } else {
+            idx[n_idx++] = i;
+        }
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 17);
+    return Py_BuildValue("nn", n_enter, n_idx);
+}
+
 static PyMethodDef methods[] = {
+    {"arrive", arrive_py, METH_VARARGS,
+     "arrive(state, enter_step, slot_start, step, hist, dest, pos_k, act_k, removal_step, "
+     "removal_code, xy, start, length, row, prog, goal_threshold, fused_norm, entering, "
+     "exited, idx) -> (n_enter, n_idx): the simulator's arrival at a step (see the file's "
+     "header)."},
     {"bookkeep", bookkeep_py, METH_VARARGS,
      "bookkeep(idx, new, cur, hist, hist_mask, still, stuck_any, moved, stuck, dt, "
      "stuck_speed, stuck_after, fused_norm): the simulator's move bookkeeping, in place (see "

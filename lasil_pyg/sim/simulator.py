@@ -719,6 +719,10 @@ class Simulator:
         s = self._start + k
         # each slot's period step (its episode's clock)
         s_slot = s if self._slot_start is None else self._slot_start + k
+        finished = getattr(self.policy, "finished", None)
+        fused = None if finished is not None else self._arrive_kernel()
+        if fused is not None:  # entries, record and exits compiled (bit-identical, tested)
+            return self._arrive_compiled(k, s, fused)
         # 1. entries
         entering = (self.state == 0) & (self.enter_step == s_slot)
         n_enter = int(entering.sum())
@@ -735,7 +739,6 @@ class Simulator:
         exited = torch.zeros_like(active)
         if idx.numel():
             here = cur.index_select(0, idx)
-            finished = getattr(self.policy, "finished", None)
             if finished is not None:
                 done = finished(self.agents[idx], s).to(dev)
                 code = torch.full_like(idx, REASONS.index("end_of_log"))
@@ -751,6 +754,48 @@ class Simulator:
                 self._removal_code[gone] = code[done].to(torch.int8)
                 exited[gone] = True
                 idx = idx[~done]
+        return self._arrived(k, s, idx, entering, exited, n_enter)
+
+    def _arrive_kernel(self) -> bool | None:
+        """The compiled arrival's ``fused_norm`` flag (as :func:`bookkeeping_kernel`'s, whose
+        tests of the state it shares), or None where the torch ops run (also: destinations or
+        route points not float32)."""
+        cur = self.hist[:1, -1]  # stands for the positions bookkeeping_kernel tests
+        fused = bookkeeping_kernel(self, self._row, cur, cur)
+        if fused is None or not (
+                self.dest.dtype == self.routes.xy.dtype == torch.float32
+                and self.state.dtype == self._removal_code.dtype == torch.int8
+                and self.enter_step.dtype == self._removal_step.dtype == self.prog.dtype
+                == torch.long and self.routes.xy.device.type == "cpu"
+                and all(t.is_contiguous() for t in (
+                    self.dest, self.enter_step, self._removal_step, self._removal_code,
+                    self.prog, self._row, self.routes.xy, self.routes.start,
+                    self.routes.length))):
+            return None
+        return fused
+
+    def _arrive_compiled(self, k: int, s: int, fused: bool) -> SimState:
+        """:meth:`_arrive`'s entries, record and exits in the compiled kernel."""
+        v = len(self.agents)
+        entering = torch.empty(v, dtype=torch.bool)
+        exited = torch.empty(v, dtype=torch.bool)
+        slots = torch.empty(v, dtype=torch.long)
+        start = None if self._slot_start is None else self._slot_start.numpy()
+        n_enter, n_idx = _SCENE_KERNEL.arrive(
+            self.state.numpy(), self.enter_step.numpy(), start,
+            k if start is not None else s, self.hist.numpy(), self.dest.numpy(),
+            self._pos_out[k].numpy(), self._act_out[k].numpy(), self._removal_step.numpy(),
+            self._removal_code.numpy(), self.routes.xy.numpy(), self.routes.start.numpy(),
+            self.routes.length.numpy(), self._row.numpy(), self.prog.numpy(),
+            float(self.cfg.goal_threshold), fused, entering.numpy(), exited.numpy(),
+            slots.numpy())
+        if n_enter:
+            self._count("initial" if k == 0 else "entries", torch.nonzero(entering).squeeze(1))
+        return self._arrived(k, s, slots[:n_idx], entering, exited, n_enter)
+
+    def _arrived(self, k: int, s: int, idx: torch.Tensor, entering: torch.Tensor,
+                 exited: torch.Tensor, n_enter: int) -> SimState:
+        """The rest of :meth:`_arrive`: episodes ending at step ``k``, the observation."""
         for e in self._ending.get(k, ()):  # episodes whose last step this is
             lo, hi = self._ep_slots[e]
             self.state[lo:hi].masked_fill_(self.state[lo:hi] < 2, 3)

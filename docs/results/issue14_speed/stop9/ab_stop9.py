@@ -15,7 +15,10 @@ projection's corridor) as torch gathers against the compiled ones: wall time in
 ``Simulator.waypoints`` + ``Simulator.corridor`` per step (``ab_gathers.log``).
 ``bookkeeping``: the move bookkeeping (history shift, distance moved, standing-still time,
 stuck flags) as torch ops against the compiled one: the rollouts' ``bookkeeping`` stage per
-step (``ab_bookkeeping.log``).
+step (``ab_bookkeeping.log``; before the arrival kernel).
+``arrive``: the arrival at a step (entries, record, exits by goal or route end) as torch ops
+against the compiled one (the move bookkeeping compiled in both): the ``bookkeeping`` stage
+per step (``ab_arrive.log``).
 Both print the rollouts' thread CPU time per step and whether the positions are
 bit-identical.
 
@@ -65,6 +68,14 @@ def set_bookkeeping(variant: str) -> None:
     sim_mod._SCENE_KERNEL = None if variant == "torch ops" else FRAME_KERNEL
 
 
+def set_arrive(variant: str) -> None:
+    sim_mod.Simulator._arrive_kernel = (
+        (lambda self: None) if variant == "torch ops" else ARRIVE_KERNEL)
+
+
+ARRIVE_KERNEL = sim_mod.Simulator._arrive_kernel
+
+
 def set_progress(variant: str) -> None:
     gathers._KERNEL = None if variant == "torch ops" else FRAME_KERNEL
 
@@ -74,7 +85,8 @@ FRAME_KERNEL = build_mod._KERNEL
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=["lights", "scene", "progress", "gathers", "bookkeeping"])
+    ap.add_argument("what", choices=["lights", "scene", "progress", "gathers", "bookkeeping",
+                                     "arrive"])
     ap.add_argument("cache")
     ap.add_argument("ckpt")
     ap.add_argument("--reps", type=int, default=3)
@@ -92,8 +104,9 @@ def main() -> None:
     elif a.what == "progress":
         variants, switch, part = ["torch ops", "kernel"], set_progress, "_update_progress"
         timed(sim_mod.Simulator, "_update_progress", acc)
-    elif a.what == "bookkeeping":
-        variants, switch, part = ["torch ops", "kernel"], set_bookkeeping, "bookkeeping stage"
+    elif a.what in ("bookkeeping", "arrive"):
+        variants, part = ["torch ops", "kernel"], "bookkeeping stage"
+        switch = set_bookkeeping if a.what == "bookkeeping" else set_arrive
     else:  # the gathers switch also switches advance: time only the gathers
         variants, switch, part = ["torch ops", "kernel"], set_progress, "waypoints+corridor"
         timed(sim_mod.Simulator, "waypoints", acc)
@@ -114,7 +127,7 @@ def main() -> None:
             ros = learned.episodes(jobs)
             steps = ros[0].n_steps - 1
             res[v]["cpu_ms"].append(1e3 * (time.thread_time() - c0) / steps)
-            if a.what == "bookkeeping":
+            if a.what in ("bookkeeping", "arrive"):
                 acc[0] = sum(r.timings["bookkeeping"] for r in ros)
             res[v]["part_us"].append(1e6 * acc[0] / steps)
             res[v]["build_ms"].append(1e3 * build[0])
