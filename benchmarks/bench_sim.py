@@ -304,6 +304,27 @@ def plot(results: list[dict], path: Path, sumo: dict | None) -> None:
     plt.close(fig)
 
 
+def _rounds(args, net, n_total: int, first: dict, sumo: dict) -> list[dict]:
+    """``args.repeats`` rounds of the learned simulator (``first``'s configuration) and SUMO,
+    in turn (the first round is the main run's); prints each and the median / range of the
+    SUMO / learned agent-steps/s ratio."""
+    period, surface = athens_scenario(net, first["n"], n_total)
+    rounds = [{"learned": first["agent_steps_per_s"], "sumo": sumo["vehicle_steps_per_s"]}]
+    for k in range(1, args.repeats):
+        r = bench_one(period, surface, first["hidden"], args.steps, args.warmup,
+                      plans=first["plans"], fused=first["fused"])
+        s = bench_sumo(args.sumo_seconds)
+        rounds.append({"learned": r["agent_steps_per_s"], "sumo": s["vehicle_steps_per_s"]})
+        print(f"  round {k + 1}/{args.repeats}: learned {r['ms_per_step']:.1f} ms/step "
+              f"({r['agent_steps_per_s']:.0f} agent-steps/s), SUMO {s['ms_per_step']:.2f} "
+              f"ms/step ({s['vehicle_steps_per_s']:.0f}): SUMO/learned = "
+              f"{s['vehicle_steps_per_s'] / r['agent_steps_per_s']:.2f}", flush=True)
+    q = [x["sumo"] / x["learned"] for x in rounds]
+    print(f"  SUMO/learned over {len(q)} rounds: median {np.median(q):.2f} (range "
+          f"{min(q):.2f}-{max(q):.2f}; < 1: the learned simulator is faster)")
+    return rounds
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agents", type=int, nargs="+", default=[100, 500, 1000, 2000, 5000])
@@ -323,8 +344,14 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1: on a shared 2-core machine more threads "
                          "mostly spin against other processes); 0 keeps torch's default")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="rounds of (the learned simulator at the N closest to SUMO's, SUMO) "
+                         "after the first, in turn: each round's ratio, then their median and "
+                         "range (one round moves by 10-50%% with this machine's load)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args()
+    if args.repeats < 1:
+        ap.error(f"--repeats must be >= 1, got {args.repeats}")
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -405,6 +432,8 @@ def main() -> int:
                       f"by CPU time {ratio_cpu:.2f}")
                 sumo[f"ratio_sumo_over_learned_h{hidden}_{plans}"] = ratio
                 sumo[f"cpu_ratio_sumo_over_learned_h{hidden}_{plans}"] = ratio_cpu
+                if args.repeats > 1:
+                    sumo[f"rounds_h{hidden}_{plans}"] = _rounds(args, net, n_total, r, sumo)
     plot(results, out / "bench_sim.png", sumo)
     (out / "bench_sim.json").write_text(json.dumps(
         {"results": results, "fits": fits, "sumo": sumo,

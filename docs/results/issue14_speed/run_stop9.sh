@@ -16,10 +16,14 @@ for what in lights scene progress gathers bookkeeping; do
         BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt --reps 3
 done
 # 3. the simulator against SUMO at 1,000 / 2,000 / 5,000 Athens vehicles, then the straight
-#    road to 20,000 (sim_stop9_start.log at 49c7c25: 1,000 only; sim_athens_stop9.log,
-#    sim_straight_stop9.log + their JSON at the end)
+#    road to 20,000 (sim_stop9_start.log at 49c7c25: 1,000 only; *_stop9_2833790.log and
+#    sim_athens_stop9_slow.log / sim_straight_stop9_final.log at 2833790 / 78df679)
 .venv/bin/python benchmarks/bench_sim.py --networks athens --agents 1000 2000 5000 \
     --hidden 128 --plans cv --steps 10 --sumo-seconds 300 --out BENCH/sim_athens9
+# 3b. 1,000 Athens vehicles and SUMO in rounds, in turn (sim_athens_stop9_rounds.log with
+#     --repeats 4, sim_athens_stop9_rounds2.log with --repeats 5, at 78df679)
+.venv/bin/python benchmarks/bench_sim.py --networks athens --agents 1000 --hidden 128 \
+    --plans cv --steps 10 --sumo-seconds 300 --repeats 4 --out BENCH/sim_athens_rounds
 .venv/bin/python benchmarks/bench_sim.py --networks straight --agents 1000 2000 5000 20000 \
     --hidden 128 --plans random --steps 10 --no-sumo --out BENCH/sim_straight9
 # 4. the changes alter no score: evaluate dumps at 49c7c25 (OLD, a worktree) and at the end
