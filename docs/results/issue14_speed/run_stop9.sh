@@ -6,7 +6,7 @@ cd REPO
 #    49c7c25, one round, without --repeats / --skip-one-at-a-time; eval_stop9_ac97fc9.log one
 #    round at ac97fc9; eval_stop9_repeats.log 3 rounds at a36bf6e, before the kernels;
 #    eval_stop9_kernels.log at 438e9bc (scene, progress and gather kernels);
-#    eval_stop9_final.log at the end)
+#    eval_stop9_final.log at the end; eval_stop9_final5.log the same with --repeats 5)
 .venv/bin/python benchmarks/bench_eval.py --cache BENCH/demo/cache/town \
     --ckpt BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt --scenes 4 --rollouts 20 \
     --long-seconds 800 --long-seeds 3 --repeats 3 --skip-one-at-a-time --out BENCH/bench_eval_out
