@@ -151,6 +151,15 @@ static void release(Buf *b, int n)
             PyBuffer_Release(&b[i].v);
 }
 
+/* whether every x[0 .. n-1] is in [0, hi) */
+static int in_range(const int64_t *x, Py_ssize_t n, Py_ssize_t hi)
+{
+    for (Py_ssize_t i = 0; i < n; i++)
+        if (x[i] < 0 || x[i] >= hi)
+            return 0;
+    return 1;
+}
+
 /* a ValueError with msg, every held buffer of b[0 .. n-1] released; NULL */
 static PyObject *refuse(Buf *b, int n, const char *msg)
 {
@@ -417,8 +426,7 @@ static PyObject *frames_py(PyObject *self, PyObject *args)
              b[12].v.shape[0] == n && b[12].v.shape[1] == F && b[12].v.shape[2] == 2 &&
              b[13].v.shape[0] == n && b[13].v.shape[1] == C;
     const int64_t *vt = b[8].v.buf;
-    for (Py_ssize_t i = 0; ok && i < n; i++)
-        ok = vt[i] >= 0 && vt[i] < n_types;
+    ok = ok && in_range(vt, n, n_types);
     if (!ok)
         return refuse(b, 14, "frames: vtype [N] in [0, n_types), origin and "
                         "heading [N, 2], out_past [N, P, 2], out_fut [N, F, 2], out_ctx "
@@ -618,8 +626,7 @@ static PyObject *bookkeep_py(PyObject *self, PyObject *args)
              b[4].v.shape[1] == P && b[5].v.shape[0] == v && b[6].v.shape[0] == v &&
              b[7].v.shape[0] == n && b[8].v.shape[0] == n;
     const int64_t *idx = b[0].v.buf;
-    for (Py_ssize_t i = 0; ok && i < n; i++)
-        ok = idx[i] >= 0 && idx[i] < v;
+    ok = ok && in_range(idx, n, v);
     if (!ok)
         return refuse(b, 9, "bookkeep: idx [N] in [0, V), new / cur [N, 2], "
                         "hist [V, P, 2], hist_mask [V, P], still / stuck_any [V], moved / "

@@ -13,8 +13,6 @@ empty tensors; models return empty outputs for them.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import torch
 from torch import Tensor
@@ -23,11 +21,12 @@ from torch_geometric.data import Batch, Data
 from lasil_pyg.constants import VEHICLE_TYPES
 from lasil_pyg.scene import graph as _graph
 from lasil_pyg.scene.frames import _headings, _plain, frame_to_world
-from lasil_pyg.scene.gathers import (
+from lasil_pyg.scene.gathers import (  # noqa: F401  (PURE_SCENE_ENV: re-exported)
     PURE_SCENE_ENV,
     as_tensor,
     light_block,
     period_tensors,
+    scene_kernel_off,
     waypoint_stride,
 )
 from lasil_pyg.scene.layout import LIGHT_BLOCK, FeatureLayout, SceneConfig
@@ -61,6 +60,35 @@ def _planar(blocks: list[Tensor | int], n: int, device) -> Tensor:
         view.zero_() if isinstance(blk, int) else view.copy_(blk.permute(2, 0, 1))
         at += k
     return world
+
+
+def _world_planes(past_w: Tensor, pmask: Tensor, past_all: bool, fut_w: Tensor | None,
+                  fmask: Tensor, fut_all: bool, wp_w: Tensor, dest_w: Tensor, P: int,
+                  F: int) -> Tensor:
+    """[2, N, P + F + W + 1] float64 x / y planes of the past (a masked point: the current
+    position, its junk ignored), the future (zero where masked or absent), the waypoints and
+    the destination: one buffer, every frame transform in one pass over it."""
+    world = _planar([past_w, F if fut_w is None else fut_w, wp_w, dest_w.unsqueeze(1)],
+                    past_w.shape[0], past_w.device)
+    past_p, fut_p = world[:, :, :P], world[:, :, P:P + F]
+    if fut_w is not None and not fut_all:
+        fut_p.masked_fill_(~fmask, 0.0)  # zero where masked
+    if not past_all:  # masked junk ignored: the current position instead
+        past_p.copy_(torch.where(pmask, past_p, past_p[:, :, -1:]))
+    return world
+
+
+def _noisy(origin: Tensor, std: float, generator) -> Tensor:
+    """[N, 2] float64 frame origins plus ``std`` x float32 Gaussian noise drawn from
+    ``generator``, or from each group's own generator for a list of ``(generator, lo, hi)``
+    (rows ``lo:hi``); ``origin`` itself for ``std`` 0 (nothing drawn)."""
+    if std <= 0:
+        return origin
+    n = origin.shape[0]
+    groups = generator if isinstance(generator, list) else [(generator, 0, n)]
+    noise = torch.cat([torch.randn(hi - lo, 2, generator=g, device=origin.device,
+                                   dtype=torch.float32) for g, lo, hi in groups])
+    return origin + std * noise.to(torch.float64)
 
 
 def _frame_features(*, layout: FeatureLayout, world: Tensor, n_past: int, n_future: int,
@@ -191,16 +219,8 @@ def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypo
         data = _build_compiled(*inputs, past_all, fut_all, cfg, agent_t, generator, batch)
         if data is not None:
             return data  # else a non-finite input: the torch ops below name it
-    # x / y planes of past (masked junk ignored), future (zero where masked), waypoints,
-    # destination: one float64 buffer, every frame transform in one pass over it
-    world = _planar([past_w, F if fut_w is None else fut_w, wp_w, dest_w.unsqueeze(1)], n,
-                    device)
-    past_p, fut_p = world[:, :, :P], world[:, :, P:P + F]
     fut_all = fut_w is not None and bool(fmask.all())
-    if fut_w is not None and not fut_all:
-        fut_p.masked_fill_(~fmask, 0.0)  # zero where masked
-    if not past_all:  # masked junk ignored: the current position instead
-        past_p.copy_(torch.where(pmask, past_p, past_p[:, :, -1:]))
+    world = _world_planes(past_w, pmask, past_all, fut_w, fmask, fut_all, wp_w, dest_w, P, F)
     # a float64 sum is finite iff every entry is (barring overflow of absurd values, which
     # the exact test then clears): one reduction per buffer and one test for all of them
     if not bool(torch.isfinite(world.sum() + wp_width.sum() + light.sum())):
@@ -212,11 +232,8 @@ def build_scene(past_world, past_mask, vtype, dest_world, waypoints_world, waypo
                 raise ValueError(f"build_scene: {name} contains NaN or inf")
 
     origin = world[:, :, P - 1].T.contiguous()  # [N, 2] the current positions
-    if cfg.origin_noise_std > 0 and n:
-        groups = generator if isinstance(generator, list) else [(generator, 0, n)]
-        noise = torch.cat([torch.randn(hi - lo, 2, generator=g, device=device,
-                                       dtype=torch.float32) for g, lo, hi in groups])
-        origin = origin + cfg.origin_noise_std * noise.to(f64)
+    if n:
+        origin = _noisy(origin, cfg.origin_noise_std, generator)
     heading = _headings(origin, dest_w, world[:, :, :P].permute(1, 2, 0), pmask)
     edge_index = _graph.neighbour_graph(origin, cfg.radius, cfg.max_neighbors, cfg.self_loop,
                                         batch=batch)
@@ -241,7 +258,7 @@ def frame_kernel_applies(layout: FeatureLayout, past_w: Tensor, pmask: Tensor,
     ``"0"``), every input is a CPU tensor, the points (past, future, waypoints) are float32
     or float64 of one dtype, no input needs gradients, and the layout's context is the
     standard one (type one-hot of every vehicle type, waypoints, light block, destination)."""
-    if _KERNEL is None or os.environ.get(PURE_SCENE_ENV, "") not in ("", "0"):
+    if _KERNEL is None or scene_kernel_off():
         return False
     points = [past_w, wp_w] + ([] if fut_w is None else [fut_w])
     tensors = points + [pmask, fmask, wp_width, dest_w, light, vt]
@@ -277,20 +294,12 @@ def _build_compiled(past_w: Tensor, pmask: Tensor, fut_w: Tensor | None, fmask: 
               _numpy(wp_width), _numpy(dest_w), _numpy(light)]
     if not _KERNEL.finite(*arrays):
         return None
-    origin = past_w[:, -1].to(f64)  # the current positions
-    if cfg.origin_noise_std > 0:
-        groups = generator if isinstance(generator, list) else [(generator, 0, n)]
-        noise = torch.cat([torch.randn(hi - lo, 2, generator=g, dtype=torch.float32)
-                           for g, lo, hi in groups])
-        origin = origin + cfg.origin_noise_std * noise.to(f64)
+    origin = _noisy(past_w[:, -1].to(f64), cfg.origin_noise_std, generator)
 
     def past_planes() -> Tensor:  # the torch path's past, for degenerate headings (rare)
-        world = _planar([past_w, F if fut_w is None else fut_w, wp_w, dest_w.unsqueeze(1)], n,
-                        past_w.device)
-        past_p = world[:, :, :P]
-        if not past_all:
-            past_p.copy_(torch.where(pmask, past_p, past_p[:, :, -1:]))
-        return past_p.permute(1, 2, 0)
+        world = _world_planes(past_w, pmask, past_all, fut_w, fmask, fut_all, wp_w, dest_w, P,
+                              F)
+        return world[:, :, :P].permute(1, 2, 0)
 
     heading = _headings(origin, dest_w, past_planes, pmask)
     edge_index = _graph.neighbour_graph(origin, cfg.radius, cfg.max_neighbors, cfg.self_loop,

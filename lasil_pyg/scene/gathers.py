@@ -35,6 +35,14 @@ PURE_SCENE_ENV = "LASIL_PYG_PURE_SCENE"
 """Set to ``1`` to make :func:`~lasil_pyg.scene.build.build_scene` and
 :meth:`RouteArrays.advance` use their torch ops, not the compiled kernel."""
 
+
+
+def scene_kernel_off() -> bool:
+    """Whether :data:`PURE_SCENE_ENV` switches the compiled scene kernel off (set to
+    anything but ``""`` or ``"0"``)."""
+    return os.environ.get(PURE_SCENE_ENV, "") not in ("", "0")
+
+
 try:  # the optional compiled route-progress rule (setup.py builds it where it can)
     from lasil_pyg.scene import _frame_kernel as _KERNEL
 except ImportError:  # not built: the torch ops
@@ -284,7 +292,7 @@ class RouteArrays:
     def _gather_compiled(self, rows: Tensor, prog: Tensor, k: Tensor) -> bool:
         """Whether :meth:`points` / :meth:`waypoints` gather in the compiled kernel: built,
         not switched off, CPU tensors, float32 points and widths, int64 indices and edges."""
-        if _KERNEL is None or os.environ.get(PURE_SCENE_ENV, "") not in ("", "0"):
+        if _KERNEL is None or scene_kernel_off():
             return False
         ts = (self.xy, self.width, self.edge, self.start, self.length, rows, prog, k)
         return (all(t.device.type == "cpu" for t in ts)
@@ -307,7 +315,7 @@ class RouteArrays:
 
     def _advance_compiled(self, rows: Tensor, prog: Tensor, pos: Tensor, moved: Tensor) -> bool:
         """Whether :meth:`advance` runs in the compiled kernel (see there)."""
-        if _KERNEL is None or os.environ.get(PURE_SCENE_ENV, "") not in ("", "0"):
+        if _KERNEL is None or scene_kernel_off():
             return False
         ts = (self.xy, self.start, self.length, rows, prog, pos, moved)
         if any(t.device.type != "cpu" for t in ts) or not (

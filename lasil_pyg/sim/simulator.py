@@ -548,6 +548,10 @@ class Simulator:
         self._cross: list[torch.Tensor] = []
         self._cross_slot: list[torch.Tensor] = []
         self._timer = _Timer(dev)
+        # the compiled arrival / move bookkeeping: decided once per run (the state's dtypes,
+        # devices and layout do not change within it)
+        self._move_norm = bookkeeping_kernel(self)
+        self._arrive_norm = self._arrive_compiled_applies()
         return self._arrive(0)
 
     def step(self, state: SimState, plan: torch.Tensor | None = None) -> SimState:
@@ -757,11 +761,14 @@ class Simulator:
         return self._arrived(k, s, idx, entering, exited, n_enter)
 
     def _arrive_kernel(self) -> bool | None:
-        """The compiled arrival's ``fused_norm`` flag (as :func:`bookkeeping_kernel`'s, whose
-        tests of the state it shares), or None where the torch ops run (also: destinations or
-        route points not float32)."""
-        cur = self.hist[:1, -1]  # stands for the positions bookkeeping_kernel tests
-        fused = bookkeeping_kernel(self, self._row, cur, cur)
+        """The compiled arrival's ``fused_norm`` flag for this run, or None (the torch ops)."""
+        return self._arrive_norm
+
+    def _arrive_compiled_applies(self) -> bool | None:
+        """The arrival's flag, decided at reset: the move bookkeeping's (the shared state's
+        tests and the norm probe), and float32 destinations and route points, int8 states
+        and codes, int64 steps, contiguous, on the CPU; else None."""
+        fused = self._move_norm
         if fused is None or not (
                 self.dest.dtype == self.routes.xy.dtype == torch.float32
                 and self.state.dtype == self._removal_code.dtype == torch.int8
@@ -958,7 +965,7 @@ class Simulator:
         if n_bad:
             self._count("nan_guard", idx[bad])
         self._count("agent_steps", idx)
-        fused = bookkeeping_kernel(self, idx, new, cur)
+        fused = self._move_norm  # idx is int64, new and cur float32 here, as the state
         if fused is not None:  # the same bookkeeping, compiled (bit-identical, tested)
             moved = torch.empty(idx.shape[0])
             is_stuck = torch.empty(idx.shape[0], dtype=torch.bool)
@@ -1006,24 +1013,21 @@ class Simulator:
 _NORM_FUSED: list = []  # [fused_norm] once probed: which 2-vector norm torch computes
 
 
-def bookkeeping_kernel(sim: Simulator, idx: torch.Tensor, new: torch.Tensor,
-                       cur: torch.Tensor) -> bool | None:
-    """The compiled move bookkeeping's ``fused_norm`` flag (``lasil_pyg/scene/
-    _frame_kernel.c``: history shift, distance moved, standing-still time, stuck flags), or
-    None where the torch ops run: the kernel is not built, ``LASIL_PYG_PURE_SCENE`` is set,
-    the state is not on the CPU in float32 / bool / int64, or neither norm rounding
-    reproduces torch's ``(new - cur).norm(dim=1)`` (probed once per process: ATen's
+def bookkeeping_kernel(sim: Simulator) -> bool | None:
+    """The compiled move bookkeeping's ``fused_norm`` flag for ``sim``'s run (``lasil_pyg/
+    scene/_frame_kernel.c``: history shift, distance moved, standing-still time, stuck
+    flags), or None where the torch ops run: the kernel is not built, ``LASIL_PYG_PURE_SCENE``
+    is set, the state is not on the CPU in float32 / bool, contiguous, or neither norm
+    rounding reproduces torch's ``(new - cur).norm(dim=1)`` (probed once per process: ATen's
     vectorised kernels round it as ``sqrt(fma(y, y, x * x))``, the scalar ones as
-    ``sqrt(x * x + y * y)``)."""
-    import os
+    ``sqrt(x * x + y * y)``). The step's positions are float32 and its slots int64 by
+    construction (the plan is cast, the history is the state)."""
+    from lasil_pyg.scene.gathers import scene_kernel_off
 
-    from lasil_pyg.scene.gathers import PURE_SCENE_ENV
-
-    if _SCENE_KERNEL is None or os.environ.get(PURE_SCENE_ENV, "") not in ("", "0"):
+    if _SCENE_KERNEL is None or scene_kernel_off():
         return None
     state = (sim.hist, sim.hist_mask, sim.still_s, sim._stuck_any)
-    if not (idx.device.type == "cpu" and sim.hist.device.type == "cpu"
-            and idx.dtype == torch.long and new.dtype == cur.dtype == torch.float32
+    if not (sim.hist.device.type == "cpu"
             and sim.hist.dtype == sim.still_s.dtype == torch.float32
             and sim.hist_mask.dtype == sim._stuck_any.dtype == torch.bool
             and all(t.is_contiguous() for t in state)):
