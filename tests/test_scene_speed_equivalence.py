@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
 import pytest
 import torch
 from torch import Tensor
@@ -61,42 +60,6 @@ def _headings_reference(origin: Tensor, dest: Tensor, past: Tensor, past_mask: T
     return torch.where(norm > _DEGENERATE_DEST_M, to_dest, fallback)
 
 
-def _kdtree_candidates_reference(pos: np.ndarray, batch: np.ndarray | None, k: int, radius: float):
-    """KD-tree k-nearest within radius -> (idx [N, k] with -1 = none, dist [N, k])."""
-    from scipy.spatial import cKDTree
-
-    pos = pos.astype(np.float64)
-    if batch is not None and len(pos):
-        # separate the scenes by shifting each one far along x (one tree, one query)
-        span = float(pos[:, 0].max() - pos[:, 0].min()) + 4.0 * radius + 10.0
-        pos = pos.copy()
-        pos[:, 0] += batch.astype(np.float64) * span
-    n = len(pos)
-    k = min(k, n)
-    if n == 0 or k == 0:
-        return np.zeros((n, 0), np.int64), np.zeros((n, 0))
-    dist, idx = cKDTree(pos).query(pos, k=k, distance_upper_bound=radius * (1 + 1e-9) + 1e-9)
-    dist, idx = dist.reshape(n, k), idx.reshape(n, k).astype(np.int64)
-    idx[idx >= n] = -1
-    return idx, dist
-
-
-def _select_edges_reference(idx: np.ndarray, dist: np.ndarray, radius: float, max_neighbors: int,
-                  self_loop: bool) -> np.ndarray:
-    """[2, E] int64 edges from candidates ``idx`` / ``dist`` [N, k] (-1 = none): per target
-    (row, in order) its self loop, then the first ``max_neighbors`` other candidates within
-    ``radius`` (the rule of the torch path of :func:`neighbour_graph`)."""
-    n, k = idx.shape
-    targets = np.broadcast_to(np.arange(n, dtype=np.int64)[:, None], (n, k))
-    keep = (idx >= 0) & (idx != targets) & (dist <= radius)
-    keep &= np.cumsum(keep, axis=1) <= max_neighbors
-    if self_loop:
-        keep = np.concatenate([np.ones((n, 1), bool), keep], axis=1)
-        idx = np.concatenate([np.arange(n, dtype=np.int64)[:, None], idx], axis=1)
-        targets = np.broadcast_to(np.arange(n, dtype=np.int64)[:, None], (n, k + 1))
-    return np.stack([idx[keep], targets[keep]]).astype(np.int64, copy=False)
-
-
 def _edge_features_reference(origin: Tensor, heading: Tensor, edge_index: Tensor, with_heading: bool
                   ) -> Tensor:
     """[E, D_e] ``edge_attr``: the source origin in the target frame (+ relative heading)."""
@@ -122,21 +85,20 @@ def _neighbour_graph_reference(origin: Tensor, radius: float = 20.0, max_neighbo
 
     Returns:
         edge_index [2, E] long on ``origin``'s device, row 0 = source j, row 1 = target i,
-        sorted by target, then self loop, then increasing distance (ties: KD-tree order).
+        sorted by target, then self loop, then increasing distance (ties: by source index;
+        the rule of ``brute_force`` in tests/test_neighbour_kernel.py, which replaced the
+        KD-tree's own tie order when the compiled grid search came, issue 14).
     """
     origin = torch.as_tensor(origin)
     device = origin.device
     n = origin.shape[0]
     k = int(max_neighbors) + 1  # + the agent itself
     if _graph.torch_cluster is None:
-        # the KD-tree's answer is on the CPU: select the edges there too (NumPy's per-call
-        # cost on these [N, k] arrays is a fraction of torch's), in the same order
+        from test_neighbour_kernel import brute_force
+
         b = None if batch is None else batch.detach().cpu().numpy()
-        i_np, d_np = _kdtree_candidates_reference(origin.detach().cpu().numpy(), b, k,
-                                                  float(radius))
-        return torch.from_numpy(_select_edges_reference(i_np, d_np, float(radius),
-                                                        int(max_neighbors),
-                                              self_loop)).to(device)
+        return torch.from_numpy(brute_force(origin.detach().cpu().numpy(), b, float(radius),
+                                            int(max_neighbors), self_loop)).to(device)
     idx_t, dist_t = _graph._cluster_candidates(origin.detach().float(), batch, k)
     targets = torch.arange(n, device=device).unsqueeze(1).expand_as(idx_t)
     keep = (idx_t >= 0) & (idx_t != targets) & (dist_t <= radius)

@@ -113,23 +113,11 @@ def test_project_to_corridor_chunked_search_equal(monkeypatch):
 
 
 # ------------------------------------------------------------------ neighbour graph
-def _select_edges_reference(idx_t, dist_t, radius, max_neighbors, self_loop):
-    """neighbour_graph's edge selection from KD-tree candidates before issue 14 (torch)."""
-    n = idx_t.shape[0]
-    targets = torch.arange(n).unsqueeze(1).expand_as(idx_t)
-    keep = (idx_t >= 0) & (idx_t != targets) & (dist_t <= radius)
-    keep &= torch.cumsum(keep.long(), dim=1) <= int(max_neighbors)
-    src, dst = idx_t[keep], targets[keep]
-    if self_loop:
-        loops = torch.arange(n)
-        src = torch.cat([loops.unsqueeze(1), idx_t.masked_fill(~keep, -1)], dim=1)
-        dst = torch.cat([loops.unsqueeze(1), targets], dim=1)
-        m = src >= 0
-        src, dst = src[m], dst[m]
-    return torch.stack([src, dst]).long()
+def test_neighbour_graph_equal_to_the_rule():
+    """neighbour_graph against the brute-force rule (it replaced the KD-tree candidates +
+    torch selection of before issue 14 as the reference when ties got their index order)."""
+    from test_neighbour_kernel import brute_force
 
-
-def test_neighbour_graph_equal_to_torch_selection():
     from lasil_pyg.scene import graph
 
     if graph.torch_cluster is not None:
@@ -146,10 +134,8 @@ def test_neighbour_graph_equal_to_torch_selection():
         radius = float(torch.rand(1, generator=g)) * 30.0
         max_nb = int(torch.randint(0, 9, (1,), generator=g))
         loop = bool(trial % 2)
-        i_np, d_np = graph._kdtree_candidates(
-            origin.numpy(), None if batch is None else batch.numpy(), max_nb + 1, radius)
-        want = _select_edges_reference(torch.from_numpy(i_np), torch.from_numpy(d_np),
-                                       radius, max_nb, loop)
+        want = torch.from_numpy(brute_force(origin.numpy(), None if batch is None
+                                            else batch.numpy(), radius, max_nb, loop))
         got = graph.neighbour_graph(origin, radius, max_nb, loop, batch)
         assert got.dtype == torch.long and torch.equal(got, want), trial
 

@@ -73,6 +73,23 @@
  * last point and p the one before it, or a one-point route), its removal step being its
  * step. Route arrays as in advance; row / prog [V].
  *
+ * neighbours(pos, batch, radius, max_neighbors, self_loop, out_src, out_dst) -> E (or None)
+ * is neighbour_graph's search (lasil_pyg/scene/graph.py): pos [N, 2] float64, batch [N]
+ * int64 or None, out_src / out_dst [N * (max_neighbors + 1)] int64. With batch, x is
+ * shifted first as the KD-tree path shifts it (x + (double)b * span, span = (max x - min x)
+ * + 4 radius + 10), so scenes never meet. Then a uniform grid of cells no smaller than
+ * radius (points sorted by cell): per target i, in order, its self loop (self_loop), then
+ * the max_neighbors others j of least d = sqrt(dx * dx + dy * dy) (dx = x_i - x_j, float64,
+ * the KD-tree's distance) with d <= radius, by increasing (d, j); edges j -> i written to
+ * the first E entries of out_src / out_dst. None (nothing written) when some position is not
+ * finite, radius < 0 or not finite, or max_neighbors < 0: the caller searches otherwise.
+ *
+ * edge_attr(origin, heading, src, dst, out) is edge_features' arithmetic: origin / heading
+ * [N, 2] float64, src / dst [E] int64 in [0, N), out [E, 2] or [E, 4] float32: dx, dy = the
+ * source origin minus the target's, (c, s) the target's heading, out = (c dx + s dy, c dy -
+ * s dx[, c c_j + s s_j, c s_j - s c_j]) with (c_j, s_j) the source's heading, each product
+ * and sum rounded once in float64, then to float32, as the torch ops (tested bit for bit).
+ *
  * finite(past, pmask, fut, fmask, wp, width, dest, light) -> bool: whether every value
  * build_scene's finiteness test looks at is finite (past points after the masked-point
  * replacement, futures after the masked-point zeroing, waypoints, widths, destinations,
@@ -85,6 +102,7 @@
 #include <float.h>
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 #if !defined(FLT_EVAL_METHOD) || FLT_EVAL_METHOD != 0
@@ -738,7 +756,245 @@ static PyObject *arrive_py(PyObject *self, PyObject *args)
     return Py_BuildValue("nn", n_enter, n_idx);
 }
 
+/* ------------------------------------------------------------ neighbour search */
+/* first p in [a, b) with cy[p] >= key (cy sorted on [a, b)): a scan on short runs, where a
+ * binary search's branches mispredict more than they save */
+static Py_ssize_t first_row(const int64_t *cy, Py_ssize_t a, Py_ssize_t b, int64_t key)
+{
+    if (b - a <= 16) {
+        while (a < b && cy[a] < key)
+            a++;
+        return a;
+    }
+    while (a < b) {
+        Py_ssize_t mid = a + (b - a) / 2;
+        if (cy[mid] < key)
+            a = mid + 1;
+        else
+            b = mid;
+    }
+    return a;
+}
+
+/* the search of neighbours_py on x, y [n] (already shifted); E, or -1 (out of memory).
+ * Columns of width >= radius (at most 4 n + 4096 of them: wider where the extent needs
+ * more), rows of height >= radius; the points grouped by column (a counting sort), each
+ * column sorted by row; a target's candidates are the rows r - 1 .. r + 1 of the columns
+ * c - 1 .. c + 1, so every pair within radius is seen (the margin covers the rounding of
+ * the divisions). */
+static Py_ssize_t neighbours_run(const double *x, const double *y, Py_ssize_t n, double radius,
+                                 Py_ssize_t m, int self_loop, int64_t *src, int64_t *dst)
+{
+    double x0 = x[0], x1 = x[0], y0 = y[0], y1 = y[0];
+    for (Py_ssize_t i = 1; i < n; i++) {
+        x0 = x[i] < x0 ? x[i] : x0; x1 = x[i] > x1 ? x[i] : x1;
+        y0 = y[i] < y0 ? y[i] : y0; y1 = y[i] > y1 ? y[i] : y1;
+    }
+    const double cs = radius * (1.0 + 1e-6) + 1e-6, max_cols = 4.0 * (double)n + 4096.0;
+    double csx = cs, csy = cs;
+    if ((x1 - x0) / csx > max_cols - 2.0)
+        csx = (x1 - x0) / (max_cols - 2.0) * (1.0 + 1e-6);
+    if ((y1 - y0) / csy > 1e15)
+        csy = (y1 - y0) / 1e15;
+    const Py_ssize_t ncol = (Py_ssize_t)floor((x1 - x0) / csx) + 1;
+    int64_t *cx = malloc((size_t)n * sizeof(int64_t)), *cy = malloc((size_t)n * sizeof(int64_t));
+    Py_ssize_t *start = calloc((size_t)ncol + 2, sizeof(Py_ssize_t));
+    Py_ssize_t *fill = malloc(((size_t)ncol + 1) * sizeof(Py_ssize_t));
+    int64_t *ord = malloc((size_t)n * sizeof(int64_t)), *srow = malloc((size_t)n * sizeof(int64_t));
+    double *sx = malloc((size_t)n * sizeof(double)), *sy = malloc((size_t)n * sizeof(double));
+    double *best_d = malloc((size_t)(m + 1) * sizeof(double));
+    int64_t *best_j = malloc((size_t)(m + 1) * sizeof(int64_t));
+    Py_ssize_t e = -1;
+    if (!cx || !cy || !start || !fill || !ord || !srow || !sx || !sy || !best_d || !best_j)
+        goto done;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        int64_t c = (int64_t)floor((x[i] - x0) / csx);
+        cx[i] = c < 0 ? 0 : (c >= ncol ? ncol - 1 : c);
+        cy[i] = (int64_t)floor((y[i] - y0) / csy);
+        start[cx[i] + 2]++;
+    }
+    for (Py_ssize_t c = 0; c < ncol; c++) /* start[c + 1] = first slot of column c */
+        start[c + 2] += start[c + 1];
+    for (Py_ssize_t c = 0; c <= ncol; c++) /* column c: start[c + 1] .. start[c + 2] */
+        fill[c] = start[c + 1];
+    for (Py_ssize_t i = 0; i < n; i++) {
+        Py_ssize_t p = fill[cx[i]]++;
+        /* insertion by row within the column (stable: equal rows keep index order) */
+        while (p > start[cx[i] + 1] && srow[p - 1] > cy[i]) {
+            ord[p] = ord[p - 1]; srow[p] = srow[p - 1];
+            p--;
+        }
+        ord[p] = i; srow[p] = cy[i];
+    }
+    for (Py_ssize_t p = 0; p < n; p++) {
+        sx[p] = x[ord[p]];
+        sy[p] = y[ord[p]];
+    }
+    /* outside the radius for sure: */
+    const double d2_out = radius * radius * (1.0 + 1e-9) + DBL_MIN;
+    e = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (self_loop) {
+            src[e] = i;
+            dst[e++] = i;
+        }
+        Py_ssize_t kept = 0;
+        const double xi = x[i], yi = y[i];
+        const int64_t c0 = cx[i] > 0 ? cx[i] - 1 : 0, c1 = cx[i] + 1 < ncol ? cx[i] + 1 : ncol - 1;
+        for (int64_t c = c0; c <= c1; c++) {
+            const Py_ssize_t hi = start[c + 2];
+            for (Py_ssize_t p = first_row(srow, start[c + 1], hi, cy[i] - 1);
+                 p < hi && srow[p] <= cy[i] + 1; p++) {
+                const int64_t j = ord[p];
+                const double dx = xi - sx[p], dy = yi - sy[p];
+                const double d2 = dx * dx + dy * dy;
+                if (d2 > d2_out || j == i)
+                    continue;
+                const double d = sqrt(d2); /* the KD-tree's distance */
+                if (!(d <= radius))
+                    continue;
+                /* insert (d, j) into the best list of at most m, sorted by (d, j) */
+                Py_ssize_t at = kept;
+                while (at > 0 && (best_d[at - 1] > d || (best_d[at - 1] == d && best_j[at - 1] > j)))
+                    at--;
+                if (at >= m)
+                    continue;
+                for (Py_ssize_t q = kept < m ? kept : m - 1; q > at; q--) {
+                    best_d[q] = best_d[q - 1];
+                    best_j[q] = best_j[q - 1];
+                }
+                best_d[at] = d;
+                best_j[at] = j;
+                kept += kept < m;
+            }
+        }
+        for (Py_ssize_t q = 0; q < kept; q++) {
+            src[e] = best_j[q];
+            dst[e++] = i;
+        }
+    }
+done:
+    free(cx); free(cy); free(start); free(fill); free(ord); free(srow); free(sx); free(sy);
+    free(best_d); free(best_j);
+    return e;
+}
+
+static PyObject *neighbours_py(PyObject *self, PyObject *args)
+{
+    PyObject *o[4];
+    double radius;
+    Py_ssize_t m;
+    int self_loop;
+    Buf b[4];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOdnpOO:neighbours", &o[0], &o[1], &radius, &m, &self_loop,
+                          &o[2], &o[3]))
+        return NULL;
+    static const int nd[4] = {2, 1, 1, 1};
+    static const char *const names[4] = {"pos", "batch", "out_src", "out_dst"};
+    if (get_all(o, b, 4, nd, "dq?QQ", names) < 0)
+        return NULL;
+    const Py_ssize_t n = b[0].v.shape[0];
+    if (b[0].v.shape[1] != 2 || (b[1].held && b[1].v.shape[0] != n) || m < 0
+        || b[2].v.shape[0] < n * (m + 1) || b[3].v.shape[0] < n * (m + 1))
+        return refuse(b, 4, "neighbours: pos [N, 2], batch [N] or None, out_src / out_dst "
+                            "[>= N * (max_neighbors + 1)], max_neighbors >= 0");
+    if (!isfinite(radius) || radius < 0.0) {
+        release(b, 4);
+        Py_RETURN_NONE;
+    }
+    const double *pos = b[0].v.buf;
+    const int64_t *batch = b[1].held ? b[1].v.buf : NULL;
+    double *x = malloc((size_t)(n > 0 ? n : 1) * sizeof(double));
+    double *y = malloc((size_t)(n > 0 ? n : 1) * sizeof(double));
+    if (x == NULL || y == NULL) {
+        free(x);
+        free(y);
+        release(b, 4);
+        return PyErr_NoMemory();
+    }
+    int finite = 1;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        x[i] = pos[2 * i];
+        y[i] = pos[2 * i + 1];
+        finite &= isfinite(x[i]) && isfinite(y[i]);
+    }
+    Py_ssize_t e = 0;
+    if (finite && n > 0) {
+        if (batch != NULL) { /* the KD-tree path's shift, the same float operations */
+            double lo = x[0], hi = x[0];
+            for (Py_ssize_t i = 1; i < n; i++) {
+                lo = x[i] < lo ? x[i] : lo;
+                hi = x[i] > hi ? x[i] : hi;
+            }
+            const double span = (hi - lo) + 4.0 * radius + 10.0;
+            for (Py_ssize_t i = 0; i < n; i++)
+                x[i] += (double)batch[i] * span;
+            for (Py_ssize_t i = 0; i < n; i++)
+                finite &= isfinite(x[i]);
+        }
+        if (finite) {
+            Py_BEGIN_ALLOW_THREADS
+            e = neighbours_run(x, y, n, radius, m, self_loop, b[2].v.buf, b[3].v.buf);
+            Py_END_ALLOW_THREADS
+        }
+    }
+    free(x);
+    free(y);
+    release(b, 4);
+    if (!finite)
+        Py_RETURN_NONE;
+    if (e < 0)
+        return PyErr_NoMemory();
+    return PyLong_FromSsize_t(e);
+}
+
+static PyObject *edge_attr_py(PyObject *self, PyObject *args)
+{
+    PyObject *o[5];
+    Buf b[5];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOO:edge_attr", &o[0], &o[1], &o[2], &o[3], &o[4]))
+        return NULL;
+    static const int nd[5] = {2, 2, 1, 1, 2};
+    static const char *const names[5] = {"origin", "heading", "src", "dst", "out"};
+    if (get_all(o, b, 5, nd, "ddqqF", names) < 0)
+        return NULL;
+    const Py_ssize_t n = b[0].v.shape[0], E = b[2].v.shape[0], D = b[4].v.shape[1];
+    if (b[0].v.shape[1] != 2 || b[1].v.shape[0] != n || b[1].v.shape[1] != 2
+        || b[3].v.shape[0] != E || b[4].v.shape[0] != E || (D != 2 && D != 4))
+        return refuse(b, 5, "edge_attr: origin / heading [N, 2], src / dst [E], out [E, 2 or 4]");
+    const int64_t *src = b[2].v.buf, *dst = b[3].v.buf;
+    if (!in_range(src, E, n) || !in_range(dst, E, n))
+        return refuse(b, 5, "edge_attr: an edge index is outside [0, N)");
+    const double *org = b[0].v.buf, *hd = b[1].v.buf;
+    float *out = b[4].v.buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t k = 0; k < E; k++) {
+        const int64_t j = src[k], i = dst[k];
+        const double dx = org[2 * j] - org[2 * i], dy = org[2 * j + 1] - org[2 * i + 1];
+        const double c = hd[2 * i], s = hd[2 * i + 1];
+        float *row = out + k * D;
+        row[0] = (float)(c * dx + s * dy);
+        row[1] = (float)(c * dy - s * dx);
+        if (D == 4) {
+            const double cj = hd[2 * j], sj = hd[2 * j + 1];
+            row[2] = (float)(c * cj + s * sj);
+            row[3] = (float)(c * sj - s * cj);
+        }
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 5);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
+    {"neighbours", neighbours_py, METH_VARARGS,
+     "neighbours(pos, batch, radius, max_neighbors, self_loop, out_src, out_dst) -> E or None: "
+     "neighbour_graph's search, the first E edges written (see the file's header)."},
+    {"edge_attr", edge_attr_py, METH_VARARGS,
+     "edge_attr(origin, heading, src, dst, out): edge_features' arithmetic into out (see the "
+     "file's header)."},
     {"arrive", arrive_py, METH_VARARGS,
      "arrive(state, enter_step, slot_start, step, hist, dest, pos_k, act_k, removal_step, "
      "removal_code, xy, start, length, row, prog, goal_threshold, fused_norm, entering, "

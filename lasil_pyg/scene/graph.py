@@ -3,10 +3,16 @@
 Edges
     directed, source ``j`` -> target ``i``, from each of the ``max_neighbors`` nearest other
     agents whose origin lies within ``radius`` of ``i``'s origin, plus a self loop. Ordered by
-    target, then self loop first, then neighbours by increasing distance. ``edge_attr`` = the
-    source's origin in the target's frame, plus ``(cos, sin)`` of the source's heading in the
-    target's frame with ``edge_heading``. The search is a KD-tree (``scipy.spatial.cKDTree``)
-    or ``torch_cluster.knn`` when importable: O(N log N), no dense N x N.
+    target, then self loop first, then neighbours by increasing distance (equal distances:
+    by source index). ``edge_attr`` = the source's origin in the target's frame, plus
+    ``(cos, sin)`` of the source's heading in the target's frame with ``edge_heading``.
+
+The search, O(N log N), never a dense N x N: ``torch_cluster.knn`` when importable (ties
+within its answer by index), else the compiled grid search of ``lasil_pyg.scene.
+_frame_kernel`` on the CPU (cells no smaller than the radius; ~15x faster than the tree at
+1,000 agents), else a KD-tree (``scipy.spatial.cKDTree``); the last two give the same edges,
+ties included (tested against a brute force over all pairs). ``LASIL_PYG_PURE_SCENE=1``
+forces the KD-tree, as it forces the scene's other torch paths.
 """
 
 from __future__ import annotations
@@ -22,29 +28,71 @@ try:  # optional GPU neighbour search
 except ImportError:  # pragma: no cover - depends on the environment
     torch_cluster = None
 
+try:  # the optional compiled grid search and edge features (setup.py builds them)
+    from lasil_pyg.scene import _frame_kernel as _KERNEL
+except ImportError:  # not built: the KD-tree and the torch ops
+    _KERNEL = None
+
+
+def _kernel_on() -> bool:
+    from lasil_pyg.scene.gathers import scene_kernel_off
+
+    return _KERNEL is not None and not scene_kernel_off()
+
 
 # ------------------------------------------------------------------ neighbour search
-def _kdtree_candidates(pos: np.ndarray, batch: np.ndarray | None, k: int, radius: float):
-    """KD-tree k-nearest within radius -> (idx [N, k] with -1 = none, dist [N, k]).
-
-    ``pos`` [N, 2], ``batch`` [N] scene of each point or None.
-    """
-    from scipy.spatial import cKDTree
-
+def _shifted(pos: np.ndarray, batch: np.ndarray | None, radius: float) -> np.ndarray:
+    """[N, 2] float64 positions with the scenes of ``batch`` shifted far apart along x (one
+    search for all of them; the compiled search shifts them the same way)."""
     pos = pos.astype(np.float64, copy=False)
     if batch is not None and len(pos):
-        # separate the scenes by shifting each one far along x (one tree, one query)
         span = float(pos[:, 0].max() - pos[:, 0].min()) + 4.0 * radius + 10.0
         pos = pos.copy()
         pos[:, 0] += batch.astype(np.float64) * span
+    return pos
+
+
+def _nearest_others(pos: np.ndarray, i: int, radius: float, m: int) -> np.ndarray:
+    """The rule for one target ``i`` from all N distances: the ``m`` others of least
+    (distance, index) within ``radius``."""
+    dx, dy = pos[i, 0] - pos[:, 0], pos[i, 1] - pos[:, 1]
+    d = np.sqrt(dx * dx + dy * dy)
+    ok = np.flatnonzero((d <= radius) & (np.arange(len(pos)) != i))
+    return ok[np.lexsort((ok, d[ok]))][:m]
+
+
+def _kdtree_edges(pos: np.ndarray, batch: np.ndarray | None, radius: float, m: int,
+                  self_loop: bool) -> np.ndarray:
+    """[2, E] int64 edges of the rule (module docstring) from a KD-tree query of the
+    ``m + 2`` nearest: the query's ties come in the tree's order, so they are sorted by
+    index; a target whose ``m``-th and ``m + 1``-th others are at the same distance (the
+    tree may have returned any of the tied points) is searched exactly, from all N."""
+    from scipy.spatial import cKDTree
+
+    pos = _shifted(pos, batch, radius)
     n = len(pos)
-    k = min(k, n)
-    if n == 0 or k == 0:
-        return np.zeros((n, 0), np.int64), np.zeros((n, 0))
-    dist, idx = cKDTree(pos).query(pos, k=k, distance_upper_bound=radius * (1 + 1e-9) + 1e-9)
-    dist, idx = dist.reshape(n, k), idx.reshape(n, k).astype(np.int64, copy=False)
-    idx[idx >= n] = -1
-    return idx, dist
+    k = min(m + 2, n)
+    rows = np.arange(n, dtype=np.int64)[:, None]
+    if k > 0 and m > 0:
+        dist, idx = cKDTree(pos).query(pos, k=k,
+                                       distance_upper_bound=radius * (1 + 1e-9) + 1e-9)
+        dist, idx = dist.reshape(n, k), idx.reshape(n, k).astype(np.int64, copy=False)
+        other = (idx < n) & (idx != rows) & (dist <= radius)
+        d, j = np.where(other, dist, np.inf), np.where(other, idx, n)
+        order = np.lexsort((j, d), axis=1)
+        d, j = np.take_along_axis(d, order, 1)[:, :m + 1], np.take_along_axis(j, order, 1)
+        j = j[:, :m]
+        if d.shape[1] > m:
+            for i in np.flatnonzero(np.isfinite(d[:, m]) & (d[:, m] == d[:, m - 1])):
+                near = _nearest_others(pos, int(i), radius, m)
+                j[i] = n
+                j[i, :len(near)] = near
+    else:
+        j = np.zeros((n, 0), np.int64)
+    if self_loop:
+        j = np.concatenate([rows, j], axis=1)
+    keep = j < n
+    return np.stack([j[keep], np.broadcast_to(rows, j.shape)[keep]])
 
 
 def _cluster_candidates(pos: Tensor, batch: Tensor | None, k: int):
@@ -56,7 +104,8 @@ def _cluster_candidates(pos: Tensor, batch: Tensor | None, k: int):
                 torch.zeros((n, 0), dtype=pos.dtype, device=pos.device))
     row, col = torch_cluster.knn(pos, pos, k, batch, batch)  # row: query (target), col: source
     dist = (pos[row] - pos[col]).norm(dim=-1)
-    order = torch.argsort(dist, stable=True)
+    order = torch.argsort(col, stable=True)  # equal distances by source index
+    order = order[torch.argsort(dist[order], stable=True)]
     order = order[torch.argsort(row[order], stable=True)]
     row, col, dist = row[order], col[order], dist[order]
     counts = torch.bincount(row, minlength=n)
@@ -82,19 +131,20 @@ def neighbour_graph(origin: Tensor, radius: float = 20.0, max_neighbors: int = 6
 
     Returns:
         edge_index [2, E] long on ``origin``'s device, row 0 = source j, row 1 = target i,
-        sorted by target, then self loop, then increasing distance (ties: KD-tree order).
+        sorted by target, then self loop, then increasing distance (ties: by source).
     """
     origin = torch.as_tensor(origin)
     device = origin.device
     n = origin.shape[0]
     k = int(max_neighbors) + 1  # + the agent itself
+    if torch_cluster is None and _kernel_on():
+        edges = _grid_edges(origin, batch, float(radius), int(max_neighbors), self_loop)
+        if edges is not None:
+            return edges.to(device)
     if torch_cluster is None:
-        # the KD-tree's answer is on the CPU: select the edges there too (NumPy's per-call
-        # cost on these [N, k] arrays is a fraction of torch's), in the same order
         b = None if batch is None else batch.detach().cpu().numpy()
-        i_np, d_np = _kdtree_candidates(origin.detach().cpu().numpy(), b, k, float(radius))
-        return torch.from_numpy(_select_edges(i_np, d_np, float(radius), int(max_neighbors),
-                                              self_loop)).to(device)
+        return torch.from_numpy(_kdtree_edges(origin.detach().cpu().numpy(), b, float(radius),
+                                              int(max_neighbors), self_loop)).to(device)
     idx_t, dist_t = _cluster_candidates(origin.detach().float(), batch, k)
     targets = torch.arange(n, device=device).unsqueeze(1).expand_as(idx_t)
     keep = (idx_t >= 0) & (idx_t != targets) & (dist_t <= radius)
@@ -109,25 +159,21 @@ def neighbour_graph(origin: Tensor, radius: float = 20.0, max_neighbors: int = 6
     return torch.stack([src, dst]).long()
 
 
-def _select_edges(idx: np.ndarray, dist: np.ndarray, radius: float, max_neighbors: int,
-                  self_loop: bool) -> np.ndarray:
-    """[2, E] int64 edges from candidates ``idx`` / ``dist`` [N, k] (-1 = none): per target
-    (row, in order) its self loop, then the first ``max_neighbors`` other candidates within
-    ``radius`` (the rule of the torch path of :func:`neighbour_graph`)."""
-    n, k = idx.shape
-    rows = np.arange(n, dtype=np.int64)[:, None]
-    keep = dist <= radius
-    keep &= idx >= 0
-    keep &= idx != rows
-    if k == max_neighbors + 1:  # the usual k: the cap only drops a fully kept row's last one
-        keep[:, -1] &= ~keep.all(axis=1)
-    elif k > max_neighbors:
-        keep &= np.cumsum(keep, axis=1) <= max_neighbors
-    if self_loop:
-        keep = np.concatenate([np.ones((n, 1), bool), keep], axis=1)
-        idx = np.concatenate([rows, idx], axis=1)
-        k += 1
-    return np.stack([idx[keep], np.broadcast_to(rows, (n, k))[keep]])
+def _grid_edges(origin: Tensor, batch: Tensor | None, radius: float, max_neighbors: int,
+                self_loop: bool) -> Tensor | None:
+    """[2, E] int64 CPU edges of the compiled grid search (the rule's edges, see the
+    kernel's header), or None when it declines (a position not finite, a negative radius):
+    the KD-tree then runs."""
+    pos = origin.detach().cpu().to(torch.float64).contiguous()
+    b = None if batch is None else batch.detach().cpu().to(torch.int64).contiguous().numpy()
+    n = pos.shape[0]
+    if max_neighbors < 0:
+        return None
+    cap = n * (max_neighbors + 1)
+    buf = torch.empty(2, cap, dtype=torch.int64)
+    e = _KERNEL.neighbours(pos.numpy(), b, radius, max_neighbors, self_loop, buf[0].numpy(),
+                           buf[1].numpy())
+    return None if e is None else buf[:, :e].clone()
 
 
 def edge_features(origin: Tensor, heading: Tensor, edge_index: Tensor, with_heading: bool,
@@ -149,6 +195,13 @@ def edge_features(origin: Tensor, heading: Tensor, edge_index: Tensor, with_head
             cs, ss = _rot(heading[src])
             rel = torch.cat([rel, torch.stack([cd * cs + sd * ss, cd * ss - sd * cs], -1)], -1)
         return rel if dtype is None else rel.to(dtype)
+    if (_kernel_on() and origin.device.type == "cpu" and heading.device.type == "cpu"
+            and origin.dtype == heading.dtype == torch.float64 and dtype == torch.float32
+            and src.dtype == dst.dtype == torch.int64):
+        out = torch.empty(src.shape[0], 4 if with_heading else 2, dtype=dtype)
+        _KERNEL.edge_attr(origin.contiguous().numpy(), heading.contiguous().numpy(),
+                          src.contiguous().numpy(), dst.contiguous().numpy(), out.numpy())
+        return out
     table = torch.cat([origin, heading], dim=1)  # [N, 4]
     a, b = table.index_select(0, src).T, table.index_select(0, dst).T  # [4, E] source, target
     out = torch.empty(src.shape[0], 4 if with_heading else 2,
