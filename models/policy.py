@@ -12,6 +12,11 @@ from lasil_pyg.features import LAYOUT, POS_SCALE_M, FeatureLayout
 
 from .egat import EGAT, scene_edge_inputs, scene_node_inputs
 
+try:  # the optional compiled plan (setup.py builds it where it can)
+    from lasil_pyg.scene import _frame_kernel as _KERNEL
+except ImportError:  # not built: the torch ops
+    _KERNEL = None
+
 _STD_OFFSET = -3.0  # softplus(-3) * POS_SCALE_M ~ 1 m initial standard deviation
 
 
@@ -64,23 +69,35 @@ class GaussianPolicy(torch.nn.Module):
 
     def forward(self, data, past: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``past`` [N, P, 2] (m, agent frame) replaces ``data.past`` (e.g. VAE-augmented)."""
-        x = scene_node_inputs(data, past, self.layout)
-        out = self.net(x, data.edge_index, scene_edge_inputs(data.edge_attr))
-        out = out.view(-1, self.layout.n_future, 5)
+        out = self.network_outputs(data, past)
         mean = out[..., :2] * POS_SCALE_M
         if self.cv_residual:
             mean = mean + constant_velocity(data.past if past is None else past,
                                             data.past_mask, self.layout.n_future)
+        d0, d1 = self.diagonals(out)
+        # the factor [[d0, 0], [l10, d1]] in one stack (not three)
+        tril = torch.stack([d0, torch.zeros_like(d0), out[..., 4], d1],
+                           -1).view(*out.shape[:-1], 2, 2)
+        return mean, tril * POS_SCALE_M
+
+    def network_outputs(self, data, past: Tensor | None = None) -> Tensor:
+        """[N, F, 5] the network's outputs per future step, normalised units: mean (x, y)
+        (a correction of the constant-velocity extrapolation with ``cv_residual``), the
+        factor's two diagonal entries before :meth:`diagonals`, its off-diagonal entry."""
+        x = scene_node_inputs(data, past, self.layout)
+        out = self.net(x, data.edge_index, scene_edge_inputs(data.edge_attr))
+        return out.view(-1, self.layout.n_future, 5)
+
+    def diagonals(self, out: Tensor) -> tuple[Tensor, Tensor]:
+        """The Cholesky factor's diagonal ``(d0, d1)`` [N, F] (normalised units) from
+        :meth:`network_outputs`: ``softplus(. - 3) + min_std``."""
         floor = self.min_std / POS_SCALE_M
         # one softplus per diagonal entry: one over both would move the boundary between
         # the vectorised kernel and its scalar tail, whose exp rounds differently (the
         # training gradients changed in the last bit)
         d0 = F.softplus(out[..., 2] + _STD_OFFSET) + floor
         d1 = F.softplus(out[..., 3] + _STD_OFFSET) + floor
-        # the factor [[d0, 0], [l10, d1]] in one stack (not three)
-        tril = torch.stack([d0, torch.zeros_like(d0), out[..., 4], d1],
-                           -1).view(*out.shape[:-1], 2, 2)
-        return mean, tril * POS_SCALE_M
+        return d0, d1
 
     @staticmethod
     def log_prob(mean: Tensor, scale_tril: Tensor, target: Tensor) -> Tensor:
@@ -118,7 +135,62 @@ class GaussianPolicy(torch.nn.Module):
         as ``+0.0`` there, which no sum sees."""
         eps = torch.randn((k, *mean.shape), generator=generator, device=mean.device,
                           dtype=mean.dtype)
+        return GaussianPolicy.add_noise(mean, scale_tril, eps)
+
+    @staticmethod
+    def add_noise(mean: Tensor, scale_tril: Tensor, eps: Tensor) -> Tensor:
+        """``mean + L eps`` for standard-normal ``eps`` [..., N, F, 2] (:meth:`sample`'s
+        closed form)."""
         # (l00 e0, l11 e1) in one product with the diagonal [N, F, 2], then + l10 e0
         le = eps * scale_tril.diagonal(dim1=-2, dim2=-1)
         le[..., 1] += scale_tril[..., 1, 0] * eps[..., 0]
         return mean + le
+
+    def world_plan(self, data, noise: Tensor | None = None) -> Tensor:
+        """[N, F, 2] world positions of one plan per agent: ``mean + L noise`` (``noise``
+        [N, F, 2] standard normal, as :meth:`sample` draws it; None: the mean), taken from
+        each agent's frame to the world (``data.origin`` / ``data.heading``).
+
+        Without gradients, on the CPU, in float32 (the simulator's case): the network, the
+        factor's diagonals, then one compiled pass for the mean, the noise and the frame
+        (``lasil_pyg.scene._frame_kernel.plan_world``; ~50 small torch ops fewer, the same
+        values bit for bit, tests/test_policy_inference_speed.py); otherwise the torch ops.
+        """
+        from lasil_pyg.scene import frame_to_world
+
+        if self._world_plan_compiled(data, noise):
+            out = self.network_outputs(data)
+            d0, d1 = self.diagonals(out)
+            world = torch.empty(out.shape[0], out.shape[1], 2, dtype=out.dtype)
+            _KERNEL.plan_world(out.numpy(), d0.numpy(), d1.numpy(),
+                               data.past.contiguous().numpy(),
+                               data.past_mask.contiguous().numpy(),
+                               None if noise is None else noise.contiguous().numpy(),
+                               data.origin.contiguous().numpy(),
+                               data.heading.contiguous().numpy(), POS_SCALE_M,
+                               self.cv_residual, world.numpy())
+            return world
+        mean, scale_tril = self(data)
+        xy = mean if noise is None else self.add_noise(mean, scale_tril, noise)
+        return frame_to_world(xy, data.origin, data.heading)
+
+    def world_plan_applies(self) -> bool:
+        """Whether :meth:`world_plan` is this network's plan: False for a subclass with its
+        own ``forward`` or ``sample`` (the simulator then plans through those)."""
+        cls = type(self)
+        return cls.forward is GaussianPolicy.forward and cls.sample is GaussianPolicy.sample
+
+    def _world_plan_compiled(self, data, noise: Tensor | None) -> bool:
+        """Whether :meth:`world_plan` may take its compiled pass: the kernel is built and
+        not switched off (``LASIL_PYG_PURE_SCENE``), no gradient is recorded, this class's
+        own forward and sampler, every input a float32 CPU tensor."""
+        from lasil_pyg.scene.gathers import scene_kernel_off
+
+        if _KERNEL is None or scene_kernel_off() or torch.is_grad_enabled():
+            return False
+        if not self.world_plan_applies():
+            return False
+        ts = [data.past, data.origin, data.heading, *([] if noise is None else [noise])]
+        return (all(t.device.type == "cpu" and t.dtype == torch.float32 for t in ts)
+                and data.past_mask.dtype == torch.bool
+                and all(p.device.type == "cpu" for p in self.parameters()))

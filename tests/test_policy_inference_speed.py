@@ -261,3 +261,79 @@ def test_seeded_rollout_unchanged(toy):
     new, old = rolls
     assert np.array_equal(new.active, old.active)
     assert np.array_equal(new.pos, old.pos, equal_nan=True)
+
+
+# ------------------------------------------------------------------- world plan
+def _plain_world_plan(net, d, noise):
+    """The simulator's plan before ``world_plan``: forward, ``sample``'s closed form on the
+    given noise, ``frame_to_world``."""
+    from lasil_pyg.scene import frame_to_world
+
+    mean, tril = GaussianPolicy.forward(net, d)
+    xy = mean if noise is None else GaussianPolicy.add_noise(mean, tril, noise[None])[0]
+    return frame_to_world(xy, d.origin, d.heading)
+
+
+@pytest.mark.parametrize("cv_residual", [True, False])
+@pytest.mark.parametrize("pure", ["0", "1"])
+def test_world_plan_bit_equal(monkeypatch, cv_residual, pure):
+    """world_plan (the compiled pass, or with LASIL_PYG_PURE_SCENE=1 the torch ops) = the
+    forward + sample + frame_to_world it replaced in the simulator, bit for bit: sampled and
+    mean plans, agents with one or two observed points, headings with signed zeros."""
+    from lasil_pyg.models import policy as policy_module
+    from lasil_pyg.scene.gathers import PURE_SCENE_ENV
+
+    monkeypatch.setenv(PURE_SCENE_ENV, pure)
+    calls = []
+    if policy_module._KERNEL is not None:
+        kernel = policy_module._KERNEL
+
+        class Counting:
+            def plan_world(self, *a):
+                calls.append(1)
+                return kernel.plan_world(*a)
+        monkeypatch.setattr(policy_module, "_KERNEL", Counting())
+    for seed in range(3):
+        torch.manual_seed(seed)
+        net = GaussianPolicy(hidden=32, cv_residual=cv_residual).eval()
+        d = scene(60, seed)
+        d.past_mask[:5, :-1] = False  # just entered: no velocity
+        d.past_mask[5:8, :-2] = False
+        d.past[~d.past_mask] = 0.0
+        d.heading[:2] = torch.tensor([[-0.0, 1.0], [1.0, -0.0]])
+        noise = torch.randn(60, net.layout.n_future, 2, generator=torch.Generator()
+                            .manual_seed(seed))
+        with torch.inference_mode():
+            for z in (noise, None):
+                assert bits_equal(net.world_plan(d, z), _plain_world_plan(net, d, z))
+    assert len(calls) == (6 if pure == "0" and policy_module._KERNEL is not None else 0)
+
+
+def test_world_plan_with_gradients_and_subclasses():
+    """With autograd on, the torch ops (and gradients flow); a subclass with its own sampler
+    or forward is not planned through world_plan by the simulator."""
+    net = GaussianPolicy(hidden=16)
+    d = scene(20, 0)
+    plan = net.world_plan(d, torch.zeros(20, net.layout.n_future, 2))
+    assert plan.requires_grad
+    plan.sum().backward()
+    assert net.net.head[0].weight.grad is not None
+    assert GaussianPolicy(hidden=8).world_plan_applies()
+    assert not _OldPolicy(hidden=8).world_plan_applies()
+
+
+def test_plan_noise_draws_what_sample_plans_draws(toy):
+    """The simulator's noise for world_plan = the numbers sample_plans draws through
+    GaussianPolicy.sample: one generator, and per-replica generators (a replicas run with
+    the fused plan equal to one through the old forward)."""
+    period, road = toy
+    cfg = SceneConfig()
+    rolls = []
+    for cls in (GaussianPolicy, _OldPolicy):
+        torch.manual_seed(0)
+        pol = LearnedPolicy(cls(hidden=32), cfg)
+        rolls.append(Simulator(period, road, pol, SimConfig(seed=5, memory_every=0), cfg)
+                     .run_replicas(10, 20, [3, 4, 5]))
+    for new, old in zip(*rolls):
+        assert np.array_equal(new.active, old.active)
+        assert np.array_equal(new.pos, old.pos, equal_nan=True)

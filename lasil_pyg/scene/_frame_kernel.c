@@ -73,6 +73,18 @@
  * last point and p the one before it, or a one-point route), its removal step being its
  * step. Route arrays as in advance; row / prog [V].
  *
+ * plan_world(out, d0, d1, past, pmask, eps, origin, heading, scale, cv_residual, world)
+ * is GaussianPolicy's mean and Cholesky factor, one sample of it and frame_to_world in one
+ * pass (LearnedPolicy.plan): out [N, F, 5], d0 / d1 [N, F] (the factor's diagonals before
+ * the scale: softplus, computed by torch), past [N, P, 2], eps [N, F, 2] (or None: the
+ * mean), origin / heading [N, 2], world [N, F, 2], all float32; pmask [N, P] bool. Per
+ * agent and step t, in float32, one rounding per operation as the torch ops:
+ *   v = (past[P-1] - past[P-2]) * (float)(pmask[P-2] && pmask[P-1]),
+ *   mean = out[t, 0:2] * scale (+ past[P-1] + (float)(t + 1) * v with cv_residual),
+ *   x = mean.x + eps.x * (d0 * scale),
+ *   y = mean.y + (eps.y * (d1 * scale) + (out[t, 4] * scale) * eps.x),
+ *   world = (c x - s y + o.x, s x + c y + o.y) with (c, s) the heading.
+ *
  * neighbours(pos, batch, radius, max_neighbors, self_loop, out_src, out_dst) -> E (or None)
  * is neighbour_graph's search (lasil_pyg/scene/graph.py): pos [N, 2] float64, batch [N]
  * int64 or None, out_src / out_dst [N * (max_neighbors + 1)] int64. With batch, x is
@@ -988,7 +1000,76 @@ static PyObject *edge_attr_py(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
+/* ------------------------------------------------------------ the policy's plan */
+static PyObject *plan_world_py(PyObject *self, PyObject *args)
+{
+    PyObject *o[9];
+    double scale_d;
+    int cv;
+    Buf b[9];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOdpO:plan_world", &o[0], &o[1], &o[2], &o[3], &o[4],
+                          &o[5], &o[6], &o[7], &scale_d, &cv, &o[8]))
+        return NULL;
+    static const int nd[9] = {3, 2, 2, 3, 2, 3, 2, 2, 3};
+    static const char *const names[9] = {"out", "d0", "d1", "past", "pmask", "eps", "origin",
+                                         "heading", "world"};
+    if (get_all(o, b, 9, nd, "ffffbf?ffF", names) < 0)
+        return NULL;
+    const Py_ssize_t n = b[0].v.shape[0], F = b[0].v.shape[1], P = b[3].v.shape[1];
+    const Py_buffer *v = NULL;
+    int ok = b[0].v.shape[2] == 5 && P >= 2 && b[3].v.shape[0] == n && b[3].v.shape[2] == 2
+             && b[4].v.shape[0] == n && b[4].v.shape[1] == P;
+    for (int a = 1; ok && a <= 2; a++)
+        ok = b[a].v.shape[0] == n && b[a].v.shape[1] == F;
+    for (int a = 5; ok && a <= 8; a++) {
+        v = &b[a].v;
+        if (a == 5 && !b[a].held)
+            continue;
+        ok = v->shape[0] == n && v->shape[v->ndim - 1] == 2 && (v->ndim == 2 || v->shape[1] == F);
+    }
+    if (!ok)
+        return refuse(b, 9, "plan_world: out [N, F, 5], d0 / d1 [N, F], past [N, P >= 2, 2], "
+                            "pmask [N, P], eps / world [N, F, 2], origin / heading [N, 2]");
+    const float *out = b[0].v.buf, *d0 = b[1].v.buf, *d1 = b[2].v.buf, *past = b[3].v.buf;
+    const uint8_t *pm = b[4].v.buf;
+    const float *eps = b[5].held ? b[5].v.buf : NULL, *org = b[6].v.buf, *hd = b[7].v.buf;
+    float *world = b[8].v.buf;
+    const float scale = (float)scale_d;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const float *last = past + 2 * (i * P + P - 1), *prev = last - 2;
+        const float m = (pm[i * P + P - 2] && pm[i * P + P - 1]) ? 1.0f : 0.0f;
+        const float vx = (last[0] - prev[0]) * m, vy = (last[1] - prev[1]) * m;
+        const float c = hd[2 * i], s = hd[2 * i + 1], ox = org[2 * i], oy = org[2 * i + 1];
+        for (Py_ssize_t t = 0; t < F; t++) {
+            const Py_ssize_t it = i * F + t;
+            const float *row = out + 5 * it;
+            float x = row[0] * scale, y = row[1] * scale;
+            if (cv) {
+                const float k = (float)(t + 1);
+                x = x + (last[0] + k * vx);
+                y = y + (last[1] + k * vy);
+            }
+            if (eps != NULL) {
+                const float e0 = eps[2 * it], e1 = eps[2 * it + 1];
+                const float l00 = d0[it] * scale, l10 = row[4] * scale, l11 = d1[it] * scale;
+                x = x + e0 * l00;
+                y = y + (e1 * l11 + l10 * e0);
+            }
+            world[2 * it] = (c * x - s * y) + ox;
+            world[2 * it + 1] = (s * x + c * y) + oy;
+        }
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 9);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
+    {"plan_world", plan_world_py, METH_VARARGS,
+     "plan_world(out, d0, d1, past, pmask, eps, origin, heading, scale, cv_residual, world): "
+     "GaussianPolicy's sampled (or mean) plan in world coordinates (see the file's header)."},
     {"neighbours", neighbours_py, METH_VARARGS,
      "neighbours(pos, batch, radius, max_neighbors, self_loop, out_src, out_dst) -> E or None: "
      "neighbour_graph's search, the first E edges written (see the file's header)."},

@@ -144,12 +144,29 @@ def sample_plans(net_cls, mean: torch.Tensor, scale_tril: torch.Tensor, obs: Obs
                       for g, lo, hi in obs.groups()])
 
 
+def plan_noise(obs: Observation, n: int, n_future: int,
+               generator: torch.Generator | None = None, device: torch.device | str = "cpu",
+               dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """[N, F, 2] standard-normal noise of one plan per agent, drawn as :func:`sample_plans`
+    draws it through ``GaussianPolicy.sample`` (one ``randn`` of ``[1, N, F, 2]`` in the
+    plan's dtype from ``generator``, else one per replica from its own generator, in replica
+    order)."""
+    if generator is not None or obs.batch is None:
+        gen = generator if generator is not None else obs.generator
+        return torch.randn((1, n, n_future, 2), generator=gen, device=device, dtype=dtype)[0]
+    return torch.cat([torch.randn((1, hi - lo, n_future, 2), generator=g, device=device,
+                                  dtype=dtype)[0] for g, lo, hi in obs.groups()])
+
+
 class LearnedPolicy:
     """A trained :class:`~lasil_pyg.models.policy.GaussianPolicy` as a simulator controller.
 
     Args:
         policy: the network; ``forward(data) -> (mean [N, F, 2], scale_tril [N, F, 2, 2])``
-            in each agent's frame.
+            in each agent's frame. One whose ``world_plan_applies()`` is True
+            (:class:`~lasil_pyg.models.policy.GaussianPolicy`) plans through its
+            ``world_plan(data, noise) -> [N, F, 2]`` world positions, from
+            :func:`plan_noise` (the same plan, fewer ops).
         scene_cfg: the ``SceneConfig`` the policy was trained with.
         sample: sample one future per vehicle (True) or take the mean (False); None
             follows the simulator's ``SimConfig.sample``.
@@ -174,10 +191,16 @@ class LearnedPolicy:
         data_dev = data.to(self.device) if obs.device != self.device else data
         sample = obs.sample if self.sample is None else self.sample
         with torch.inference_mode():
-            mean, scale_tril = self.policy(data_dev)
-            xy = (sample_plans(type(self.policy), mean, scale_tril, obs, self.generator)
-                  if sample else mean)
-            world = frame_to_world(xy, data_dev.origin, data_dev.heading)
+            if getattr(self.policy, "world_plan_applies", lambda: False)():  # its own plan
+                noise = (plan_noise(obs, data_dev.num_nodes, self.policy.layout.n_future,
+                                    self.generator, self.device, data_dev.past.dtype)
+                         if sample else None)
+                world = self.policy.world_plan(data_dev, noise)
+            else:
+                mean, scale_tril = self.policy(data_dev)
+                xy = (sample_plans(type(self.policy), mean, scale_tril, obs, self.generator)
+                      if sample else mean)
+                world = frame_to_world(xy, data_dev.origin, data_dev.heading)
         # Leave inference mode: the simulator writes the result into its state.
         return world.clone().to(obs.device)
 
