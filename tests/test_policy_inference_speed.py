@@ -250,17 +250,22 @@ def test_sample_random_factors_bit_equal():
 def test_seeded_rollout_unchanged(toy):
     """A seeded closed-loop rollout with the learned policy: the same positions as with the
     replaced forward / sampler."""
+    _assert_same_rollouts(toy, lambda sim: [sim.run(10, 30)])
+
+
+def _assert_same_rollouts(toy, run) -> None:
+    """``run(simulator) -> [Rollout]`` with GaussianPolicy and with _OldPolicy (the replaced
+    forward / sampler, planned through the old path): the same activity and positions."""
     period, road = toy
     cfg = SceneConfig()
     rolls = []
     for cls in (GaussianPolicy, _OldPolicy):
         torch.manual_seed(0)
         pol = LearnedPolicy(cls(hidden=32), cfg)
-        rolls.append(Simulator(period, road, pol, SimConfig(seed=5, memory_every=0), cfg)
-                     .run(10, 30))
-    new, old = rolls
-    assert np.array_equal(new.active, old.active)
-    assert np.array_equal(new.pos, old.pos, equal_nan=True)
+        rolls.append(run(Simulator(period, road, pol, SimConfig(seed=5, memory_every=0), cfg)))
+    for new, old in zip(*rolls):
+        assert np.array_equal(new.active, old.active)
+        assert np.array_equal(new.pos, old.pos, equal_nan=True)
 
 
 # ------------------------------------------------------------------- world plan
@@ -326,14 +331,4 @@ def test_plan_noise_draws_what_sample_plans_draws(toy):
     """The simulator's noise for world_plan = the numbers sample_plans draws through
     GaussianPolicy.sample: one generator, and per-replica generators (a replicas run with
     the fused plan equal to one through the old forward)."""
-    period, road = toy
-    cfg = SceneConfig()
-    rolls = []
-    for cls in (GaussianPolicy, _OldPolicy):
-        torch.manual_seed(0)
-        pol = LearnedPolicy(cls(hidden=32), cfg)
-        rolls.append(Simulator(period, road, pol, SimConfig(seed=5, memory_every=0), cfg)
-                     .run_replicas(10, 20, [3, 4, 5]))
-    for new, old in zip(*rolls):
-        assert np.array_equal(new.active, old.active)
-        assert np.array_equal(new.pos, old.pos, equal_nan=True)
+    _assert_same_rollouts(toy, lambda sim: sim.run_replicas(10, 20, [3, 4, 5]))
