@@ -69,7 +69,10 @@ class GaussianPolicy(torch.nn.Module):
 
     def forward(self, data, past: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``past`` [N, P, 2] (m, agent frame) replaces ``data.past`` (e.g. VAE-augmented)."""
-        out = self.network_outputs(data, past)
+        return self.gaussian(self.network_outputs(data, past), data, past)
+
+    def gaussian(self, out: Tensor, data, past: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``(mean [N, F, 2], scale_tril [N, F, 2, 2])`` (m) from :meth:`network_outputs`."""
         mean = out[..., :2] * POS_SCALE_M
         if self.cv_residual:
             mean = mean + constant_velocity(data.past if past is None else past,
@@ -158,8 +161,12 @@ class GaussianPolicy(torch.nn.Module):
         """
         from lasil_pyg.scene import frame_to_world
 
-        if self._world_plan_compiled(data, noise):
-            out = self.network_outputs(data)
+        if not self.world_plan_applies():  # a subclass's own forward / sampler
+            mean, scale_tril = self(data)
+            xy = mean if noise is None else self.add_noise(mean, scale_tril, noise)
+            return frame_to_world(xy, data.origin, data.heading)
+        out = self.network_outputs(data)
+        if self._world_plan_compiled(out, data, noise):
             d0, d1 = self.diagonals(out)
             world = torch.empty(out.shape[0], out.shape[1], 2, dtype=out.dtype)
             _KERNEL.plan_world(out.numpy(), d0.numpy(), d1.numpy(),
@@ -170,7 +177,7 @@ class GaussianPolicy(torch.nn.Module):
                                data.heading.contiguous().numpy(), POS_SCALE_M,
                                self.cv_residual, world.numpy())
             return world
-        mean, scale_tril = self(data)
+        mean, scale_tril = self.gaussian(out, data)
         xy = mean if noise is None else self.add_noise(mean, scale_tril, noise)
         return frame_to_world(xy, data.origin, data.heading)
 
@@ -180,17 +187,15 @@ class GaussianPolicy(torch.nn.Module):
         cls = type(self)
         return cls.forward is GaussianPolicy.forward and cls.sample is GaussianPolicy.sample
 
-    def _world_plan_compiled(self, data, noise: Tensor | None) -> bool:
-        """Whether :meth:`world_plan` may take its compiled pass: the kernel is built and
-        not switched off (``LASIL_PYG_PURE_SCENE``), no gradient is recorded, this class's
-        own forward and sampler, every input a float32 CPU tensor."""
+    @staticmethod
+    def _world_plan_compiled(out: Tensor, data, noise: Tensor | None) -> bool:
+        """Whether :meth:`world_plan` may take its compiled pass on the network's outputs
+        ``out``: the kernel is built and not switched off (``LASIL_PYG_PURE_SCENE``), no
+        gradient is recorded, every input a float32 CPU tensor, ``out`` contiguous."""
         from lasil_pyg.scene.gathers import scene_kernel_off
 
         if _KERNEL is None or scene_kernel_off() or torch.is_grad_enabled():
             return False
-        if not self.world_plan_applies():
-            return False
-        ts = [data.past, data.origin, data.heading, *([] if noise is None else [noise])]
+        ts = [out, data.past, data.origin, data.heading, *([] if noise is None else [noise])]
         return (all(t.device.type == "cpu" and t.dtype == torch.float32 for t in ts)
-                and data.past_mask.dtype == torch.bool
-                and all(p.device.type == "cpu" for p in self.parameters()))
+                and out.is_contiguous() and data.past_mask.dtype == torch.bool)
