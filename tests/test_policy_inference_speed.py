@@ -132,6 +132,38 @@ def test_node_and_edge_inputs_bit_equal(seed, edge_heading):
         lay.normalise_ctx(d.ctx[:, :-1])
 
 
+@pytest.mark.parametrize("n", [1, 40, 1000])
+def test_node_inputs_kernel_bit_equal(monkeypatch, n):
+    """The compiled node inputs (no gradient, float32 CPU) = the replaced torch ops: masked
+    past points, zeros of both signs, scale multiples, tiny and huge values; a non-finite
+    signed-log value hands over to the torch ops (NaN in, NaN out as before)."""
+    from lasil_pyg.scene import transforms
+
+    lay = LAYOUT
+    d = scene(n, n)
+    d.past_mask[: n // 2, :3] = False
+    d.ctx[0, :] = -0.0
+    d.ctx[-1, lay.ctx_slices["destination"]] = torch.tensor([-POS_SCALE_M, 1e-30])
+    d.ctx[:, lay.ctx_slices["waypoints"]][: n // 3] *= 1e6
+    calls = []
+    if transforms._KERNEL is not None:
+        kernel = transforms._KERNEL
+
+        class Counting:
+            def node_inputs(self, *a):
+                calls.append(1)
+                return kernel.node_inputs(*a)
+
+            def signed_logs(self, *a):
+                return kernel.signed_logs(*a)
+        monkeypatch.setattr(transforms, "_KERNEL", Counting())
+    with torch.inference_mode():
+        assert bits_equal(node_inputs(d, lay), _old_node_inputs(d, lay))
+        d.ctx[0, lay.ctx_slices["destination"].start] = float("nan")
+        assert bits_equal(node_inputs(d, lay), _old_node_inputs(d, lay))
+    assert len(calls) == (2 if transforms._KERNEL is not None else 0)
+
+
 def test_node_inputs_gradient_equal():
     """Training differentiates through the inputs (a VAE-augmented past): same gradients."""
     d = scene(30, 4)

@@ -73,6 +73,16 @@
  * last point and p the one before it, or a one-point route), its removal step being its
  * step. Route arrays as in advance; row / prog [V].
  *
+ * node_inputs(past, pmask, ctx, div, log_cols, scale, out, logs) -> bool writes the network
+ * input of node_inputs (lasil_pyg/scene/transforms.py) but its signed logs: past [N, P, 2],
+ * ctx [N, C], div [C], out [N, 3 P + C], logs [N, L] float32, pmask [N, P] bool, log_cols
+ * [L] int64 in [0, C): out = ((past / scale) * m, m, ctx / div) with m the mask as 0 / 1,
+ * logs = |ctx[:, log_cols]| / scale (one rounding per op). False (out unspecified) when a
+ * log column holds a value that is not finite: the caller uses the torch ops then.
+ * signed_logs(ctx, log_cols, logs, out, offset) then writes out[:, offset + log_cols] =
+ * sign(ctx[:, log_cols]) * logs (sign 1, -1 or +0 as torch.sign), logs being log1p'd by
+ * torch in between (its vectorised log1p is not reproduced here).
+ *
  * plan_world(out, d0, d1, past, pmask, eps, origin, heading, scale, cv_residual, world)
  * is GaussianPolicy's mean and Cholesky factor, one sample of it and frame_to_world in one
  * pass (LearnedPolicy.plan): out [N, F, 5], d0 / d1 [N, F] (the factor's diagonals before
@@ -1066,7 +1076,98 @@ static PyObject *plan_world_py(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
+/* ------------------------------------------------------------ network inputs */
+static PyObject *node_inputs_py(PyObject *self, PyObject *args)
+{
+    PyObject *o[7];
+    double scale_d;
+    Buf b[7];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOOdOO:node_inputs", &o[0], &o[1], &o[2], &o[3], &o[4],
+                          &scale_d, &o[5], &o[6]))
+        return NULL;
+    static const int nd[7] = {3, 2, 2, 1, 1, 2, 2};
+    static const char *const names[7] = {"past", "pmask", "ctx", "div", "log_cols", "out",
+                                         "logs"};
+    if (get_all(o, b, 7, nd, "fbffqFF", names) < 0)
+        return NULL;
+    const Py_ssize_t n = b[0].v.shape[0], P = b[0].v.shape[1], C = b[2].v.shape[1];
+    const Py_ssize_t L = b[4].v.shape[0], W = 3 * P + C;
+    if (b[0].v.shape[2] != 2 || b[1].v.shape[0] != n || b[1].v.shape[1] != P
+        || b[2].v.shape[0] != n || b[3].v.shape[0] != C || b[5].v.shape[0] != n
+        || b[5].v.shape[1] != W || b[6].v.shape[0] != n || b[6].v.shape[1] != L)
+        return refuse(b, 7, "node_inputs: past [N, P, 2], pmask [N, P], ctx [N, C], div [C], "
+                            "out [N, 3 P + C], logs [N, L]");
+    const int64_t *cols = b[4].v.buf;
+    if (!in_range(cols, L, C))
+        return refuse(b, 7, "node_inputs: a log column is outside [0, C)");
+    const float *restrict past = b[0].v.buf, *restrict ctx = b[2].v.buf;
+    const float *restrict div = b[3].v.buf;
+    const uint8_t *restrict pm = b[1].v.buf;
+    float *restrict out = b[5].v.buf, *restrict logs = b[6].v.buf;
+    const float scale = (float)scale_d;
+    int finite = 1;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < n; i++) {
+        float *restrict row = out + i * W;
+        const float *restrict c = ctx + i * C, *restrict p = past + 2 * i * P;
+        const uint8_t *restrict mk = pm + i * P;
+        for (Py_ssize_t k = 0; k < 2 * P; k++) /* contiguous: vectorised divisions */
+            row[k] = (p[k] / scale) * (mk[k >> 1] ? 1.0f : 0.0f);
+        for (Py_ssize_t k = 0; k < P; k++)
+            row[2 * P + k] = mk[k] ? 1.0f : 0.0f;
+        for (Py_ssize_t k = 0; k < C; k++)
+            row[3 * P + k] = c[k] / div[k];
+        for (Py_ssize_t k = 0; k < L; k++) {
+            const float x = c[cols[k]];
+            finite &= isfinite(x) != 0;
+            logs[i * L + k] = fabsf(x) / scale;
+        }
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 7);
+    return PyBool_FromLong(finite);
+}
+
+static PyObject *signed_logs_py(PyObject *self, PyObject *args)
+{
+    PyObject *o[4];
+    Py_ssize_t offset;
+    Buf b[4];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOn:signed_logs", &o[0], &o[1], &o[2], &o[3], &offset))
+        return NULL;
+    static const int nd[4] = {2, 1, 2, 2};
+    static const char *const names[4] = {"ctx", "log_cols", "logs", "out"};
+    if (get_all(o, b, 4, nd, "fqfF", names) < 0)
+        return NULL;
+    const Py_ssize_t n = b[0].v.shape[0], C = b[0].v.shape[1], L = b[1].v.shape[0];
+    const Py_ssize_t W = b[3].v.shape[1];
+    if (b[2].v.shape[0] != n || b[2].v.shape[1] != L || b[3].v.shape[0] != n || offset < 0
+        || offset + C > W)
+        return refuse(b, 4, "signed_logs: ctx [N, C], logs [N, L], out [N, >= offset + C]");
+    const int64_t *cols = b[1].v.buf;
+    if (!in_range(cols, L, C))
+        return refuse(b, 4, "signed_logs: a log column is outside [0, C)");
+    const float *ctx = b[0].v.buf, *logs = b[2].v.buf;
+    float *out = b[3].v.buf;
+    for (Py_ssize_t i = 0; i < n; i++)
+        for (Py_ssize_t k = 0; k < L; k++) {
+            const float x = ctx[i * C + cols[k]];
+            const float sg = (float)((x > 0.0f) - (x < 0.0f)); /* branch-free; +0 at 0 */
+            out[i * W + offset + cols[k]] = sg * logs[i * L + k];
+        }
+    release(b, 4);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
+    {"node_inputs", node_inputs_py, METH_VARARGS,
+     "node_inputs(past, pmask, ctx, div, log_cols, scale, out, logs) -> bool: node_inputs "
+     "but its signed logs (see the file's header)."},
+    {"signed_logs", signed_logs_py, METH_VARARGS,
+     "signed_logs(ctx, log_cols, logs, out, offset): the signed logs into out (see the "
+     "file's header)."},
     {"plan_world", plan_world_py, METH_VARARGS,
      "plan_world(out, d0, d1, past, pmask, eps, origin, heading, scale, cv_residual, world): "
      "GaussianPolicy's sampled (or mean) plan in world coordinates (see the file's header)."},

@@ -15,6 +15,11 @@ from torch_geometric.transforms import BaseTransform
 
 from lasil_pyg.scene.layout import FeatureLayout
 
+try:  # the optional compiled inputs (setup.py builds them where it can)
+    from lasil_pyg.scene import _frame_kernel as _KERNEL
+except ImportError:  # not built: the torch ops
+    _KERNEL = None
+
 
 def node_inputs(data, layout: FeatureLayout | None = None, past: Tensor | None = None,
                 past_mask: Tensor | None = None) -> Tensor:
@@ -25,9 +30,56 @@ def node_inputs(data, layout: FeatureLayout | None = None, past: Tensor | None =
     lay = FeatureLayout.of_scene(data) if layout is None else layout
     past = data.past if past is None else past
     past_mask = data.past_mask if past_mask is None else past_mask
+    ctx = data.ctx
+    if _inputs_kernel_applies(past, past_mask, ctx):
+        out = _node_inputs_compiled(lay, past, past_mask, ctx)
+        if out is not None:
+            return out
     # one concatenation of the three blocks (not past || ctx of a past already concatenated)
     xy, mask = lay.normalise_past_blocks(past, past_mask)
-    return torch.cat([xy, mask, lay.normalise_ctx(data.ctx)], dim=1)
+    return torch.cat([xy, mask, lay.normalise_ctx(ctx)], dim=1)
+
+
+def _inputs_kernel_applies(past: Tensor, past_mask: Tensor, ctx: Tensor) -> bool:
+    """Whether :func:`node_inputs` may use the compiled pass: built, not switched off
+    (``LASIL_PYG_PURE_SCENE``), no gradient recorded, float32 CPU tensors of the right
+    ranks (shapes are checked by the kernel)."""
+    import torch
+
+    from lasil_pyg.scene.gathers import scene_kernel_off
+
+    if _KERNEL is None or scene_kernel_off() or torch.is_grad_enabled():
+        return False
+    return (past.dtype == ctx.dtype == torch.float32 and past_mask.dtype == torch.bool
+            and past.device.type == ctx.device.type == past_mask.device.type == "cpu"
+            and past.dim() == 3 and ctx.dim() == 2)
+
+
+def _node_inputs_compiled(lay: FeatureLayout, past: Tensor, past_mask: Tensor,
+                          ctx: Tensor) -> Tensor | None:
+    """:func:`node_inputs` in three calls (the compiled blocks, torch's ``log1p`` on the
+    signed-log columns, their signs), the same values bit for bit
+    (tests/test_policy_inference_speed.py); None when a signed-log column is not finite or
+    a shape is off (the torch ops then run, and name the problem)."""
+    import torch
+
+    from lasil_pyg.scene.layout import POS_SCALE_M, _ctx_scales
+
+    if ctx.shape[1] != lay.ctx_dim or past.shape[1:] != (lay.n_past, 2) \
+            or past_mask.shape != past.shape[:2] or ctx.shape[0] != past.shape[0]:
+        return None
+    div, log_cols = _ctx_scales(lay, ctx.dtype, ctx.device)
+    n, P = past.shape[0], lay.n_past
+    out = torch.empty(n, 3 * P + lay.ctx_dim, dtype=ctx.dtype)
+    logs = torch.empty(n, log_cols.shape[0], dtype=ctx.dtype)
+    ctx_np = ctx.contiguous().numpy()
+    if not _KERNEL.node_inputs(past.contiguous().numpy(), past_mask.contiguous().numpy(),
+                               ctx_np, div.numpy(), log_cols.numpy(), POS_SCALE_M,
+                               out.numpy(), logs.numpy()):
+        return None
+    torch.log1p(logs, out=logs)
+    _KERNEL.signed_logs(ctx_np, log_cols.numpy(), logs.numpy(), out.numpy(), 3 * P)
+    return out
 
 
 def edge_inputs(data, layout: FeatureLayout | None = None) -> Tensor:
