@@ -104,6 +104,26 @@ def bits_equal(a: torch.Tensor, b: torch.Tensor) -> bool:
     return torch.equal(a.contiguous().view(ints), b.contiguous().view(ints))
 
 
+def _count_kernel_calls(monkeypatch, module, name: str) -> list:
+    """Count the calls of ``module._KERNEL.<name>`` (the compiled module, when built) in the
+    returned list; every other function of the kernel passes through."""
+    calls: list = []
+    kernel = module._KERNEL
+    if kernel is not None:
+        class Counting:
+            def __getattr__(self, attr):
+                fn = getattr(kernel, attr)
+                if attr != name:
+                    return fn
+
+                def counted(*a):
+                    calls.append(attr)
+                    return fn(*a)
+                return counted
+        monkeypatch.setattr(module, "_KERNEL", Counting())
+    return calls
+
+
 def scene(n: int, seed: int, cfg: SceneConfig | None = None):
     return build(random_arrays(n, seed=seed, cfg=cfg, extent=60.0), cfg)
 
@@ -145,18 +165,7 @@ def test_node_inputs_kernel_bit_equal(monkeypatch, n):
     d.ctx[0, :] = -0.0
     d.ctx[-1, lay.ctx_slices["destination"]] = torch.tensor([-POS_SCALE_M, 1e-30])
     d.ctx[:, lay.ctx_slices["waypoints"]][: n // 3] *= 1e6
-    calls = []
-    if transforms._KERNEL is not None:
-        kernel = transforms._KERNEL
-
-        class Counting:
-            def node_inputs(self, *a):
-                calls.append(1)
-                return kernel.node_inputs(*a)
-
-            def signed_logs(self, *a):
-                return kernel.signed_logs(*a)
-        monkeypatch.setattr(transforms, "_KERNEL", Counting())
+    calls = _count_kernel_calls(monkeypatch, transforms, "node_inputs")
     with torch.inference_mode():
         assert bits_equal(node_inputs(d, lay), _old_node_inputs(d, lay))
         d.ctx[0, lay.ctx_slices["destination"].start] = float("nan")
@@ -321,15 +330,7 @@ def test_world_plan_bit_equal(monkeypatch, cv_residual, pure):
     from lasil_pyg.scene.gathers import PURE_SCENE_ENV
 
     monkeypatch.setenv(PURE_SCENE_ENV, pure)
-    calls = []
-    if policy_module._KERNEL is not None:
-        kernel = policy_module._KERNEL
-
-        class Counting:
-            def plan_world(self, *a):
-                calls.append(1)
-                return kernel.plan_world(*a)
-        monkeypatch.setattr(policy_module, "_KERNEL", Counting())
+    calls = _count_kernel_calls(monkeypatch, policy_module, "plan_world")
     for seed in range(3):
         torch.manual_seed(seed)
         net = GaussianPolicy(hidden=32, cv_residual=cv_residual).eval()
