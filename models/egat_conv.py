@@ -27,6 +27,11 @@ from torch_geometric.nn.inits import glorot, zeros
 from torch_geometric.typing import Adj, OptTensor, PairTensor, Size
 from torch_geometric.utils import add_self_loops, remove_self_loops, softmax
 
+try:  # the optional compiled attention of the inference path (setup.py builds it)
+    from lasil_pyg.scene import _frame_kernel as _KERNEL
+except ImportError:  # not built: the torch ops
+    _KERNEL = None
+
 
 class EGATConv(MessagePassing):
     r"""Edge-enhanced graph attention layer (as used by LASIL).
@@ -450,6 +455,11 @@ class EGATConv(MessagePassing):
         Shapes: h_src [N_s, 1, C], h_dst [N_t, 1, C], a_src [N_s, 1], a_dst [N_t, 1],
         edge_attr [E, D].
         """
+        if self._attention_kernel_applies(edge_index, h_src, edge_attr):
+            compiled = self._inference_aggregate_compiled(edge_index, h_src, h_dst, a_src,
+                                                          a_dst, edge_attr)
+            if compiled is not None:
+                return compiled
         C = self.out_channels
         src, dst = edge_index[0], edge_index[1]
         n_dst, n_src = h_dst.size(0), h_src.size(0)
@@ -485,6 +495,60 @@ class EGATConv(MessagePassing):
             agg = agg.index_add_(0, dst, edge_attr * alpha.unsqueeze(-1))
             base = torch.addmm(base, agg, self.lin_edge.weight.t())
         ptr = _ptr_of_counts(counts)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            out = torch.addmm(base, _csr(ptr, src, alpha, (n_dst, n_src)),
+                              h_src.reshape(n_src, C))
+        return out.view(n_dst, 1, C), alpha.view(-1, 1)
+
+    def _attention_kernel_applies(self, edge_index: Tensor, h_src: Tensor,
+                                  edge_attr: OptTensor) -> bool:
+        """Whether :meth:`_inference_aggregate_compiled` may run: the compiled module is
+        built and not switched off (``LASIL_PYG_PURE_SCENE``), float32 CPU tensors, int64
+        edges, at most 4 edge features (the logit's column sums)."""
+        from lasil_pyg.scene.gathers import scene_kernel_off
+
+        if _KERNEL is None or scene_kernel_off():
+            return False
+        if h_src.dtype != torch.float32 or h_src.device.type != "cpu" \
+                or edge_index.dtype != torch.int64 or edge_index.device.type != "cpu":
+            return False
+        if (edge_attr is None) != (self.lin_edge is None):
+            return False
+        return edge_attr is None or (edge_attr.dim() == 2 and edge_attr.size(1) <= 4
+                                     and edge_attr.device.type == "cpu")
+
+    def _inference_aggregate_compiled(self, edge_index: Tensor, h_src: Tensor, h_dst: Tensor,
+                                      a_src: Tensor, a_dst: Tensor,
+                                      edge_attr: OptTensor) -> tuple[Tensor, Tensor] | None:
+        """:meth:`_inference_aggregate` with its edge work compiled
+        (``lasil_pyg.scene._frame_kernel``: the logits, the graph tests and the softmax
+        maximum in one call, torch's ``exp_``, then the weights and the weighted edge sums
+        in one call) and the same two ``addmm``: ~25 small ops fewer, the same float
+        operations in the same order, so bit-equal (tests/test_policy_inference_speed.py).
+        None when the kernel declines (edges not sorted by target, a target without an
+        edge, a logit not finite): the torch ops then run."""
+        C = self.out_channels
+        src, dst = edge_index[0].contiguous(), edge_index[1].contiguous()
+        n_dst, n_src, n_edges = h_dst.size(0), h_src.size(0), dst.numel()
+        logit = torch.empty(n_edges, dtype=h_src.dtype)
+        ptr = torch.empty(n_dst + 1, dtype=torch.int64)
+        ea = att = None
+        if edge_attr is not None:
+            ea = edge_attr.contiguous().numpy()
+            att = self.att_edge.detach().reshape(-1).contiguous().numpy()
+        if not _KERNEL.attention_logits(a_dst[:, 0].contiguous().numpy(),
+                                        a_src[:, 0].contiguous().numpy(), src.numpy(),
+                                        dst.numpy(), ea, att, self.negative_slope,
+                                        logit.numpy(), ptr.numpy()):
+            return None
+        alpha = logit.exp_()
+        agg = None if ea is None else torch.empty(n_dst, ea.shape[1], dtype=alpha.dtype)
+        _KERNEL.attention_weights(alpha.numpy(), ptr.numpy(), ea,
+                                  None if agg is None else agg.numpy())
+        base = h_dst.view(n_dst, C)
+        if agg is not None:
+            base = torch.addmm(base, agg, self.lin_edge.weight.t())
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             out = torch.addmm(base, _csr(ptr, src, alpha, (n_dst, n_src)),

@@ -190,15 +190,20 @@ def test_node_inputs_gradient_equal():
 
 # ------------------------------------------------------------------------- EGATConv
 @pytest.mark.parametrize("seed", [0, 1])
-@pytest.mark.parametrize("edge_dim", [2, 4, 6])
-def test_egatconv_inference_path_bit_equal(seed, edge_dim):
+@pytest.mark.parametrize("edge_dim", [2, 4, 6, None])
+def test_egatconv_inference_path_bit_equal(monkeypatch, seed, edge_dim):
+    """The inference path (its compiled edge work for up to 4 edge features, else torch's
+    ops; none without edge features) = the general fused path, bit for bit."""
+    from lasil_pyg.models import egat_conv
+
+    kernel_calls = _count_kernel_calls(monkeypatch, egat_conv, "attention_logits")
     d = scene(60, seed)
     g = torch.Generator().manual_seed(seed)
     conv = EGATConv(16, 8, edge_dim=edge_dim).eval()
     with torch.no_grad():
         conv.bias.normal_(generator=g)
     x = torch.randn(d.num_nodes, 16, generator=g)
-    ea = torch.randn(d.edge_index.shape[1], edge_dim, generator=g)
+    ea = None if edge_dim is None else torch.randn(d.edge_index.shape[1], edge_dim, generator=g)
     calls = []
     orig = conv._inference_aggregate
     conv._inference_aggregate = lambda *a: calls.append(1) or orig(*a)
@@ -209,6 +214,15 @@ def test_egatconv_inference_path_bit_equal(seed, edge_dim):
             out, (_, alpha) = conv(x, d.edge_index, ea, return_attention_weights=True)
         assert bits_equal(out, ref.detach()) and bits_equal(alpha, ref_alpha.detach())
     assert len(calls) == 2  # the inference path did run
+    compiled = egat_conv._KERNEL is not None and (edge_dim or 0) <= 4
+    assert len(kernel_calls) == (2 if compiled else 0)
+    if compiled:  # a non-finite logit: the kernel declines, the torch ops give NaN as before
+        x[3] = float("inf")
+        with torch.no_grad():
+            out = conv(x, d.edge_index, ea)
+        ref = conv(x, d.edge_index, ea)  # gradients on: the general path
+        assert len(kernel_calls) == 3 and out.isnan().any()
+        assert bits_equal(out, ref.detach())
 
 
 def test_egatconv_inference_path_falls_back():

@@ -73,6 +73,18 @@
  * last point and p the one before it, or a one-point route), its removal step being its
  * step. Route arrays as in advance; row / prog [V].
  *
+ * attention_logits(a_dst, a_src, src, dst, edge_attr, att, slope, logit, ptr) -> bool and
+ * attention_weights(ex, ptr, edge_attr, agg) are EGATConv._inference_aggregate's edge work
+ * around torch's exp_ (lasil_pyg/models/egat_conv.py): a_dst [N_t], a_src [N_s], att [D]
+ * float32, src / dst [E] int64, edge_attr [E, D] float32 (D <= 4; or both None), logit [E]
+ * float32 and ptr [N_t + 1] int64 out. attention_logits tests that dst is sorted and every
+ * target has an edge (False otherwise, nothing else promised), writes the CSR row pointers
+ * and per edge l = LeakyReLU((a_dst[dst] + a_src[src]) + ((e_0 att_0 + e_1 att_1) + ...))
+ * minus its target's maximum (False too when some l is not finite). After exp_,
+ * attention_weights turns ex into alpha = ex / (sum + 1e-16) (the sum over the target's
+ * edges in edge order from 0) and, with edge_attr, writes agg [N_t, D] = the sums of
+ * e * alpha in edge order (the scatter_add_ / index_add_ of the torch ops).
+ *
  * node_inputs(past, pmask, ctx, div, log_cols, scale, out, logs) -> bool writes the network
  * input of node_inputs (lasil_pyg/scene/transforms.py) but its signed logs: past [N, P, 2],
  * ctx [N, C], div [C], out [N, 3 P + C], logs [N, L] float32, pmask [N, P] bool, log_cols
@@ -1161,7 +1173,119 @@ static PyObject *signed_logs_py(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
+/* ------------------------------------------------------------ EGAT attention */
+static PyObject *attention_logits_py(PyObject *self, PyObject *args)
+{
+    PyObject *o[8];
+    double slope_d;
+    Buf b[8];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOOOdOO:attention_logits", &o[0], &o[1], &o[2], &o[3],
+                          &o[4], &o[5], &slope_d, &o[6], &o[7]))
+        return NULL;
+    static const int nd[8] = {1, 1, 1, 1, 2, 1, 1, 1};
+    static const char *const names[8] = {"a_dst", "a_src", "src", "dst", "edge_attr", "att",
+                                         "logit", "ptr"};
+    if (get_all(o, b, 8, nd, "ffqqf?f?FQ", names) < 0)
+        return NULL;
+    const Py_ssize_t nt = b[0].v.shape[0], ns = b[1].v.shape[0], E = b[2].v.shape[0];
+    const Py_ssize_t D = b[4].held ? b[4].v.shape[1] : 0;
+    if (b[3].v.shape[0] != E || b[6].v.shape[0] != E || b[7].v.shape[0] != nt + 1
+        || b[4].held != b[5].held || (b[4].held && (b[4].v.shape[0] != E || D > 4
+                                                    || b[5].v.shape[0] != D)))
+        return refuse(b, 8, "attention_logits: a_dst [N_t], a_src [N_s], src / dst / logit [E], "
+                            "edge_attr [E, D <= 4] and att [D] (or both None), ptr [N_t + 1]");
+    const float *ad = b[0].v.buf, *as = b[1].v.buf, *ea = b[4].held ? b[4].v.buf : NULL;
+    const float *att = b[5].held ? b[5].v.buf : NULL;
+    const int64_t *src = b[2].v.buf, *dst = b[3].v.buf;
+    float *logit = b[6].v.buf;
+    int64_t *ptr = b[7].v.buf;
+    const float slope = (float)slope_d;
+    int ok = E > 0 && nt > 0 && dst[0] == 0 && dst[E - 1] == nt - 1 && in_range(src, E, ns);
+    Py_BEGIN_ALLOW_THREADS
+    /* sorted targets, each with an edge: steps of 0 or 1 from 0 to N_t - 1 */
+    for (Py_ssize_t e = 1; ok && e < E; e++)
+        ok = dst[e] - dst[e - 1] == 0 || dst[e] - dst[e - 1] == 1;
+    if (ok) {
+        ptr[0] = 0;
+        for (Py_ssize_t e = 0; e < E; e++) {
+            if (e + 1 == E || dst[e + 1] != dst[e])
+                ptr[dst[e] + 1] = e + 1;
+            float l = ad[dst[e]] + as[src[e]];
+            if (ea != NULL) {
+                float term = ea[e * D] * att[0];
+                for (Py_ssize_t k = 1; k < D; k++)
+                    term = term + ea[e * D + k] * att[k];
+                l = l + term;
+            }
+            logit[e] = l > 0.0f ? l : l * slope;
+            ok &= isfinite(logit[e]) != 0;
+        }
+    }
+    for (Py_ssize_t t = 0; ok && t < nt; t++) {
+        float peak = logit[ptr[t]];
+        for (int64_t e = ptr[t] + 1; e < ptr[t + 1]; e++)
+            peak = logit[e] > peak ? logit[e] : peak;
+        for (int64_t e = ptr[t]; e < ptr[t + 1]; e++)
+            logit[e] = logit[e] - peak;
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 8);
+    return PyBool_FromLong(ok);
+}
+
+static PyObject *attention_weights_py(PyObject *self, PyObject *args)
+{
+    PyObject *o[4];
+    Buf b[4];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOO:attention_weights", &o[0], &o[1], &o[2], &o[3]))
+        return NULL;
+    static const int nd[4] = {1, 1, 2, 2};
+    static const char *const names[4] = {"ex", "ptr", "edge_attr", "agg"};
+    if (get_all(o, b, 4, nd, "FQf?F?", names) < 0)
+        return NULL;
+    const Py_ssize_t E = b[0].v.shape[0], nt = b[1].v.shape[0] - 1;
+    const Py_ssize_t D = b[2].held ? b[2].v.shape[1] : 0;
+    const int64_t *ptr = b[1].v.buf;
+    int ok = nt >= 0 && b[2].held == b[3].held
+             && (!b[2].held || (b[2].v.shape[0] == E && b[3].v.shape[0] == nt
+                                && b[3].v.shape[1] == D));
+    for (Py_ssize_t t = 0; ok && t < nt; t++)
+        ok = ptr[t] <= ptr[t + 1];
+    if (!ok || (nt >= 0 && (ptr[0] != 0 || ptr[nt] != E)))
+        return refuse(b, 4, "attention_weights: ex [E], ptr [N_t + 1] from 0 to E, edge_attr "
+                            "[E, D] and agg [N_t, D] (or both None)");
+    float *ex = b[0].v.buf, *agg = b[3].held ? b[3].v.buf : NULL;
+    const float *ea = b[2].held ? b[2].v.buf : NULL;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t t = 0; t < nt; t++) {
+        float sum = 0.0f;
+        for (int64_t e = ptr[t]; e < ptr[t + 1]; e++)
+            sum = sum + ex[e];
+        sum = sum + 1e-16f;
+        for (int64_t e = ptr[t]; e < ptr[t + 1]; e++)
+            ex[e] = ex[e] / sum;
+        if (agg != NULL)
+            for (Py_ssize_t k = 0; k < D; k++) {
+                float a = 0.0f;
+                for (int64_t e = ptr[t]; e < ptr[t + 1]; e++)
+                    a = a + ea[e * D + k] * ex[e];
+                agg[t * D + k] = a;
+            }
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 4);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
+    {"attention_logits", attention_logits_py, METH_VARARGS,
+     "attention_logits(a_dst, a_src, src, dst, edge_attr, att, slope, logit, ptr) -> bool: "
+     "EGATConv's inference logits minus their target's maximum (see the file's header)."},
+    {"attention_weights", attention_weights_py, METH_VARARGS,
+     "attention_weights(ex, ptr, edge_attr, agg): EGATConv's inference weights from exp'd "
+     "logits, in place, and the weighted edge sums (see the file's header)."},
     {"node_inputs", node_inputs_py, METH_VARARGS,
      "node_inputs(past, pmask, ctx, div, log_cols, scale, out, logs) -> bool: node_inputs "
      "but its signed logs (see the file's header)."},
