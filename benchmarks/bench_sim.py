@@ -30,8 +30,11 @@ mean number of distinct centre-line points as a check that the corridors are rea
 ``--plans``: ``random`` hands the random-init network's plans to the simulator (many far
 off-road points: the projection worst case); ``cv`` runs the same network (its cost is
 counted) but hands on the constant-velocity extrapolation, which stays on the road like a
-trained policy's plans (Athens only). ``--compare-unfused`` also times EGATConv's PyG
-``propagate``/``message`` path, the pre-optimisation reference, in the same run.
+trained policy's plans (Athens only); ``trained`` (with ``--ckpt``) drives them with a
+trained checkpoint's own policy, scene settings and plans (its hidden size; the protocol's
+"trained policy", without the constant-velocity stand-in's extra cost).
+``--compare-unfused`` also times EGATConv's PyG ``propagate``/``message`` path, the
+pre-optimisation reference, in the same run.
 
 SUMO: libsumo runs the Athens network with the real test-day demand (``routes15``) at
 0.4 s steps for ``--sumo-seconds``; vehicle-steps per second of ``simulationStep`` wall time
@@ -175,14 +178,25 @@ def set_fused(module: torch.nn.Module, fused: bool) -> None:
             m.fused = fused
 
 
+def trained_policy(ckpt: str):
+    """(network, scene config, hidden) of a trained checkpoint (loaded with weights_only)."""
+    from lasil_pyg.checkpoints import load_policy_module
+
+    module = load_policy_module(ckpt)
+    return module.policy, module.scene_cfg, int(module.hparams["hidden"])
+
+
 def bench_one(period, surface, hidden: int, steps: int, warmup: int, seed: int = 0,
-              plans: str = "random", fused: bool = True) -> dict:
+              plans: str = "random", fused: bool = True, ckpt: str | None = None) -> dict:
     from lasil_pyg.models.policy import GaussianPolicy
     from lasil_pyg.scene import SceneConfig
 
     torch.manual_seed(seed)
-    scfg = SceneConfig()
-    net = GaussianPolicy(hidden=hidden)
+    if plans == "trained":
+        net, scfg, hidden = trained_policy(ckpt)
+    else:
+        scfg = SceneConfig()
+        net = GaussianPolicy(hidden=hidden)
     set_fused(net, fused)
     cls = CVPlanLearnedPolicy if plans == "cv" else LearnedPolicy
     pol = cls(net, scfg)
@@ -312,7 +326,7 @@ def _rounds(args, net, n_total: int, first: dict, sumo: dict) -> list[dict]:
     rounds = [{"learned": first["agent_steps_per_s"], "sumo": sumo["vehicle_steps_per_s"]}]
     for k in range(1, args.repeats):
         r = bench_one(period, surface, first["hidden"], args.steps, args.warmup,
-                      plans=first["plans"], fused=first["fused"])
+                      plans=first["plans"], fused=first["fused"], ckpt=args.ckpt)
         s = bench_sumo(args.sumo_seconds)
         rounds.append({"learned": r["agent_steps_per_s"], "sumo": s["vehicle_steps_per_s"]})
         print(f"  round {k + 1}/{args.repeats}: learned {r['ms_per_step']:.1f} ms/step "
@@ -334,7 +348,10 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--sumo-seconds", type=float, default=300.0)
     ap.add_argument("--no-sumo", action="store_true")
-    ap.add_argument("--plans", nargs="+", choices=["random", "cv"], default=["random", "cv"],
+    ap.add_argument("--ckpt", default=None,
+                    help="a trained checkpoint (lasil-pyg fit / demo): adds --plans trained")
+    ap.add_argument("--plans", nargs="+", choices=["random", "cv", "trained"],
+                    default=["random", "cv"],
                     help="'random': the random-init network's own (often far off-road) plans, "
                          "the projection worst case; 'cv': the network still runs but hands "
                          "on-road constant-velocity plans to the simulator (athens only)")
@@ -350,6 +367,10 @@ def main() -> int:
                          "range (one round moves by 10-50%% with this machine's load)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args()
+    if "trained" in args.plans and not args.ckpt:
+        ap.error("--plans trained needs --ckpt")
+    if args.ckpt and "trained" not in args.plans:
+        args.plans.append("trained")
     if args.repeats < 1:
         ap.error(f"--repeats must be >= 1, got {args.repeats}")
     if args.threads:
@@ -379,9 +400,11 @@ def main() -> int:
                 for plans in args.plans:
                     if plans == "cv" and network != "athens":
                         continue  # the straight road's projection is a clip either way
+                    if plans == "trained" and hidden != args.hidden[0]:
+                        continue  # the checkpoint's own size: once
                     for fused in ([True, False] if args.compare_unfused else [True]):
                         r = bench_one(period, surface, hidden, args.steps, args.warmup,
-                                      plans=plans, fused=fused)
+                                      plans=plans, fused=fused, ckpt=args.ckpt)
                         r["network"] = network
                         results.append(r)
                         st = " ".join(f"{k}={v:.1f}" for k, v in r["stage_ms"].items())
@@ -417,7 +440,7 @@ def main() -> int:
               f"inserted {sumo['inserted']}, arrived {sumo['arrived']}, teleports "
               f"{sumo['teleports']}, waiting for insertion {sumo['pending_insertion']} "
               f"(load {sumo['load_s']:.1f} s)")
-        for hidden in args.hidden:
+        for hidden in sorted({r["hidden"] for r in results}):
             for plans in args.plans:
                 cands = [r for r in results if r["network"] == "athens" and r["fused"]
                          and r["hidden"] == hidden and r["plans"] == plans]
