@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from lasil_pyg.constants import VEHICLE_TYPES
 from lasil_pyg.scene import build as B
-from lasil_pyg.scene import build_scene
+from lasil_pyg.scene import build_scene, gathers
 from lasil_pyg.scene.layout import SceneConfig
 
 needs_kernel = pytest.mark.skipif(
@@ -401,7 +401,6 @@ def test_compiled_bookkeeping_rollouts_are_the_torch_rollouts(monkeypatch, repli
     """Whole rollouts with the compiled move bookkeeping (and the other kernels) equal the
     torch ops' on every Rollout field, stuck vehicles and counters included."""
     from lasil_pyg.data.toy import make_toy_period
-    from lasil_pyg.sim import simulator as sim_mod
     from lasil_pyg.sim.simulator import SimConfig, Simulator
 
     period, road = make_toy_period(n_vehicles=30, n_total_steps=260, seed=5)
@@ -409,7 +408,7 @@ def test_compiled_bookkeeping_rollouts_are_the_torch_rollouts(monkeypatch, repli
     calls = []
     got, want = _kernel_and_torch(monkeypatch, "bookkeep", calls, lambda: Simulator(
         period, road, _HalfStopped(), cfg).run_replicas(5, 200, list(range(replicas))))
-    assert calls and sim_mod._NORM_FUSED[0] is not None
+    assert calls and gathers.norm2_rounding() is not None
     _assert_rollouts_equal(got, want)
     for g in got:
         assert g.counters["stuck"] > 0 and g.stuck.any()
@@ -417,10 +416,8 @@ def test_compiled_bookkeeping_rollouts_are_the_torch_rollouts(monkeypatch, repli
 
 @needs_kernel
 def test_norm_probe_picks_the_rounding_torch_uses():
-    from lasil_pyg.sim import simulator as sim_mod
-
-    fused = sim_mod._probe_norm2()
-    assert fused is not None
+    fused = gathers._probe_norm2()
+    assert fused is not None and gathers.norm2_rounding() == fused
     xy = torch.randn(333, 2) * 50
     out = torch.empty(333)
     B._KERNEL.norm2(xy.numpy(), out.numpy(), fused)
@@ -431,7 +428,6 @@ def test_norm_probe_picks_the_rounding_torch_uses():
 def test_bookkeep_outputs_are_the_torch_ops_bit_for_bit():
     """The kernel's distance moved, standing-still times, stuck flags and shifted history
     against the torch ops of Simulator._move on random states."""
-    from lasil_pyg.sim import simulator as sim_mod
 
     g = torch.Generator().manual_seed(9)
     v, p, n, dt = 50, 10, 31, 0.4
@@ -442,7 +438,7 @@ def test_bookkeep_outputs_are_the_torch_ops_bit_for_bit():
     cur = hist[idx, -1].clone()
     step = torch.randn(n, 2, generator=g) * torch.logspace(-4, 1, n).unsqueeze(1)
     new = cur + step
-    fused = sim_mod._probe_norm2()
+    fused = gathers.norm2_rounding()
     h, m, s_, any_ = hist.clone(), mask.clone(), still.clone(), torch.zeros(v, dtype=torch.bool)
     moved, stuck = torch.empty(n), torch.empty(n, dtype=torch.bool)
     B._KERNEL.bookkeep(idx.numpy(), new.numpy(), cur.numpy(), h.numpy(), m.numpy(),
@@ -492,3 +488,36 @@ def test_compiled_arrival_rollouts_are_the_torch_rollouts(monkeypatch, case, goa
         codes |= set(np.unique(g.removal_code).tolist())
     # exits by goal (a goal radius) or by the end of the route (none) happened
     assert (1 if goal > 0 else 2) in codes
+
+
+@needs_kernel
+@pytest.mark.parametrize("with_speed", [True, False])
+def test_lqr_columns_are_the_torch_smoothing_bit_for_bit(monkeypatch, with_speed):
+    """PlanPostprocessor.smooth with the compiled LQR input (initial_velocity's v0 and the
+    stacked columns) = its torch ops: vehicles with and without a previous position, a
+    first planned point on the current position (the norm's clamp), tiny and large steps."""
+    from lasil_pyg.sim import postprocess as pp
+    from lasil_pyg.sim_config import SimConfig
+
+    g = torch.Generator().manual_seed(3)
+    n, k = 257, 10
+    cur = torch.randn(n, 2, generator=g) * 300
+    prev = cur - torch.randn(n, 2, generator=g) * torch.logspace(-5, 1, n).unsqueeze(1)
+    plan = cur[:, None] + torch.cumsum(torch.randn(n, k, 2, generator=g), 1)
+    plan[:4, 0] = cur[:4]  # |first - current| = 0: the clamp
+    has = torch.rand(n, generator=g) > 0.4
+    speed = torch.rand(n, generator=g) * 15 if with_speed else None
+    post = pp.PlanPostprocessor(SimConfig(), 0.4)
+    calls = []
+    out = {}
+    for pure in ("1", "0"):
+        with monkeypatch.context() as m:
+            m.setenv(B.PURE_SCENE_ENV, pure)
+            m.setattr(pp, "_SCENE_KERNEL", _counting("lqr_columns", calls))
+            with torch.inference_mode():
+                out[pure] = post.smooth(plan, cur, prev, has, speed)
+    assert len(calls) == 1
+    assert torch.equal(out["0"].view(torch.int32), out["1"].view(torch.int32))
+    # gradients recorded: the torch ops (differentiable)
+    cur.requires_grad_(True)
+    assert post.smooth(plan, cur, prev, has, speed).requires_grad and len(calls) == 1

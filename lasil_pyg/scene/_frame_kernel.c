@@ -73,6 +73,14 @@
  * last point and p the one before it, or a one-point route), its removal step being its
  * step. Route arrays as in advance; row / prog [V].
  *
+ * lqr_columns(current, previous, has_prev, plan, speed, dt, fused_norm, cols) writes the
+ * LQR smoother's input columns (PlanPostprocessor.smooth, lasil_pyg/sim/postprocess.py):
+ * current / previous [N, 2], plan [N, n, 2], speed [N] (or None: 0) float32, has_prev [N]
+ * bool, cols [n + 2, 2 N] float32 with cols[0, 2 i + c] = current, cols[1, ...] = v0 and
+ * cols[2 + t, ...] = plan[i, t]: v0 = (current - previous) / (float)dt with a previous
+ * position, else u * speed with u = f / max(|f|, 1e-6), f = plan[i, 0] - current (the norm
+ * rounded as bookkeep's, fused_norm), as initial_velocity's torch ops.
+ *
  * attention_logits(a_dst, a_src, src, dst, edge_attr, att, slope, logit, ptr) -> bool and
  * attention_weights(ex, ptr, edge_attr, agg) are EGATConv._inference_aggregate's edge work
  * around torch's exp_ (lasil_pyg/models/egat_conv.py): a_dst [N_t], a_src [N_s], att [D]
@@ -1279,7 +1287,69 @@ static PyObject *attention_weights_py(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
+/* ------------------------------------------------------------ LQR input */
+static PyObject *lqr_columns_py(PyObject *self, PyObject *args)
+{
+    PyObject *o[6];
+    double dt_d;
+    int fused;
+    Buf b[6];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOOdpO:lqr_columns", &o[0], &o[1], &o[2], &o[3], &o[4],
+                          &dt_d, &fused, &o[5]))
+        return NULL;
+    static const int nd[6] = {2, 2, 1, 3, 1, 2};
+    static const char *const names[6] = {"current", "previous", "has_prev", "plan", "speed",
+                                         "cols"};
+    if (get_all(o, b, 6, nd, "ffbff?F", names) < 0)
+        return NULL;
+    const Py_ssize_t n = b[0].v.shape[0], T = b[3].v.shape[1];
+    if (b[0].v.shape[1] != 2 || b[1].v.shape[0] != n || b[1].v.shape[1] != 2
+        || b[2].v.shape[0] != n || b[3].v.shape[0] != n || b[3].v.shape[2] != 2 || T < 1
+        || (b[4].held && b[4].v.shape[0] != n) || b[5].v.shape[0] != T + 2
+        || b[5].v.shape[1] != 2 * n)
+        return refuse(b, 6, "lqr_columns: current / previous [N, 2], has_prev [N], plan "
+                            "[N, n >= 1, 2], speed [N] or None, cols [n + 2, 2 N]");
+    const float *cur = b[0].v.buf, *prev = b[1].v.buf, *plan = b[3].v.buf;
+    const float *speed = b[4].held ? b[4].v.buf : NULL;
+    const uint8_t *has = b[2].v.buf;
+    float *cols = b[5].v.buf;
+    const float dt = (float)dt_d;
+    const Py_ssize_t w = 2 * n;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const float cx = cur[2 * i], cy = cur[2 * i + 1];
+        const float *p = plan + 2 * T * i;
+        float vx, vy;
+        if (has[i]) {
+            vx = (cx - prev[2 * i]) / dt;
+            vy = (cy - prev[2 * i + 1]) / dt;
+        } else {
+            const float fx = p[0] - cx, fy = p[1] - cy;
+            float nrm = norm2f(fx, fy, fused);
+            nrm = nrm < 1e-6f ? 1e-6f : nrm;
+            const float spd = speed != NULL ? speed[i] : 0.0f;
+            vx = (fx / nrm) * spd;
+            vy = (fy / nrm) * spd;
+        }
+        cols[2 * i] = cx;
+        cols[2 * i + 1] = cy;
+        cols[w + 2 * i] = vx;
+        cols[w + 2 * i + 1] = vy;
+        for (Py_ssize_t t = 0; t < T; t++) {
+            cols[(t + 2) * w + 2 * i] = p[2 * t];
+            cols[(t + 2) * w + 2 * i + 1] = p[2 * t + 1];
+        }
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 6);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
+    {"lqr_columns", lqr_columns_py, METH_VARARGS,
+     "lqr_columns(current, previous, has_prev, plan, speed, dt, fused_norm, cols): the LQR "
+     "smoother's input columns with initial_velocity's v0 (see the file's header)."},
     {"attention_logits", attention_logits_py, METH_VARARGS,
      "attention_logits(a_dst, a_src, src, dst, edge_attr, att, slope, logit, ptr) -> bool: "
      "EGATConv's inference logits minus their target's maximum (see the file's header)."},

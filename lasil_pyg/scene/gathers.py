@@ -48,6 +48,42 @@ try:  # the optional compiled route-progress rule (setup.py builds it where it c
 except ImportError:  # not built: the torch ops
     _KERNEL = None
 
+_NORM_FUSED: list = []  # [fused_norm] once probed: which 2-vector norm torch computes
+
+
+def norm2_rounding() -> bool | None:
+    """The compiled kernel's ``fused_norm`` flag whose 2-vector norms equal torch's
+    ``xy.norm(dim=1)`` of float32 ``[N, 2]`` in this process (ATen's vectorised kernels round
+    it as ``sqrt(fma(y, y, x * x))``, the scalar ones as ``sqrt(x * x + y * y)``), probed
+    once; None when the kernel is not built or not exactly one of the two agrees (callers
+    then use the torch ops)."""
+    if _KERNEL is None:
+        return None
+    if not _NORM_FUSED:
+        _NORM_FUSED.append(_probe_norm2())
+    return _NORM_FUSED[0]
+
+
+def _probe_norm2() -> bool | None:
+    """The ``fused_norm`` flag whose norms equal torch's on a fixed probe (2-vectors of all
+    magnitudes, batch sizes that exercise vector bodies and scalar tails), or None unless
+    exactly one does."""
+    g = torch.Generator().manual_seed(0)
+    with torch.inference_mode(False), torch.no_grad():
+        agree = []
+        for fused in (True, False):
+            ok = True
+            for n in (1, 3, 7, 8, 17, 64, 257, 1000):
+                xy = torch.randn(n, 2, generator=g) * torch.logspace(-3, 3, n).unsqueeze(1)
+                want = xy.norm(dim=1)
+                got = torch.empty(n)
+                _KERNEL.norm2(xy.numpy(), got.numpy(), fused)
+                ok = ok and torch.equal(got.view(torch.int32), want.view(torch.int32))
+            if ok:
+                agree.append(fused)
+    return agree[0] if len(agree) == 1 else None
+
+
 __all__ = ["LightArrays", "PeriodTensors", "RouteArrays", "as_tensor", "light_block",
            "light_state", "period_tensors", "waypoint_stride"]
 

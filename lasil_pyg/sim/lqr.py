@@ -85,7 +85,10 @@ class LQRSmoother:
     def _w(self, like: torch.Tensor) -> torch.Tensor:
         key = (like.device, like.dtype)
         if key not in self._cache:
-            self._cache[key] = self.matrix.to(device=like.device, dtype=like.dtype)
+            # a normal tensor even when first needed under inference_mode (a later smoothing
+            # with gradients may save it for backward)
+            with torch.inference_mode(False):
+                self._cache[key] = self.matrix.to(device=like.device, dtype=like.dtype)
         return self._cache[key]
 
     def __call__(self, p0: torch.Tensor, v0: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
@@ -99,8 +102,13 @@ class LQRSmoother:
         # ones (a batched matmul of tiny matrices costs ~4x more on a CPU); rounding may
         # differ from that form in the last bits (summation order)
         cols = x.reshape(-1, m, 2).transpose(0, 1).reshape(m, -1)  # [n+2, N*2]
-        y = torch.mm(self._w(targets), cols)  # [n, N*2]
-        return y.view(self.n_steps, -1, 2).transpose(0, 1).reshape(*lead, self.n_steps, 2)
+        return self.from_columns(cols).reshape(*lead, self.n_steps, 2)
+
+    def from_columns(self, cols: torch.Tensor) -> torch.Tensor:
+        """The plan ``[N, n, 2]`` from the stacked inputs ``cols [n + 2, 2 N]`` (column
+        ``2 i + c``: axis ``c`` of vehicle ``i``'s ``p0, v0, target_1 .. target_n``)."""
+        y = torch.mm(self._w(cols), cols)  # [n, N*2]
+        return y.view(self.n_steps, -1, 2).transpose(0, 1).reshape(-1, self.n_steps, 2)
 
     def __repr__(self) -> str:
         return (f"LQRSmoother(n_steps={self.n_steps}, dt={self.dt}, eta={self.eta}, "

@@ -35,6 +35,11 @@ from torch import Tensor
 
 from lasil_pyg.sim_config import PROJECTIONS  # noqa: F401  (re-exported)
 
+try:  # the optional compiled LQR input (setup.py builds it where it can)
+    from lasil_pyg.scene import _frame_kernel as _SCENE_KERNEL
+except ImportError:  # not built: the torch ops
+    _SCENE_KERNEL = None
+
 try:  # the optional compiled projection (setup.py builds it where it can)
     from lasil_pyg.sim import _corridor_kernel as _KERNEL
 except ImportError:  # not built (no C compiler at install time): the torch ops
@@ -242,6 +247,27 @@ def initial_velocity(current: Tensor, previous: Tensor, has_previous: Tensor,
     return torch.where(has_previous.reshape(-1, 1), (current - previous) / dt, fallback)
 
 
+def _lqr_columns_kernel(plan: Tensor, current: Tensor, previous: Tensor,
+                        has_previous: Tensor, speed: Tensor | None) -> bool | None:
+    """The ``fused_norm`` flag of the compiled LQR input (``lasil_pyg/scene/
+    _frame_kernel.c`` ``lqr_columns``: :func:`initial_velocity` and the smoother's stacked
+    columns), or None where the torch ops run: the kernel not built or switched off
+    (``LASIL_PYG_PURE_SCENE``), gradients recorded, an input not a float32 (``has_previous``
+    bool) CPU tensor of ``[N, 2]`` / ``[N, F, 2]`` / ``[N]``, or the norm's rounding unknown
+    (:func:`~lasil_pyg.scene.gathers.norm2_rounding`)."""
+    from lasil_pyg.scene.gathers import norm2_rounding, scene_kernel_off
+
+    if _SCENE_KERNEL is None or scene_kernel_off() or torch.is_grad_enabled():
+        return None
+    ts = [plan, current, previous, *([] if speed is None else [speed])]
+    if not (all(t.dtype == torch.float32 and t.device.type == "cpu" for t in ts)
+            and has_previous.dtype == torch.bool and has_previous.device.type == "cpu"
+            and plan.dim() == 3 and current.dim() == previous.dim() == 2
+            and has_previous.dim() == 1 and (speed is None or speed.dim() == 1)):
+        return None
+    return norm2_rounding()
+
+
 class PlanPostprocessor:
     """The simulator's post-processing of plans (projection, then LQR smoothing), as one object
     the simulator and the trajectory-figure callback share.
@@ -293,8 +319,20 @@ class PlanPostprocessor:
         :func:`initial_velocity`; unchanged when ``cfg.lqr`` is off."""
         if not self.cfg.lqr:
             return plan
+        lqr = self.lqr(plan.shape[1])
+        fused = _lqr_columns_kernel(plan, current, previous, has_previous, speed)
+        if fused is not None:  # v0 and the stacked columns in one compiled pass (bit-equal)
+            n, k = plan.shape[0], plan.shape[1]
+            cols = torch.empty(k + 2, 2 * n, dtype=plan.dtype)
+            _SCENE_KERNEL.lqr_columns(current.contiguous().numpy(),
+                                      previous.contiguous().numpy(),
+                                      has_previous.contiguous().numpy(),
+                                      plan.contiguous().numpy(),
+                                      None if speed is None else speed.contiguous().numpy(),
+                                      self.dt, fused, cols.numpy())
+            return lqr.from_columns(cols)
         v0 = initial_velocity(current, previous, has_previous, plan[:, 0], speed, self.dt)
-        return self.lqr(plan.shape[1])(current, v0, plan)
+        return lqr(current, v0, plan)
 
     def __call__(self, plan: Tensor, current: Tensor, previous: Tensor, has_previous: Tensor,
                  speed: Tensor | None = None, corridor=None) -> Tensor:

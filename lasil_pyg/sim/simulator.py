@@ -1010,9 +1010,6 @@ class Simulator:
         timer.lap("bookkeeping")
 
 
-_NORM_FUSED: list = []  # [fused_norm] once probed: which 2-vector norm torch computes
-
-
 def bookkeeping_kernel(sim: Simulator) -> bool | None:
     """The compiled move bookkeeping's ``fused_norm`` flag for ``sim``'s run (``lasil_pyg/
     scene/_frame_kernel.c``: history shift, distance moved, standing-still time, stuck
@@ -1022,7 +1019,7 @@ def bookkeeping_kernel(sim: Simulator) -> bool | None:
     vectorised kernels round it as ``sqrt(fma(y, y, x * x))``, the scalar ones as
     ``sqrt(x * x + y * y)``). The step's positions are float32 and its slots int64 by
     construction (the plan is cast, the history is the state)."""
-    from lasil_pyg.scene.gathers import scene_kernel_off
+    from lasil_pyg.scene.gathers import norm2_rounding, scene_kernel_off
 
     if _SCENE_KERNEL is None or scene_kernel_off():
         return None
@@ -1032,29 +1029,7 @@ def bookkeeping_kernel(sim: Simulator) -> bool | None:
             and sim.hist_mask.dtype == sim._stuck_any.dtype == torch.bool
             and all(t.is_contiguous() for t in state)):
         return None
-    if not _NORM_FUSED:
-        _NORM_FUSED.append(_probe_norm2())
-    return _NORM_FUSED[0]
-
-
-def _probe_norm2() -> bool | None:
-    """The ``fused_norm`` flag whose norms equal torch's on a fixed probe (2-vectors of all
-    magnitudes, batch sizes that exercise vector bodies and scalar tails), or None unless
-    exactly one does."""
-    g = torch.Generator().manual_seed(0)
-    with torch.inference_mode(False), torch.no_grad():
-        agree = []
-        for fused in (True, False):
-            ok = True
-            for n in (1, 3, 7, 8, 17, 64, 257, 1000):
-                xy = torch.randn(n, 2, generator=g) * torch.logspace(-3, 3, n).unsqueeze(1)
-                want = xy.norm(dim=1)
-                got = torch.empty(n)
-                _SCENE_KERNEL.norm2(xy.numpy(), got.numpy(), fused)
-                ok = ok and torch.equal(got.view(torch.int32), want.view(torch.int32))
-            if ok:
-                agree.append(fused)
-    return agree[0] if len(agree) == 1 else None
+    return norm2_rounding()
 
 
 def agent_steps_per_second(rollout: Rollout) -> float:
