@@ -874,44 +874,57 @@ static Py_ssize_t neighbours_run(const double *x, const double *y, Py_ssize_t n,
     }
     /* outside the radius for sure: */
     const double d2_out = radius * radius * (1.0 + 1e-9) + DBL_MIN;
-    e = 0;
+    /* the targets in grid order (their candidates are near in memory), each one's list
+     * written after slot i (m + 1) (which its self loop may take), then compacted in target
+     * order */
+    const Py_ssize_t stride = m + 1;
+    for (Py_ssize_t c = 0; c < ncol; c++) {
+        const Py_ssize_t c0 = c > 0 ? c - 1 : 0, c1 = c + 1 < ncol ? c + 1 : ncol - 1;
+        for (Py_ssize_t pi = start[c + 1]; pi < start[c + 2]; pi++) {
+            const int64_t i = ord[pi], ri = srow[pi];
+            const double xi = sx[pi], yi = sy[pi];
+            Py_ssize_t kept = 0;
+            for (Py_ssize_t cc = c0; cc <= c1; cc++) {
+                const Py_ssize_t hi = start[cc + 2];
+                for (Py_ssize_t p = first_row(srow, start[cc + 1], hi, ri - 1);
+                     p < hi && srow[p] <= ri + 1; p++) {
+                    const int64_t j = ord[p];
+                    const double dx = xi - sx[p], dy = yi - sy[p];
+                    const double d2 = dx * dx + dy * dy;
+                    if (d2 > d2_out || j == i)
+                        continue;
+                    const double d = sqrt(d2); /* the KD-tree's distance */
+                    if (!(d <= radius))
+                        continue;
+                    /* insert (d, j) into the best list of at most m, sorted by (d, j) */
+                    Py_ssize_t at = kept;
+                    while (at > 0 && (best_d[at - 1] > d
+                                      || (best_d[at - 1] == d && best_j[at - 1] > j)))
+                        at--;
+                    if (at >= m)
+                        continue;
+                    for (Py_ssize_t q = kept < m ? kept : m - 1; q > at; q--) {
+                        best_d[q] = best_d[q - 1];
+                        best_j[q] = best_j[q - 1];
+                    }
+                    best_d[at] = d;
+                    best_j[at] = j;
+                    kept += kept < m;
+                }
+            }
+            memcpy(src + i * stride + 1, best_j, (size_t)kept * sizeof(int64_t));
+            cy[i] = kept; /* cy is free now: the count */
+        }
+    }
+    e = 0; /* compaction: entry q of target i is read at i (m + 1) + 1 + q, written at e, and
+            * e <= that (at most m + 1 edges per earlier target): none is lost */
     for (Py_ssize_t i = 0; i < n; i++) {
         if (self_loop) {
             src[e] = i;
             dst[e++] = i;
         }
-        Py_ssize_t kept = 0;
-        const double xi = x[i], yi = y[i];
-        const int64_t c0 = cx[i] > 0 ? cx[i] - 1 : 0, c1 = cx[i] + 1 < ncol ? cx[i] + 1 : ncol - 1;
-        for (int64_t c = c0; c <= c1; c++) {
-            const Py_ssize_t hi = start[c + 2];
-            for (Py_ssize_t p = first_row(srow, start[c + 1], hi, cy[i] - 1);
-                 p < hi && srow[p] <= cy[i] + 1; p++) {
-                const int64_t j = ord[p];
-                const double dx = xi - sx[p], dy = yi - sy[p];
-                const double d2 = dx * dx + dy * dy;
-                if (d2 > d2_out || j == i)
-                    continue;
-                const double d = sqrt(d2); /* the KD-tree's distance */
-                if (!(d <= radius))
-                    continue;
-                /* insert (d, j) into the best list of at most m, sorted by (d, j) */
-                Py_ssize_t at = kept;
-                while (at > 0 && (best_d[at - 1] > d || (best_d[at - 1] == d && best_j[at - 1] > j)))
-                    at--;
-                if (at >= m)
-                    continue;
-                for (Py_ssize_t q = kept < m ? kept : m - 1; q > at; q--) {
-                    best_d[q] = best_d[q - 1];
-                    best_j[q] = best_j[q - 1];
-                }
-                best_d[at] = d;
-                best_j[at] = j;
-                kept += kept < m;
-            }
-        }
-        for (Py_ssize_t q = 0; q < kept; q++) {
-            src[e] = best_j[q];
+        for (int64_t q = 0; q < cy[i]; q++) {
+            src[e] = src[i * stride + 1 + q];
             dst[e++] = i;
         }
     }
