@@ -27,6 +27,13 @@ NOT_BUILT = ("lasil_pyg.sim._corridor_kernel is not built (no C compiler when th
 needs_kernel = pytest.mark.skipif(K is None, reason=NOT_BUILT)
 
 
+@pytest.fixture(autouse=True)
+def _kernel_by_default(monkeypatch):
+    """The kernel's variant unless a test sets LASIL_PYG_PURE_PROJECTION itself (so the file
+    also passes where the switch is set for the whole run)."""
+    monkeypatch.delenv(pp.PURE_PROJECTION_ENV, raising=False)
+
+
 def _assert_bits_equal(got, want):
     """Same shape, dtype, NaN positions and the same bits elsewhere (-0.0 != 0.0)."""
     assert got.shape == want.shape and got.dtype == want.dtype
@@ -152,22 +159,22 @@ def test_norm_probe_matches_aten_dispatch(monkeypatch):
     tells the two apart (exactly one of them reproduces the torch ops)."""
     capability = torch.backends.cpu.get_cpu_capability()
     for dtype in (torch.float32, torch.float64):
-        monkeypatch.setattr(pp, "_NORM_FUSED", {})
-        fused = pp._probe_norm(dtype)
-        if capability in ("AVX2", "AVX512"):
-            assert fused is True
-        elif capability == "DEFAULT":
-            assert fused is False
-        assert fused is not None
-        monkeypatch.setattr(pp, "_probe_norm", lambda dtype, f=not fused: f)
-        monkeypatch.setattr(pp, "_NORM_FUSED", {})
-        g = torch.Generator().manual_seed(0)  # 3000 points, most outside their corridor
-        centre = torch.cumsum(torch.randn(300, 20, 2, generator=g, dtype=dtype), 1) + 900.0
-        width = torch.rand(300, 20, generator=g, dtype=dtype) * 4.0
-        pts = centre[:, :10] + torch.randn(300, 10, 2, generator=g, dtype=dtype) * 10.0
-        assert not torch.equal(project_to_corridor(pts, centre, width),
-                               pp._project_torch(pts, centre, width))
-        monkeypatch.undo()
+        with monkeypatch.context() as m:  # undone per dtype (the autouse fixture's stays)
+            m.setattr(pp, "_NORM_FUSED", {})
+            fused = pp._probe_norm(dtype)
+            if capability in ("AVX2", "AVX512"):
+                assert fused is True
+            elif capability == "DEFAULT":
+                assert fused is False
+            assert fused is not None
+            m.setattr(pp, "_probe_norm", lambda dtype, f=not fused: f)
+            m.setattr(pp, "_NORM_FUSED", {})
+            g = torch.Generator().manual_seed(0)  # 3000 points, most outside their corridor
+            centre = torch.cumsum(torch.randn(300, 20, 2, generator=g, dtype=dtype), 1) + 900.0
+            width = torch.rand(300, 20, generator=g, dtype=dtype) * 4.0
+            pts = centre[:, :10] + torch.randn(300, 10, 2, generator=g, dtype=dtype) * 10.0
+            assert not torch.equal(project_to_corridor(pts, centre, width),
+                                   pp._project_torch(pts, centre, width))
 
 
 @needs_kernel

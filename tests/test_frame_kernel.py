@@ -24,6 +24,13 @@ needs_kernel = pytest.mark.skipif(
     B._KERNEL is None, reason="lasil_pyg.scene._frame_kernel is not built (no C compiler "
     "when the package was installed; `python setup.py build_ext --inplace` builds it)")
 
+@pytest.fixture(autouse=True)
+def _kernel_by_default(monkeypatch):
+    """The kernel's variant unless a test sets LASIL_PYG_PURE_SCENE itself (so the file
+    also passes where the switch is set for the whole run)."""
+    monkeypatch.delenv(B.PURE_SCENE_ENV, raising=False)
+
+
 FIELDS = ("past", "past_mask", "ctx", "future", "future_mask", "origin", "heading", "agent",
           "vtype", "edge_index", "edge_attr")
 

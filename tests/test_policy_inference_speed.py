@@ -158,7 +158,9 @@ def test_node_inputs_kernel_bit_equal(monkeypatch, n):
     past points, zeros of both signs, scale multiples, tiny and huge values; a non-finite
     signed-log value hands over to the torch ops (NaN in, NaN out as before)."""
     from lasil_pyg.scene import transforms
+    from lasil_pyg.scene.gathers import PURE_SCENE_ENV
 
+    monkeypatch.delenv(PURE_SCENE_ENV, raising=False)  # the kernel's variant, where built
     lay = LAYOUT
     d = scene(n, n)
     d.past_mask[: n // 2, :3] = False
@@ -195,7 +197,9 @@ def test_egatconv_inference_path_bit_equal(monkeypatch, seed, edge_dim):
     """The inference path (its compiled edge work for up to 4 edge features, else torch's
     ops; none without edge features) = the general fused path, bit for bit."""
     from lasil_pyg.models import egat_conv
+    from lasil_pyg.scene.gathers import PURE_SCENE_ENV
 
+    monkeypatch.delenv(PURE_SCENE_ENV, raising=False)  # the kernel's variant, where built
     kernel_calls = _count_kernel_calls(monkeypatch, egat_conv, "attention_logits")
     d = scene(60, seed)
     g = torch.Generator().manual_seed(seed)
