@@ -12,6 +12,10 @@ cd REPO
 .venv/bin/python benchmarks/bench_sim.py --networks athens --agents 1000 --hidden 128 \
     --plans cv --ckpt BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt --steps 10 \
     --sumo-seconds 300 --repeats 7 --out BENCH/sim_athens_rounds10
+# 2b. the trained policy alone, 7 more rounds at the final code (sim_athens_stop10_rounds2.log)
+.venv/bin/python benchmarks/bench_sim.py --networks athens --agents 1000 --hidden 128 \
+    --plans trained --ckpt BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt --steps 10 \
+    --sumo-seconds 300 --repeats 7 --out BENCH/sim_rounds_final
 # 3. scaling: Athens to 5,000, the straight road to 20,000 (sim_scaling_stop10.log)
 .venv/bin/python benchmarks/bench_sim.py --networks athens --agents 1000 2000 5000 \
     --hidden 128 --plans cv --steps 10 --no-sumo --out BENCH/sim_athens10
