@@ -9,7 +9,7 @@ Edges
 
 The search, O(N log N), never a dense N x N: ``torch_cluster.knn`` when importable (ties
 within its answer by index), else the compiled grid search of ``lasil_pyg.scene.
-_frame_kernel`` on the CPU (cells no smaller than the radius; ~15x faster than the tree at
+_frame_kernel`` on the CPU (cells no smaller than the radius; ~30x faster than the tree at
 1,000 agents), else a KD-tree (``scipy.spatial.cKDTree``); the last two give the same edges,
 ties included (tested against a brute force over all pairs). ``LASIL_PYG_PURE_SCENE=1``
 forces the KD-tree, as it forces the scene's other torch paths.
