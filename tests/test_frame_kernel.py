@@ -521,10 +521,41 @@ def test_lqr_columns_are_the_torch_smoothing_bit_for_bit(monkeypatch, with_speed
         with monkeypatch.context() as m:
             m.setenv(B.PURE_SCENE_ENV, pure)
             m.setattr(pp, "_SCENE_KERNEL", _counting("lqr_columns", calls))
-            with torch.inference_mode():
-                out[pure] = post.smooth(plan, cur, prev, has, speed)
+            out[pure] = post.smooth(plan, cur, prev, has, speed)  # grad mode on, as in _move
     assert len(calls) == 1
     assert torch.equal(out["0"].view(torch.int32), out["1"].view(torch.int32))
-    # gradients recorded: the torch ops (differentiable)
+    # an input requiring gradients: the torch ops (differentiable)
     cur.requires_grad_(True)
-    assert post.smooth(plan, cur, prev, has, speed).requires_grad and len(calls) == 1
+    with monkeypatch.context() as m:
+        m.setattr(pp, "_SCENE_KERNEL", _counting("lqr_columns", calls))
+        assert post.smooth(plan, cur, prev, has, speed).requires_grad and len(calls) == 1
+
+
+@needs_kernel
+def test_simulator_smooths_through_the_compiled_lqr_input(monkeypatch):
+    """A learned-policy rollout calls the compiled LQR input every step (the simulator
+    smooths outside inference mode) and equals the torch ops' rollout."""
+    from lasil_pyg.data.toy import make_toy_period
+    from lasil_pyg.models.policy import GaussianPolicy
+    from lasil_pyg.scene import SceneConfig
+    from lasil_pyg.sim import postprocess as pp
+    from lasil_pyg.sim.policies import LearnedPolicy
+    from lasil_pyg.sim.simulator import SimConfig, Simulator
+
+    period, road = make_toy_period(n_vehicles=20, n_total_steps=60, seed=2)
+    cfg = SceneConfig()
+
+    def run():
+        torch.manual_seed(0)
+        pol = LearnedPolicy(GaussianPolicy(hidden=16), cfg)
+        return [Simulator(period, road, pol, SimConfig(seed=1, memory_every=0), cfg).run(10, 30)]
+
+    calls = []
+    with monkeypatch.context() as m:
+        m.setattr(pp, "_SCENE_KERNEL", _counting("lqr_columns", calls))
+        got = run()
+    with monkeypatch.context() as m:
+        m.setenv(B.PURE_SCENE_ENV, "1")
+        want = run()
+    assert len(calls) == 30
+    _assert_rollouts_equal(got, want)

@@ -252,14 +252,17 @@ def _lqr_columns_kernel(plan: Tensor, current: Tensor, previous: Tensor,
     """The ``fused_norm`` flag of the compiled LQR input (``lasil_pyg/scene/
     _frame_kernel.c`` ``lqr_columns``: :func:`initial_velocity` and the smoother's stacked
     columns), or None where the torch ops run: the kernel not built or switched off
-    (``LASIL_PYG_PURE_SCENE``), gradients recorded, an input not a float32 (``has_previous``
+    (``LASIL_PYG_PURE_SCENE``), gradients needed (an input requiring them under grad mode:
+    the torch ops are differentiable), an input not a float32 (``has_previous``
     bool) CPU tensor of ``[N, 2]`` / ``[N, F, 2]`` / ``[N]``, or the norm's rounding unknown
     (:func:`~lasil_pyg.scene.gathers.norm2_rounding`)."""
     from lasil_pyg.scene.gathers import norm2_rounding, scene_kernel_off
 
-    if _SCENE_KERNEL is None or scene_kernel_off() or torch.is_grad_enabled():
+    if _SCENE_KERNEL is None or scene_kernel_off():
         return None
     ts = [plan, current, previous, *([] if speed is None else [speed])]
+    if torch.is_grad_enabled() and any(t.requires_grad for t in ts):
+        return None
     if not (all(t.dtype == torch.float32 and t.device.type == "cpu" for t in ts)
             and has_previous.dtype == torch.bool and has_previous.device.type == "cpu"
             and plan.dim() == 3 and current.dim() == previous.dim() == 2
