@@ -12,7 +12,8 @@ cd REPO
 .venv/bin/python benchmarks/bench_sim.py --networks athens --agents 1000 --hidden 128 \
     --plans cv --ckpt BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt --steps 10 \
     --sumo-seconds 300 --repeats 7 --out BENCH/sim_athens_rounds10
-# 2b. the trained policy alone, 7 more rounds at the final code (sim_athens_stop10_rounds2.log)
+# 2b. the trained policy alone, 7 more rounds (sim_athens_stop10_rounds2.log), then 5 after the
+#     LQR fix with --repeats 5 (sim_athens_stop10_rounds3.log)
 .venv/bin/python benchmarks/bench_sim.py --networks athens --agents 1000 --hidden 128 \
     --plans trained --ckpt BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt --steps 10 \
     --sumo-seconds 300 --repeats 7 --out BENCH/sim_rounds_final
