@@ -460,9 +460,8 @@ class EGATConv(MessagePassing):
                                                           a_dst, edge_attr)
             if compiled is not None:
                 return compiled
-        C = self.out_channels
         src, dst = edge_index[0], edge_index[1]
-        n_dst, n_src = h_dst.size(0), h_src.size(0)
+        n_dst = h_dst.size(0)
         if dst.numel() == 0 or dst.numel() < n_dst:
             return None
         counts = torch.bincount(dst, minlength=n_dst)
@@ -488,13 +487,23 @@ class EGATConv(MessagePassing):
         ex = logit.sub_(peak.index_select(0, dst)).exp_()
         denom = torch.zeros(n_dst, dtype=ex.dtype, device=ex.device).scatter_add_(0, dst, ex)
         alpha = ex.div_(denom.add_(1e-16).index_select(0, dst))
-        # W_t x_i (weights sum to one) + W_e sum_j alpha_ij e_ij + sum_j alpha_ij W_s x_j
-        base = h_dst.view(n_dst, C)
+        agg = None
         if self.lin_edge is not None and edge_attr is not None:
             agg = torch.zeros(n_dst, edge_attr.size(1), dtype=alpha.dtype, device=alpha.device)
             agg = agg.index_add_(0, dst, edge_attr * alpha.unsqueeze(-1))
+        return self._weighted_sum(h_src, h_dst, src, _ptr_of_counts(counts), alpha, agg)
+
+    def _weighted_sum(self, h_src: Tensor, h_dst: Tensor, src: Tensor, ptr: Tensor,
+                      alpha: Tensor, agg: OptTensor) -> tuple[Tensor, Tensor]:
+        r"""The inference paths' output from the weights: :math:`W_t x_i` (weights sum to
+        one) :math:`+ W_e \sum_j \alpha_{ij} e_{ij}` (``agg`` [N_t, D], None: no edge
+        features) :math:`+ \sum_j \alpha_{ij} W_s x_j` (one CSR ``addmm`` with row pointers
+        ``ptr``). Returns ``(out [N_t, 1, C], alpha [E, 1])``."""
+        C = self.out_channels
+        n_dst, n_src = h_dst.size(0), h_src.size(0)
+        base = h_dst.view(n_dst, C)
+        if agg is not None:
             base = torch.addmm(base, agg, self.lin_edge.weight.t())
-        ptr = _ptr_of_counts(counts)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             out = torch.addmm(base, _csr(ptr, src, alpha, (n_dst, n_src)),
@@ -528,9 +537,8 @@ class EGATConv(MessagePassing):
         operations in the same order, so bit-equal (tests/test_policy_inference_speed.py).
         None when the kernel declines (edges not sorted by target, a target without an
         edge, a logit not finite): the torch ops then run."""
-        C = self.out_channels
         src, dst = edge_index[0].contiguous(), edge_index[1].contiguous()
-        n_dst, n_src, n_edges = h_dst.size(0), h_src.size(0), dst.numel()
+        n_dst, n_edges = h_dst.size(0), dst.numel()
         logit = torch.empty(n_edges, dtype=h_src.dtype)
         ptr = torch.empty(n_dst + 1, dtype=torch.int64)
         ea = att = None
@@ -546,14 +554,7 @@ class EGATConv(MessagePassing):
         agg = None if ea is None else torch.empty(n_dst, ea.shape[1], dtype=alpha.dtype)
         _KERNEL.attention_weights(alpha.numpy(), ptr.numpy(), ea,
                                   None if agg is None else agg.numpy())
-        base = h_dst.view(n_dst, C)
-        if agg is not None:
-            base = torch.addmm(base, agg, self.lin_edge.weight.t())
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            out = torch.addmm(base, _csr(ptr, src, alpha, (n_dst, n_src)),
-                              h_src.reshape(n_src, C))
-        return out.view(n_dst, 1, C), alpha.view(-1, 1)
+        return self._weighted_sum(h_src, h_dst, src, ptr, alpha, agg)
 
     def _weights_sum_to_one(self, dst: Tensor, n_dst: int) -> bool:
         """Whether every target's attention weights sum to 1: each target has an in-edge

@@ -163,21 +163,20 @@ class GaussianPolicy(torch.nn.Module):
 
         if not self.world_plan_applies():  # a subclass's own forward / sampler
             mean, scale_tril = self(data)
-            xy = mean if noise is None else self.add_noise(mean, scale_tril, noise)
-            return frame_to_world(xy, data.origin, data.heading)
-        out = self.network_outputs(data)
-        if self._world_plan_compiled(out, data, noise):
-            d0, d1 = self.diagonals(out)
-            world = torch.empty(out.shape[0], out.shape[1], 2, dtype=out.dtype)
-            _KERNEL.plan_world(out.numpy(), d0.numpy(), d1.numpy(),
-                               data.past.contiguous().numpy(),
-                               data.past_mask.contiguous().numpy(),
-                               None if noise is None else noise.contiguous().numpy(),
-                               data.origin.contiguous().numpy(),
-                               data.heading.contiguous().numpy(), POS_SCALE_M,
-                               self.cv_residual, world.numpy())
-            return world
-        mean, scale_tril = self.gaussian(out, data)
+        else:
+            out = self.network_outputs(data)
+            if self._world_plan_compiled(out, data, noise):
+                d0, d1 = self.diagonals(out)
+                world = torch.empty(out.shape[0], out.shape[1], 2, dtype=out.dtype)
+                _KERNEL.plan_world(out.numpy(), d0.numpy(), d1.numpy(),
+                                   data.past.contiguous().numpy(),
+                                   data.past_mask.contiguous().numpy(),
+                                   None if noise is None else noise.contiguous().numpy(),
+                                   data.origin.contiguous().numpy(),
+                                   data.heading.contiguous().numpy(), POS_SCALE_M,
+                                   self.cv_residual, world.numpy())
+                return world
+            mean, scale_tril = self.gaussian(out, data)
         xy = mean if noise is None else self.add_noise(mean, scale_tril, noise)
         return frame_to_world(xy, data.origin, data.heading)
 

@@ -132,30 +132,38 @@ class Policy(Protocol):
     def plan(self, obs: Observation) -> torch.Tensor: ...
 
 
+def _draw_groups(obs: Observation, n: int,
+                generator: torch.Generator | None = None) -> list[tuple]:
+    """``(generator, lo, hi)``: which generator draws the plans of agents ``lo:hi`` of the
+    ``n``: ``generator`` when given (else the observation's) for all of them, or, with
+    replicas, each replica's own (:meth:`Observation.groups`), so a replica draws what it
+    would draw alone."""
+    if generator is not None or obs.batch is None:
+        return [(generator if generator is not None else obs.generator, 0, n)]
+    return obs.groups()
+
+
+def _joined(parts: list[torch.Tensor]) -> torch.Tensor:
+    return torch.cat(parts) if len(parts) != 1 else parts[0]
+
+
 def sample_plans(net_cls, mean: torch.Tensor, scale_tril: torch.Tensor, obs: Observation,
                  generator: torch.Generator | None = None) -> torch.Tensor:
     """One sampled future per agent, [N, F, 2], from ``net_cls.sample`` (the network class's
-    Gaussian sampler): drawn from ``generator`` when given, else from each replica's own
-    generator (:meth:`Observation.groups`), so a replica draws what it would draw alone."""
-    if generator is not None or obs.batch is None:
-        gen = generator if generator is not None else obs.generator
-        return net_cls.sample(mean, scale_tril, 1, gen)[0]
-    return torch.cat([net_cls.sample(mean[lo:hi], scale_tril[lo:hi], 1, g)[0]
-                      for g, lo, hi in obs.groups()])
+    Gaussian sampler), drawn as :func:`_draw_groups` says."""
+    return _joined([net_cls.sample(mean[lo:hi], scale_tril[lo:hi], 1, g)[0]
+                    for g, lo, hi in _draw_groups(obs, mean.shape[0], generator)])
 
 
 def plan_noise(obs: Observation, n: int, n_future: int,
                generator: torch.Generator | None = None, device: torch.device | str = "cpu",
                dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """[N, F, 2] standard-normal noise of one plan per agent, drawn as :func:`sample_plans`
-    draws it through ``GaussianPolicy.sample`` (one ``randn`` of ``[1, N, F, 2]`` in the
-    plan's dtype from ``generator``, else one per replica from its own generator, in replica
-    order)."""
-    if generator is not None or obs.batch is None:
-        gen = generator if generator is not None else obs.generator
-        return torch.randn((1, n, n_future, 2), generator=gen, device=device, dtype=dtype)[0]
-    return torch.cat([torch.randn((1, hi - lo, n_future, 2), generator=g, device=device,
-                                  dtype=dtype)[0] for g, lo, hi in obs.groups()])
+    """[N, F, 2] standard-normal noise of one plan per agent, the numbers
+    :func:`sample_plans` draws through ``GaussianPolicy.sample`` (one ``randn`` of
+    ``[1, n, F, 2]`` in the plan's dtype per :func:`_draw_groups` entry)."""
+    return _joined([torch.randn((1, hi - lo, n_future, 2), generator=g, device=device,
+                                dtype=dtype)[0]
+                    for g, lo, hi in _draw_groups(obs, n, generator)])
 
 
 class LearnedPolicy:
