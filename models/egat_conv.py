@@ -280,11 +280,16 @@ class EGATConv(MessagePassing):
         if merged:
             # one matmul for W_s x, W_t x and both attention logits (same node features)
             hc = H * C
+            # zero rows up to a multiple of 16 outputs: MKL's sgemm runs a [N, 1026] output
+            # ~1.4x slower than a [N, 1040] one (the same values, bit for bit)
+            pad = -(2 * hc + 2 * H) % 16
             weight = torch.cat([self.lin_src.weight, self.lin_dst.weight,
-                                self.att_src.view(H, -1), self.att_dst.view(H, -1)], dim=0)
+                                self.att_src.view(H, -1), self.att_dst.view(H, -1),
+                                self.lin_src.weight.new_zeros(pad, x_src.size(1))], dim=0)
             # one split, not four slices: its backward writes one [N, 2HC + 2H] gradient
             # (a slice's backward zero-fills and adds a full-width one per slice)
-            y_src, y_dst, a_src, a_dst = F.linear(x_src, weight).split([hc, hc, H, H], dim=1)
+            y_src, y_dst, a_src, a_dst, _ = F.linear(x_src, weight).split(
+                [hc, hc, H, H, pad], dim=1)
             h_src, h_dst = y_src.view(-1, H, C), y_dst.view(-1, H, C)
         else:
             # per-node attention logits  a_t . x_i  and  a_s . x_j  -> [N, H]
@@ -406,8 +411,11 @@ class EGATConv(MessagePassing):
             agg = agg.index_add_(0, dst, we).view(n_dst, H, D)
             weight = self.lin_edge.weight.view(H, C, D)
             if H == 1:
+                # a contiguous [D, C] operand: through the transposed view autograd's
+                # gradients are [C, N] x [N, D] and [N, C] x [C, D] products, ~4-10x slower
+                # in MKL than the [D, N] x [N, C] and [N, C] x ([D, C] viewed) it does now
                 base = torch.addmm(base.view(n_dst, C), agg.view(n_dst, D),
-                                   weight[0].t()).view(n_dst, 1, C)
+                                   weight[0].t().contiguous()).view(n_dst, 1, C)
             else:
                 base = base + torch.einsum("nhd,hcd->nhc", agg, weight)
         # + sum_j alpha_ij W_s x_j: the only edge-level product
@@ -503,7 +511,8 @@ class EGATConv(MessagePassing):
         n_dst, n_src = h_dst.size(0), h_src.size(0)
         base = h_dst.view(n_dst, C)
         if agg is not None:
-            base = torch.addmm(base, agg, self.lin_edge.weight.t())
+            # the same contiguous [D, C] operand as the general path (bit-equal to it)
+            base = torch.addmm(base, agg, self.lin_edge.weight.t().contiguous())
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             out = torch.addmm(base, _csr(ptr, src, alpha, (n_dst, n_src)),
