@@ -27,11 +27,6 @@ from torch_geometric.nn.inits import glorot, zeros
 from torch_geometric.typing import Adj, OptTensor, PairTensor, Size
 from torch_geometric.utils import add_self_loops, remove_self_loops, softmax
 
-try:  # the optional compiled attention of the inference path (setup.py builds it)
-    from lasil_pyg.scene import _frame_kernel as _KERNEL
-except ImportError:  # not built: the torch ops
-    _KERNEL = None
-
 
 class EGATConv(MessagePassing):
     r"""Edge-enhanced graph attention layer (as used by LASIL).
@@ -463,9 +458,10 @@ class EGATConv(MessagePassing):
         Shapes: h_src [N_s, 1, C], h_dst [N_t, 1, C], a_src [N_s, 1], a_dst [N_t, 1],
         edge_attr [E, D].
         """
-        if self._attention_kernel_applies(edge_index, h_src, edge_attr):
-            compiled = self._inference_aggregate_compiled(edge_index, h_src, h_dst, a_src,
-                                                          a_dst, edge_attr)
+        kernel = self._attention_kernel(edge_index, h_src, edge_attr)
+        if kernel is not None:
+            compiled = self._inference_aggregate_compiled(kernel, edge_index, h_src, h_dst,
+                                                          a_src, a_dst, edge_attr)
             if compiled is not None:
                 return compiled
         src, dst = edge_index[0], edge_index[1]
@@ -519,25 +515,26 @@ class EGATConv(MessagePassing):
                               h_src.reshape(n_src, C))
         return out.view(n_dst, 1, C), alpha.view(-1, 1)
 
-    def _attention_kernel_applies(self, edge_index: Tensor, h_src: Tensor,
-                                  edge_attr: OptTensor) -> bool:
-        """Whether :meth:`_inference_aggregate_compiled` may run: the compiled module is
-        built and not switched off (``LASIL_PYG_PURE_SCENE``), float32 CPU tensors, int64
-        edges, at most 4 edge features (the logit's column sums)."""
-        from lasil_pyg.scene.gathers import scene_kernel_off
+    def _attention_kernel(self, edge_index: Tensor, h_src: Tensor, edge_attr: OptTensor):
+        """The compiled module where :meth:`_inference_aggregate_compiled` may run (built and
+        not switched off by ``LASIL_PYG_PURE_SCENE``, float32 CPU tensors, int64 edges, at
+        most 4 edge features: the logit's column sums), else None."""
+        from lasil_pyg.scene.kernel import scene_kernel
 
-        if _KERNEL is None or scene_kernel_off():
-            return False
+        kernel = scene_kernel()
+        if kernel is None:
+            return None
         if h_src.dtype != torch.float32 or h_src.device.type != "cpu" \
                 or edge_index.dtype != torch.int64 or edge_index.device.type != "cpu":
-            return False
+            return None
         if (edge_attr is None) != (self.lin_edge is None):
-            return False
-        return edge_attr is None or (edge_attr.dim() == 2 and edge_attr.size(1) <= 4
-                                     and edge_attr.device.type == "cpu")
+            return None
+        ok = edge_attr is None or (edge_attr.dim() == 2 and edge_attr.size(1) <= 4
+                                   and edge_attr.device.type == "cpu")
+        return kernel if ok else None
 
-    def _inference_aggregate_compiled(self, edge_index: Tensor, h_src: Tensor, h_dst: Tensor,
-                                      a_src: Tensor, a_dst: Tensor,
+    def _inference_aggregate_compiled(self, kernel, edge_index: Tensor, h_src: Tensor,
+                                      h_dst: Tensor, a_src: Tensor, a_dst: Tensor,
                                       edge_attr: OptTensor) -> tuple[Tensor, Tensor] | None:
         """:meth:`_inference_aggregate` with its edge work compiled
         (``lasil_pyg.scene._frame_kernel``: the logits, the graph tests and the softmax
@@ -554,15 +551,15 @@ class EGATConv(MessagePassing):
         if edge_attr is not None:
             ea = edge_attr.contiguous().numpy()
             att = self.att_edge.detach().reshape(-1).contiguous().numpy()
-        if not _KERNEL.attention_logits(a_dst[:, 0].contiguous().numpy(),
-                                        a_src[:, 0].contiguous().numpy(), src.numpy(),
-                                        dst.numpy(), ea, att, self.negative_slope,
-                                        logit.numpy(), ptr.numpy()):
+        if not kernel.attention_logits(a_dst[:, 0].contiguous().numpy(),
+                                       a_src[:, 0].contiguous().numpy(), src.numpy(),
+                                       dst.numpy(), ea, att, self.negative_slope,
+                                       logit.numpy(), ptr.numpy()):
             return None
         alpha = logit.exp_()
         agg = None if ea is None else torch.empty(n_dst, ea.shape[1], dtype=alpha.dtype)
-        _KERNEL.attention_weights(alpha.numpy(), ptr.numpy(), ea,
-                                  None if agg is None else agg.numpy())
+        kernel.attention_weights(alpha.numpy(), ptr.numpy(), ea,
+                                 None if agg is None else agg.numpy())
         return self._weighted_sum(h_src, h_dst, src, ptr, alpha, agg)
 
     def _weights_sum_to_one(self, dst: Tensor, n_dst: int) -> bool:

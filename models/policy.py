@@ -12,11 +12,6 @@ from lasil_pyg.features import LAYOUT, POS_SCALE_M, FeatureLayout
 
 from .egat import EGAT, scene_edge_inputs, scene_node_inputs
 
-try:  # the optional compiled plan (setup.py builds it where it can)
-    from lasil_pyg.scene import _frame_kernel as _KERNEL
-except ImportError:  # not built: the torch ops
-    _KERNEL = None
-
 _STD_OFFSET = -3.0  # softplus(-3) * POS_SCALE_M ~ 1 m initial standard deviation
 
 
@@ -165,16 +160,17 @@ class GaussianPolicy(torch.nn.Module):
             mean, scale_tril = self(data)
         else:
             out = self.network_outputs(data)
-            if self._world_plan_compiled(out, data, noise):
+            kernel = self._world_plan_kernel(out, data, noise)
+            if kernel is not None:
                 d0, d1 = self.diagonals(out)
                 world = torch.empty(out.shape[0], out.shape[1], 2, dtype=out.dtype)
-                _KERNEL.plan_world(out.numpy(), d0.numpy(), d1.numpy(),
-                                   data.past.contiguous().numpy(),
-                                   data.past_mask.contiguous().numpy(),
-                                   None if noise is None else noise.contiguous().numpy(),
-                                   data.origin.contiguous().numpy(),
-                                   data.heading.contiguous().numpy(), POS_SCALE_M,
-                                   self.cv_residual, world.numpy())
+                kernel.plan_world(out.numpy(), d0.numpy(), d1.numpy(),
+                                  data.past.contiguous().numpy(),
+                                  data.past_mask.contiguous().numpy(),
+                                  None if noise is None else noise.contiguous().numpy(),
+                                  data.origin.contiguous().numpy(),
+                                  data.heading.contiguous().numpy(), POS_SCALE_M,
+                                  self.cv_residual, world.numpy())
                 return world
             mean, scale_tril = self.gaussian(out, data)
         xy = mean if noise is None else self.add_noise(mean, scale_tril, noise)
@@ -187,14 +183,17 @@ class GaussianPolicy(torch.nn.Module):
         return cls.forward is GaussianPolicy.forward and cls.sample is GaussianPolicy.sample
 
     @staticmethod
-    def _world_plan_compiled(out: Tensor, data, noise: Tensor | None) -> bool:
-        """Whether :meth:`world_plan` may take its compiled pass on the network's outputs
-        ``out``: the kernel is built and not switched off (``LASIL_PYG_PURE_SCENE``), no
-        gradient is recorded, every input a float32 CPU tensor, ``out`` contiguous."""
-        from lasil_pyg.scene.gathers import scene_kernel_off
+    def _world_plan_kernel(out: Tensor, data, noise: Tensor | None):
+        """The compiled module where :meth:`world_plan` may take its compiled pass on the
+        network's outputs ``out`` (built and not switched off by ``LASIL_PYG_PURE_SCENE``,
+        no gradient recorded, every input a float32 CPU tensor, ``out`` contiguous), else
+        None."""
+        from lasil_pyg.scene.kernel import scene_kernel
 
-        if _KERNEL is None or scene_kernel_off() or torch.is_grad_enabled():
-            return False
+        kernel = scene_kernel()
+        if kernel is None or torch.is_grad_enabled():
+            return None
         ts = [out, data.past, data.origin, data.heading, *([] if noise is None else [noise])]
-        return (all(t.device.type == "cpu" and t.dtype == torch.float32 for t in ts)
-                and out.is_contiguous() and data.past_mask.dtype == torch.bool)
+        ok = (all(t.device.type == "cpu" and t.dtype == torch.float32 for t in ts)
+              and out.is_contiguous() and data.past_mask.dtype == torch.bool)
+        return kernel if ok else None

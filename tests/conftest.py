@@ -50,3 +50,38 @@ def tiny_synth(tmp_path_factory) -> Path:
 
     return generate(preset="tiny", out=tmp_path_factory.mktemp("tiny_synth"), seed=3,
                     quiet=True)
+
+
+def _count_kernel_calls(patcher, *names: str) -> list[str]:
+    """Replace the compiled scene kernel (``lasil_pyg.scene.kernel._KERNEL``, which every
+    caller reaches through ``scene_kernel()``) by a proxy whose functions ``names`` (all of
+    them when none is named) append their name to the returned list, then run. ``patcher``
+    is ``monkeypatch`` or one of its contexts (undone with it). Kernel not built: nothing is
+    replaced and the list stays empty."""
+    from lasil_pyg.scene import kernel as kernel_module
+
+    calls: list[str] = []
+    real = kernel_module._KERNEL
+    if real is None:
+        return calls
+
+    class Counting:
+        def __getattr__(self, attr):
+            fn = getattr(real, attr)
+            if names and attr not in names:
+                return fn
+
+            def counted(*args):
+                calls.append(attr)
+                return fn(*args)
+            return counted
+
+    patcher.setattr(kernel_module, "_KERNEL", Counting())
+    return calls
+
+
+@pytest.fixture
+def count_kernel_calls():
+    """``count(patcher, *names) -> list`` of the compiled scene kernel's calls (see
+    :func:`_count_kernel_calls`)."""
+    return _count_kernel_calls

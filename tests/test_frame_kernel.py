@@ -18,10 +18,12 @@ from hypothesis import strategies as st
 from lasil_pyg.constants import VEHICLE_TYPES
 from lasil_pyg.scene import build as B
 from lasil_pyg.scene import build_scene, gathers
+from lasil_pyg.scene import kernel as scene_kernel_module
 from lasil_pyg.scene.layout import SceneConfig
 
+K = scene_kernel_module._KERNEL  # the compiled module, None when not built
 needs_kernel = pytest.mark.skipif(
-    B._KERNEL is None, reason="lasil_pyg.scene._frame_kernel is not built (no C compiler "
+    K is None, reason="lasil_pyg.scene._frame_kernel is not built (no C compiler "
     "when the package was installed; `python setup.py build_ext --inplace` builds it)")
 
 @pytest.fixture(autouse=True)
@@ -91,17 +93,6 @@ def _inputs(seed: int, n: int = 40, dtype=torch.float32, masked_past: bool = Tru
                 cfg=cfg, future_world=cast(fut), future_mask=fmask)
 
 
-def _counting(name: str, calls: list):
-    """The compiled module with its function ``name`` counting its calls in ``calls``."""
-    import types
-
-    fn = getattr(B._KERNEL, name)
-    module = types.SimpleNamespace(**{k: getattr(B._KERNEL, k) for k in dir(B._KERNEL)
-                                      if not k.startswith("__")})
-    setattr(module, name, lambda *a: (calls.append(1), fn(*a))[1])
-    return module
-
-
 def _both(monkeypatch, seeds=(0,), **kwargs):
     """(kernel, torch) scenes of the same inputs and generator seeds."""
     def build(pure: bool, seed: int):
@@ -123,10 +114,9 @@ def _both(monkeypatch, seeds=(0,), **kwargs):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("future", ["none", "all", "partial"])
 @pytest.mark.parametrize("masked_past", [False, True])
-def test_kernel_scenes_are_the_torch_scenes_bit_for_bit(monkeypatch, dtype, future,
-                                                        masked_past):
-    calls = []
-    monkeypatch.setattr(B, "_KERNEL", _counting("frames", calls))
+def test_kernel_scenes_are_the_torch_scenes_bit_for_bit(monkeypatch, count_kernel_calls, dtype,
+                                                        future, masked_past):
+    calls = count_kernel_calls(monkeypatch, "frames")
     for noise in (0.0, 2.0):
         cfg = SceneConfig(origin_noise_std=noise)
         kw = _inputs(3, dtype=dtype, masked_past=masked_past, future=future, cfg=cfg)
@@ -200,7 +190,7 @@ def test_kernel_does_not_apply_where_the_torch_path_must_run():
             kw["waypoints_world"], kw["waypoint_width"].double(), kw["dest_world"].double(),
             kw["light_state"].double(), kw["vtype"]]
     applies = B.frame_kernel_applies(cfg.layout, *args)
-    assert applies == (B._KERNEL is not None)
+    assert applies == (K is not None)
     # gradients through the points, mixed point dtypes: the torch ops
     grad = [args[0].clone().requires_grad_(True)] + args[1:]
     assert not B.frame_kernel_applies(cfg.layout, *grad)
@@ -275,11 +265,11 @@ def test_compiled_advance_is_the_torch_advance(seed, n, window, route_ds, specia
     mp = pytest.MonkeyPatch()
     try:
         mp.setenv(gathers.PURE_SCENE_ENV, "1")
-        assert not routes._advance_compiled(rows, prog, pos, moved)
+        assert None is routes._advance_kernel(rows, prog, pos, moved)
         want = routes.advance(rows, prog, pos, moved, route_ds, window)
     finally:
         mp.undo()
-    assert routes._advance_compiled(rows, prog, pos, moved)
+    assert None is not routes._advance_kernel(rows, prog, pos, moved)
     assert got.dtype == want.dtype == torch.long
     assert torch.equal(got, want)
 
@@ -288,10 +278,10 @@ def test_advance_falls_back_to_torch_where_the_kernel_does_not_apply():
     routes = _routes(0)
     rows, prog = torch.tensor([3, 4]), torch.tensor([1, 2])
     pos, moved = routes.point_at(rows, prog), torch.tensor([1.0, 2.0])
-    assert not routes._advance_compiled(rows, prog, pos.double(), moved)
-    assert not routes._advance_compiled(rows.int(), prog, pos, moved)
+    assert None is routes._advance_kernel(rows, prog, pos.double(), moved)
+    assert None is routes._advance_kernel(rows.int(), prog, pos, moved)
     with torch.enable_grad():
-        assert not routes._advance_compiled(rows, prog, pos.requires_grad_(True), moved)
+        assert None is routes._advance_kernel(rows, prog, pos.requires_grad_(True), moved)
 
 
 @needs_kernel
@@ -314,11 +304,11 @@ def test_compiled_route_gathers_are_the_torch_gathers(seed, n, stride, n_wp, bac
     mp = pytest.MonkeyPatch()
     try:
         mp.setenv(gathers.PURE_SCENE_ENV, "1")
-        assert not routes._gather_compiled(rows, prog, k)
+        assert None is routes._gather_kernel(rows, prog, k)
         want = routes.points(rows, prog, k), routes.waypoints(rows, prog, n_wp, stride)
     finally:
         mp.undo()
-    assert routes._gather_compiled(rows, prog, k)
+    assert None is not routes._gather_kernel(rows, prog, k)
     for a, b in zip(got[0] + got[1], want[0] + want[1]):
         assert a.shape == b.shape and a.dtype == b.dtype
         assert torch.equal(_bits(a), _bits(b))
@@ -329,12 +319,12 @@ def test_route_gathers_fall_back_to_torch_for_other_dtypes():
     rows, prog, k = torch.tensor([3]), torch.tensor([2]), torch.arange(3)
     other = type(routes)(routes.xy.double(), routes.width, routes.edge, routes.start,
                          routes.length)
-    assert not other._gather_compiled(rows, prog, k)
+    assert None is other._gather_kernel(rows, prog, k)
     xy, width = other.points(rows, prog, k)
     assert xy.dtype == torch.float64 and torch.equal(xy.float(), routes.points(rows, prog, k)[0])
     int_edges = type(routes)(routes.xy, routes.width, routes.edge.int(), routes.start,
                              routes.length)
-    assert not int_edges._gather_compiled(rows, prog, k)
+    assert None is int_edges._gather_kernel(rows, prog, k)
 
 
 @needs_kernel
@@ -345,36 +335,35 @@ def test_kernel_refuses_indices_outside_the_routes():
     pos, moved = torch.zeros(1, 2), torch.ones(1)
     arrays = [routes.xy.numpy(), routes.start.numpy(), routes.length.numpy()]
     with pytest.raises(ValueError, match="rows"):
-        B._KERNEL.advance(*arrays, rows.numpy(), prog.numpy(), pos.numpy(), moved.numpy(),
+        K.advance(*arrays, rows.numpy(), prog.numpy(), pos.numpy(), moved.numpy(),
                           1.0, 3, torch.empty(1, dtype=torch.long).numpy())
     with pytest.raises(ValueError, match="prog"):
-        B._KERNEL.advance(*arrays, torch.tensor([1]).numpy(), torch.tensor([-1]).numpy(),
+        K.advance(*arrays, torch.tensor([1]).numpy(), torch.tensor([-1]).numpy(),
                           pos.numpy(), moved.numpy(), 1.0, 3,
                           torch.empty(1, dtype=torch.long).numpy())
     k = torch.arange(3)
     with pytest.raises(ValueError, match="route_points"):
-        B._KERNEL.route_points(routes.xy.numpy(), routes.width.numpy(), routes.edge.numpy(),
+        K.route_points(routes.xy.numpy(), routes.width.numpy(), routes.edge.numpy(),
                                routes.start.numpy(), routes.length.numpy(), rows.numpy(),
                                prog.numpy(), k.numpy(), torch.empty(1, 3, 2).numpy(),
                                torch.empty(1, 3).numpy(), None)
     with pytest.raises(ValueError, match="float"):  # a float64 buffer where float32 is due
-        B._KERNEL.advance(routes.xy.double().numpy(), *arrays[1:], torch.tensor([1]).numpy(),
+        K.advance(routes.xy.double().numpy(), *arrays[1:], torch.tensor([1]).numpy(),
                           prog.numpy(), pos.numpy(), moved.numpy(), 1.0, 3,
                           torch.empty(1, dtype=torch.long).numpy())
 
 
-def _kernel_and_torch(monkeypatch, name: str, calls: list, run):
-    """``run()`` with the simulator's compiled module (its ``name`` counted in ``calls``),
+def _kernel_and_torch(monkeypatch, count, name: str | None, run):
+    """``(got, want, calls)``: ``run()`` with the compiled module (the calls of its ``name``,
+    None: of all its functions, in ``calls``; ``count``: the ``count_kernel_calls`` fixture),
     then with LASIL_PYG_PURE_SCENE=1 (the torch ops)."""
-    from lasil_pyg.sim import simulator as sim_mod
-
     with monkeypatch.context() as m:
-        m.setattr(sim_mod, "_SCENE_KERNEL", _counting(name, calls))
+        calls = count(m) if name is None else count(m, name)
         got = run()
     with monkeypatch.context() as m:
         m.setenv(B.PURE_SCENE_ENV, "1")
         want = run()
-    return got, want
+    return got, want, calls
 
 
 def _assert_rollouts_equal(got, want) -> None:
@@ -404,7 +393,8 @@ class _HalfStopped:
 
 @needs_kernel
 @pytest.mark.parametrize("replicas", [1, 3])
-def test_compiled_bookkeeping_rollouts_are_the_torch_rollouts(monkeypatch, replicas):
+def test_compiled_bookkeeping_rollouts_are_the_torch_rollouts(monkeypatch, count_kernel_calls,
+                                                             replicas):
     """Whole rollouts with the compiled move bookkeeping (and the other kernels) equal the
     torch ops' on every Rollout field, stuck vehicles and counters included."""
     from lasil_pyg.data.toy import make_toy_period
@@ -412,9 +402,11 @@ def test_compiled_bookkeeping_rollouts_are_the_torch_rollouts(monkeypatch, repli
 
     period, road = make_toy_period(n_vehicles=30, n_total_steps=260, seed=5)
     cfg = SimConfig(stuck_after_s=20.0, goal_threshold=-1.0)
-    calls = []
-    got, want = _kernel_and_torch(monkeypatch, "bookkeep", calls, lambda: Simulator(
-        period, road, _HalfStopped(), cfg).run_replicas(5, 200, list(range(replicas))))
+    def run():
+        return Simulator(period, road, _HalfStopped(), cfg).run_replicas(
+            5, 200, list(range(replicas)))
+
+    got, want, calls = _kernel_and_torch(monkeypatch, count_kernel_calls, "bookkeep", run)
     assert calls and gathers.norm2_rounding() is not None
     _assert_rollouts_equal(got, want)
     for g in got:
@@ -423,11 +415,11 @@ def test_compiled_bookkeeping_rollouts_are_the_torch_rollouts(monkeypatch, repli
 
 @needs_kernel
 def test_norm_probe_picks_the_rounding_torch_uses():
-    fused = gathers._probe_norm2()
+    fused = gathers._probe_norm2(K)
     assert fused is not None and gathers.norm2_rounding() == fused
     xy = torch.randn(333, 2) * 50
     out = torch.empty(333)
-    B._KERNEL.norm2(xy.numpy(), out.numpy(), fused)
+    K.norm2(xy.numpy(), out.numpy(), fused)
     assert torch.equal(out.view(torch.int32), xy.norm(dim=1).view(torch.int32))
 
 
@@ -448,7 +440,7 @@ def test_bookkeep_outputs_are_the_torch_ops_bit_for_bit():
     fused = gathers.norm2_rounding()
     h, m, s_, any_ = hist.clone(), mask.clone(), still.clone(), torch.zeros(v, dtype=torch.bool)
     moved, stuck = torch.empty(n), torch.empty(n, dtype=torch.bool)
-    B._KERNEL.bookkeep(idx.numpy(), new.numpy(), cur.numpy(), h.numpy(), m.numpy(),
+    K.bookkeep(idx.numpy(), new.numpy(), cur.numpy(), h.numpy(), m.numpy(),
                        s_.numpy(), any_.numpy(), moved.numpy(), stuck.numpy(), dt, 0.1,
                        60.0 - 1e-6, fused)
     want_moved = (new - cur).norm(dim=1)
@@ -470,7 +462,8 @@ def test_bookkeep_outputs_are_the_torch_ops_bit_for_bit():
 @needs_kernel
 @pytest.mark.parametrize("case", ["one", "episodes"])
 @pytest.mark.parametrize("goal", [8.0, -1.0])
-def test_compiled_arrival_rollouts_are_the_torch_rollouts(monkeypatch, case, goal):
+def test_compiled_arrival_rollouts_are_the_torch_rollouts(monkeypatch, count_kernel_calls, case,
+                                                         goal):
     """Entries, records and exits by goal and by the end of the route through the compiled
     arrival equal the torch ops' on every Rollout field, for one episode and for episodes of
     two periods with their own clocks (per-slot entry steps)."""
@@ -482,12 +475,13 @@ def test_compiled_arrival_rollouts_are_the_torch_rollouts(monkeypatch, case, goa
 
     period, road = make_toy_period(n_vehicles=40, n_total_steps=300, seed=7)
     other = replace(period, period_id="other")
-    calls = []
     episodes = ([Episode(period, 0, 250)] if case == "one" else
                 [Episode(period, 0, 250), Episode(other, 37, 180, 1), Episode(period, 12, 90)])
-    got, want = _kernel_and_torch(monkeypatch, "arrive", calls, lambda: Simulator(
-        period, road, ConstantVelocityPolicy(), SimConfig(goal_threshold=goal)
-    ).run_episodes(episodes))
+    def run():
+        return Simulator(period, road, ConstantVelocityPolicy(),
+                         SimConfig(goal_threshold=goal)).run_episodes(episodes)
+
+    got, want, calls = _kernel_and_torch(monkeypatch, count_kernel_calls, "arrive", run)
     assert len(calls) >= 250
     codes = set()
     _assert_rollouts_equal(got, want)
@@ -499,7 +493,8 @@ def test_compiled_arrival_rollouts_are_the_torch_rollouts(monkeypatch, case, goa
 
 @needs_kernel
 @pytest.mark.parametrize("with_speed", [True, False])
-def test_lqr_columns_are_the_torch_smoothing_bit_for_bit(monkeypatch, with_speed):
+def test_lqr_columns_are_the_torch_smoothing_bit_for_bit(monkeypatch, count_kernel_calls,
+                                                         with_speed):
     """PlanPostprocessor.smooth with the compiled LQR input (initial_velocity's v0 and the
     stacked columns) = its torch ops: vehicles with and without a previous position, a
     first planned point on the current position (the norm's clamp), tiny and large steps."""
@@ -515,26 +510,41 @@ def test_lqr_columns_are_the_torch_smoothing_bit_for_bit(monkeypatch, with_speed
     has = torch.rand(n, generator=g) > 0.4
     speed = torch.rand(n, generator=g) * 15 if with_speed else None
     post = pp.PlanPostprocessor(SimConfig(), 0.4)
-    calls = []
-    out = {}
+    out, calls = {}, {}
     for pure in ("1", "0"):
         with monkeypatch.context() as m:
             m.setenv(B.PURE_SCENE_ENV, pure)
-            m.setattr(pp, "_SCENE_KERNEL", _counting("lqr_columns", calls))
+            calls[pure] = count_kernel_calls(m, "lqr_columns")
             out[pure] = post.smooth(plan, cur, prev, has, speed)  # grad mode on, as in _move
-    assert len(calls) == 1
+    assert len(calls["1"]) == 0 and len(calls["0"]) == 1
     assert torch.equal(out["0"].view(torch.int32), out["1"].view(torch.int32))
     # an input requiring gradients: the torch ops (differentiable)
     cur.requires_grad_(True)
     with monkeypatch.context() as m:
-        m.setattr(pp, "_SCENE_KERNEL", _counting("lqr_columns", calls))
-        assert post.smooth(plan, cur, prev, has, speed).requires_grad and len(calls) == 1
+        calls = count_kernel_calls(m, "lqr_columns")
+        assert post.smooth(plan, cur, prev, has, speed).requires_grad and len(calls) == 0
+
+
+# Every compiled function a CPU learned-policy step is meant to run, by the stage that
+# calls it. A speed-up whose check declines inside the simulator (as the LQR input's did
+# until 16532d0: its unit test ran under inference_mode, the simulator smooths outside it)
+# shows up here as a missing name.
+STEP_KERNELS = {
+    "arrive": "entries and exits", "bookkeep": "move bookkeeping",
+    "route_points": "waypoints and corridor", "advance": "route progress",
+    "finite": "scene inputs check", "frames": "scene frames",
+    "neighbours": "neighbour grid", "edge_attr": "edge features",
+    "node_inputs": "network inputs", "signed_logs": "network inputs",
+    "attention_logits": "EGAT attention", "attention_weights": "EGAT attention",
+    "plan_world": "plan", "lqr_columns": "LQR input",
+}
 
 
 @needs_kernel
-def test_simulator_smooths_through_the_compiled_lqr_input(monkeypatch):
-    """A learned-policy rollout calls the compiled LQR input every step (the simulator
-    smooths outside inference mode) and equals the torch ops' rollout."""
+def test_a_learned_policy_rollout_runs_every_step_kernel(monkeypatch, count_kernel_calls):
+    """A learned-policy rollout (route projection, LQR) calls each of :data:`STEP_KERNELS` at
+    least once per step, and the compiled corridor projection too, and equals the torch
+    ops' rollout (LASIL_PYG_PURE_SCENE=1) on every Rollout field."""
     from lasil_pyg.data.toy import make_toy_period
     from lasil_pyg.models.policy import GaussianPolicy
     from lasil_pyg.scene import SceneConfig
@@ -544,18 +554,22 @@ def test_simulator_smooths_through_the_compiled_lqr_input(monkeypatch):
 
     period, road = make_toy_period(n_vehicles=20, n_total_steps=60, seed=2)
     cfg = SceneConfig()
+    n_steps = 30
 
     def run():
         torch.manual_seed(0)
         pol = LearnedPolicy(GaussianPolicy(hidden=16), cfg)
-        return [Simulator(period, road, pol, SimConfig(seed=1, memory_every=0), cfg).run(10, 30)]
+        return [Simulator(period, road, pol, SimConfig(seed=1, memory_every=0), cfg).run(
+            10, n_steps)]
 
-    calls = []
-    with monkeypatch.context() as m:
-        m.setattr(pp, "_SCENE_KERNEL", _counting("lqr_columns", calls))
-        got = run()
-    with monkeypatch.context() as m:
-        m.setenv(B.PURE_SCENE_ENV, "1")
-        want = run()
-    assert len(calls) == 30
+    monkeypatch.delenv(pp.PURE_PROJECTION_ENV, raising=False)  # its variant too, where built
+    projections = []
+    if pp._KERNEL is not None:  # the corridor projection's own compiled module
+        real = pp._KERNEL.project
+        monkeypatch.setattr(pp._KERNEL, "project",
+                            lambda *a: (projections.append(1), real(*a))[1], raising=False)
+    got, want, calls = _kernel_and_torch(monkeypatch, count_kernel_calls, None, run)
+    missing = {name: why for name, why in STEP_KERNELS.items() if calls.count(name) < n_steps}
+    assert missing == {}, f"compiled functions not run every step: {missing}"
+    assert pp._KERNEL is None or len(projections) >= 2 * n_steps  # both runs project
     _assert_rollouts_equal(got, want)

@@ -134,7 +134,7 @@ def _violations(layer: str, forbidden: tuple[str, ...]) -> list[str]:
 LAYERS = {
     "lasil_pyg": 1, "constants": 1, "features": 1, "validation": 1, "sim_config": 1,
     "replay": 1, "model_meta": 1, "configs": 1, "scene.layout": 1, "scene.gathers": 1,
-    "scene._frame_kernel": 1,  # compiled, imports nothing of the package
+    "scene.kernel": 1, "scene._frame_kernel": 1,  # the compiled module and its accessor
     "data": 2, "roads": 2, "synth": 2, "metrics": 2, "stats": 2, "figures": 2, "rl": 2,
     "eval_store": 2,
     "scene": 3,
@@ -234,10 +234,11 @@ def test_checker_sees_violations():
 
 def test_foundation_scene_modules_import_only_constants():
     # the layout and the gathers may be used by any layer: they import only `constants`
-    # (the gathers also the optional compiled kernel, a leaf that imports nothing)
-    allowed = {"lasil_pyg.constants", "lasil_pyg.scene._frame_kernel"}
+    # (the gathers also the accessor of the optional compiled kernel, both leaves)
+    allowed = {"lasil_pyg.constants", "lasil_pyg.scene.kernel"}
     for module in ("lasil_pyg.scene.layout", "lasil_pyg.scene.gathers"):
         assert GRAPH[module] <= allowed, (module, GRAPH[module])
+    assert GRAPH["lasil_pyg.scene.kernel"] == {"lasil_pyg.scene._frame_kernel"}
     assert GRAPH["lasil_pyg.scene._frame_kernel"] == set()
     for layer in ("lasil_pyg.data", "lasil_pyg.roads"):
         for module in SOURCES:

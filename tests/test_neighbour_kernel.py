@@ -19,9 +19,10 @@ from hypothesis import strategies as st
 
 from lasil_pyg.scene import graph
 from lasil_pyg.scene.gathers import PURE_SCENE_ENV
+from lasil_pyg.scene.kernel import _KERNEL as K  # the compiled module, None when not built
 
 needs_kernel = pytest.mark.skipif(
-    graph._KERNEL is None, reason="lasil_pyg.scene._frame_kernel is not built (no C compiler "
+    K is None, reason="lasil_pyg.scene._frame_kernel is not built (no C compiler "
     "when the package was installed; `python setup.py build_ext --inplace` builds it)")
 
 
@@ -85,7 +86,7 @@ def test_lattice_ties_and_duplicates_break_by_source_index(points, radius, m, se
     pos = np.array(points, dtype=np.float64) * 1.0
     batch = (np.arange(len(pos)) * 3 // len(pos)).astype(np.int64) if batched else None
     want = brute_force(pos, batch, radius, m, self_loop)
-    got = graph._grid_edges(torch.from_numpy(pos), None if batch is None
+    got = graph._grid_edges(K, torch.from_numpy(pos), None if batch is None
                             else torch.from_numpy(batch), radius, m, self_loop)
     np.testing.assert_array_equal(got.numpy(), want)
     np.testing.assert_array_equal(graph._kdtree_edges(pos, batch, radius, m, self_loop), want)
@@ -108,11 +109,11 @@ def test_grid_search_far_outliers_and_lines(monkeypatch):
     vertical line (one long column): still the rule."""
     rng = np.random.default_rng(3)
     pos = np.concatenate([rng.uniform(0, 100, (200, 2)), [[1e9, -1e9], [-1e12, 5.0]]])
-    np.testing.assert_array_equal(graph._grid_edges(torch.from_numpy(pos), None, 20.0, 6,
+    np.testing.assert_array_equal(graph._grid_edges(K, torch.from_numpy(pos), None, 20.0, 6,
                                                     True).numpy(),
                                   brute_force(pos, None, 20.0, 6, True))
     line = np.stack([np.zeros(300), rng.uniform(0, 500, 300)], 1)
-    np.testing.assert_array_equal(graph._grid_edges(torch.from_numpy(line), None, 8.0, 4,
+    np.testing.assert_array_equal(graph._grid_edges(K, torch.from_numpy(line), None, 8.0, 4,
                                                     False).numpy(),
                                   brute_force(line, None, 8.0, 4, False))
 
@@ -123,13 +124,13 @@ def test_grid_search_declines_what_it_cannot_search():
     out = np.empty(4 * 7, np.int64)
     bad = pos.copy()
     bad[2, 1] = np.nan
-    assert graph._KERNEL.neighbours(bad, None, 20.0, 6, True, out, out.copy()) is None
-    assert graph._KERNEL.neighbours(pos, None, -1.0, 6, True, out, out.copy()) is None
-    assert graph._KERNEL.neighbours(pos, None, float("inf"), 6, True, out, out.copy()) is None
+    assert K.neighbours(bad, None, 20.0, 6, True, out, out.copy()) is None
+    assert K.neighbours(pos, None, -1.0, 6, True, out, out.copy()) is None
+    assert K.neighbours(pos, None, float("inf"), 6, True, out, out.copy()) is None
     with pytest.raises(ValueError, match="out_src"):
-        graph._KERNEL.neighbours(pos, None, 20.0, 6, True, out[:5], out.copy())
+        K.neighbours(pos, None, 20.0, 6, True, out[:5], out.copy())
     with pytest.raises(ValueError, match="float"):
-        graph._KERNEL.neighbours(pos.astype(np.float32), None, 20.0, 6, True, out, out.copy())
+        K.neighbours(pos.astype(np.float32), None, 20.0, 6, True, out, out.copy())
     # neighbour_graph then falls back to the KD-tree, which names the problem as before
     # (build_scene never gets there: it refuses non-finite inputs first)
     with pytest.raises(ValueError, match="finite"):
@@ -138,9 +139,9 @@ def test_grid_search_declines_what_it_cannot_search():
 
 @needs_kernel
 def test_empty_and_single_scenes():
-    assert graph._grid_edges(torch.zeros(0, 2, dtype=torch.float64), None, 20.0, 6,
+    assert graph._grid_edges(K, torch.zeros(0, 2, dtype=torch.float64), None, 20.0, 6,
                              True).shape == (2, 0)
-    np.testing.assert_array_equal(graph._grid_edges(torch.zeros(1, 2), None, 20.0, 6,
+    np.testing.assert_array_equal(graph._grid_edges(K, torch.zeros(1, 2), None, 20.0, 6,
                                                     True).numpy(), [[0], [0]])
 
 
@@ -162,5 +163,5 @@ def test_edge_features_kernel_bit_for_bit(monkeypatch, with_heading):
     assert out["0"].shape == (ei.shape[1], 4 if with_heading else 2)
     assert torch.equal(out["0"].view(torch.int32), out["1"].view(torch.int32))
     with pytest.raises(ValueError, match="outside"):
-        graph._KERNEL.edge_attr(origin.numpy(), heading.numpy(), np.array([0, 400]),
+        K.edge_attr(origin.numpy(), heading.numpy(), np.array([0, 400]),
                                 np.array([0, 1]), np.empty((2, 2), np.float32))

@@ -35,6 +35,7 @@ from lasil_pyg.constants import LIGHT_CODES, POS_SCALE_M, TIME_SCALE_S, WIDTH_SC
 from lasil_pyg.models.egat import EGATConv, scene_edge_inputs
 from lasil_pyg.models.policy import GaussianPolicy, constant_velocity
 from lasil_pyg.scene import SceneConfig
+from lasil_pyg.scene.kernel import scene_kernel_built
 from lasil_pyg.scene.layout import LAYOUT, FeatureLayout, _signed_log
 from lasil_pyg.scene.transforms import node_inputs
 from lasil_pyg.sim.policies import LearnedPolicy
@@ -104,26 +105,6 @@ def bits_equal(a: torch.Tensor, b: torch.Tensor) -> bool:
     return torch.equal(a.contiguous().view(ints), b.contiguous().view(ints))
 
 
-def _count_kernel_calls(monkeypatch, module, name: str) -> list:
-    """Count the calls of ``module._KERNEL.<name>`` (the compiled module, when built) in the
-    returned list; every other function of the kernel passes through."""
-    calls: list = []
-    kernel = module._KERNEL
-    if kernel is not None:
-        class Counting:
-            def __getattr__(self, attr):
-                fn = getattr(kernel, attr)
-                if attr != name:
-                    return fn
-
-                def counted(*a):
-                    calls.append(attr)
-                    return fn(*a)
-                return counted
-        monkeypatch.setattr(module, "_KERNEL", Counting())
-    return calls
-
-
 def scene(n: int, seed: int, cfg: SceneConfig | None = None):
     return build(random_arrays(n, seed=seed, cfg=cfg, extent=60.0), cfg)
 
@@ -153,11 +134,10 @@ def test_node_and_edge_inputs_bit_equal(seed, edge_heading):
 
 
 @pytest.mark.parametrize("n", [1, 40, 1000])
-def test_node_inputs_kernel_bit_equal(monkeypatch, n):
+def test_node_inputs_kernel_bit_equal(monkeypatch, count_kernel_calls, n):
     """The compiled node inputs (no gradient, float32 CPU) = the replaced torch ops: masked
     past points, zeros of both signs, scale multiples, tiny and huge values; a non-finite
     signed-log value hands over to the torch ops (NaN in, NaN out as before)."""
-    from lasil_pyg.scene import transforms
     from lasil_pyg.scene.gathers import PURE_SCENE_ENV
 
     monkeypatch.delenv(PURE_SCENE_ENV, raising=False)  # the kernel's variant, where built
@@ -167,12 +147,12 @@ def test_node_inputs_kernel_bit_equal(monkeypatch, n):
     d.ctx[0, :] = -0.0
     d.ctx[-1, lay.ctx_slices["destination"]] = torch.tensor([-POS_SCALE_M, 1e-30])
     d.ctx[:, lay.ctx_slices["waypoints"]][: n // 3] *= 1e6
-    calls = _count_kernel_calls(monkeypatch, transforms, "node_inputs")
+    calls = count_kernel_calls(monkeypatch, "node_inputs")
     with torch.inference_mode():
         assert bits_equal(node_inputs(d, lay), _old_node_inputs(d, lay))
         d.ctx[0, lay.ctx_slices["destination"].start] = float("nan")
         assert bits_equal(node_inputs(d, lay), _old_node_inputs(d, lay))
-    assert len(calls) == (2 if transforms._KERNEL is not None else 0)
+    assert len(calls) == (2 if scene_kernel_built() else 0)
 
 
 def test_node_inputs_gradient_equal():
@@ -193,14 +173,13 @@ def test_node_inputs_gradient_equal():
 # ------------------------------------------------------------------------- EGATConv
 @pytest.mark.parametrize("seed", [0, 1])
 @pytest.mark.parametrize("edge_dim", [2, 4, 6, None])
-def test_egatconv_inference_path_bit_equal(monkeypatch, seed, edge_dim):
+def test_egatconv_inference_path_bit_equal(monkeypatch, count_kernel_calls, seed, edge_dim):
     """The inference path (its compiled edge work for up to 4 edge features, else torch's
     ops; none without edge features) = the general fused path, bit for bit."""
-    from lasil_pyg.models import egat_conv
     from lasil_pyg.scene.gathers import PURE_SCENE_ENV
 
     monkeypatch.delenv(PURE_SCENE_ENV, raising=False)  # the kernel's variant, where built
-    kernel_calls = _count_kernel_calls(monkeypatch, egat_conv, "attention_logits")
+    kernel_calls = count_kernel_calls(monkeypatch, "attention_logits")
     d = scene(60, seed)
     g = torch.Generator().manual_seed(seed)
     conv = EGATConv(16, 8, edge_dim=edge_dim).eval()
@@ -218,7 +197,7 @@ def test_egatconv_inference_path_bit_equal(monkeypatch, seed, edge_dim):
             out, (_, alpha) = conv(x, d.edge_index, ea, return_attention_weights=True)
         assert bits_equal(out, ref.detach()) and bits_equal(alpha, ref_alpha.detach())
     assert len(calls) == 2  # the inference path did run
-    compiled = egat_conv._KERNEL is not None and (edge_dim or 0) <= 4
+    compiled = scene_kernel_built() and (edge_dim or 0) <= 4
     assert len(kernel_calls) == (2 if compiled else 0)
     if compiled:  # a non-finite logit: the kernel declines, the torch ops give NaN as before
         x[3] = float("inf")
@@ -340,15 +319,14 @@ def _plain_world_plan(net, d, noise):
 
 @pytest.mark.parametrize("cv_residual", [True, False])
 @pytest.mark.parametrize("pure", ["0", "1"])
-def test_world_plan_bit_equal(monkeypatch, cv_residual, pure):
+def test_world_plan_bit_equal(monkeypatch, count_kernel_calls, cv_residual, pure):
     """world_plan (the compiled pass, or with LASIL_PYG_PURE_SCENE=1 the torch ops) = the
     forward + sample + frame_to_world it replaced in the simulator, bit for bit: sampled and
     mean plans, agents with one or two observed points, headings with signed zeros."""
-    from lasil_pyg.models import policy as policy_module
     from lasil_pyg.scene.gathers import PURE_SCENE_ENV
 
     monkeypatch.setenv(PURE_SCENE_ENV, pure)
-    calls = _count_kernel_calls(monkeypatch, policy_module, "plan_world")
+    calls = count_kernel_calls(monkeypatch, "plan_world")
     for seed in range(3):
         torch.manual_seed(seed)
         net = GaussianPolicy(hidden=32, cv_residual=cv_residual).eval()
@@ -362,7 +340,7 @@ def test_world_plan_bit_equal(monkeypatch, cv_residual, pure):
         with torch.inference_mode():
             for z in (noise, None):
                 assert bits_equal(net.world_plan(d, z), _plain_world_plan(net, d, z))
-    assert len(calls) == (6 if pure == "0" and policy_module._KERNEL is not None else 0)
+    assert len(calls) == (6 if pure == "0" and scene_kernel_built() else 0)
 
 
 def test_world_plan_with_gradients_and_subclasses():

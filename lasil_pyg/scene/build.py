@@ -21,21 +21,9 @@ from torch_geometric.data import Batch, Data
 from lasil_pyg.constants import VEHICLE_TYPES
 from lasil_pyg.scene import graph as _graph
 from lasil_pyg.scene.frames import _headings, _plain, frame_to_world
-from lasil_pyg.scene.gathers import (  # noqa: F401  (PURE_SCENE_ENV: re-exported)
-    PURE_SCENE_ENV,
-    as_tensor,
-    light_block,
-    period_tensors,
-    scene_kernel_off,
-    waypoint_stride,
-)
+from lasil_pyg.scene.gathers import as_tensor, light_block, period_tensors, waypoint_stride
+from lasil_pyg.scene.kernel import PURE_SCENE_ENV, scene_kernel  # noqa: F401 (re-exported)
 from lasil_pyg.scene.layout import LIGHT_BLOCK, FeatureLayout, SceneConfig
-
-try:  # the optional compiled frame features (setup.py builds them where it can)
-    from lasil_pyg.scene import _frame_kernel as _KERNEL
-except ImportError:  # not built (no C compiler at install time): the torch ops
-    _KERNEL = None
-
 
 
 # ------------------------------------------------------------------------- building
@@ -258,7 +246,7 @@ def frame_kernel_applies(layout: FeatureLayout, past_w: Tensor, pmask: Tensor,
     ``"0"``), every input is a CPU tensor, the points (past, future, waypoints) are float32
     or float64 of one dtype, no input needs gradients, and the layout's context is the
     standard one (type one-hot of every vehicle type, waypoints, light block, destination)."""
-    if _KERNEL is None or scene_kernel_off():
+    if scene_kernel() is None:
         return False
     points = [past_w, wp_w] + ([] if fut_w is None else [fut_w])
     tensors = points + [pmask, fmask, wp_width, dest_w, light, vt]
@@ -286,13 +274,14 @@ def _build_compiled(past_w: Tensor, pmask: Tensor, fut_w: Tensor | None, fmask: 
     """:func:`build_scene` from its checked inputs with the compiled frame features (same
     values bit for bit: tested against the torch ops), or None when an input is not finite
     (nothing drawn from ``generator`` then; the torch ops raise the error naming it)."""
+    kernel = scene_kernel()  # not None: frame_kernel_applies
     f64 = torch.float64
     n = past_w.shape[0]
     P, F = cfg.n_past, cfg.n_future
     arrays = [_numpy(past_w), None if past_all else _numpy(pmask), _numpy(fut_w),
               None if fut_w is None or fut_all else _numpy(fmask), _numpy(wp_w),
               _numpy(wp_width), _numpy(dest_w), _numpy(light)]
-    if not _KERNEL.finite(*arrays):
+    if not kernel.finite(*arrays):
         return None
     origin = _noisy(past_w[:, -1].to(f64), cfg.origin_noise_std, generator)
 
@@ -309,9 +298,9 @@ def _build_compiled(past_w: Tensor, pmask: Tensor, fut_w: Tensor | None, fmask: 
     fut = torch.empty(n, F, 2, dtype=f32)
     ctx = torch.empty(n, cfg.layout.ctx_dim, dtype=f32)
     fut_mode = 0 if fut_w is None else (1 if fut_all else 2)
-    _KERNEL.frames(*arrays, _numpy(vt), origin.contiguous().numpy(),
-                   heading.contiguous().numpy(), past.numpy(), fut.numpy(), ctx.numpy(),
-                   len(VEHICLE_TYPES), not past_all, fut_mode)
+    kernel.frames(*arrays, _numpy(vt), origin.contiguous().numpy(),
+                  heading.contiguous().numpy(), past.numpy(), fut.numpy(), ctx.numpy(),
+                  len(VEHICLE_TYPES), not past_all, fut_mode)
     edge_attr = _graph.edge_features(origin, heading, edge_index, cfg.layout.edge_heading,
                                      dtype=f32)
     return Data(past=past, past_mask=pmask, ctx=ctx, future=fut, future_mask=fmask,

@@ -8,10 +8,11 @@ policy is trained on and what it sees in simulation are the same computation, no
 implementations kept equal by tests.
 
 Pure tensor code on any device, no per-vehicle Python loop, importing nothing of the package
-but :mod:`lasil_pyg.constants` (and the optional compiled ``lasil_pyg.scene._frame_kernel``,
-which :meth:`RouteArrays.advance` uses on the CPU: bit-identical, ``LASIL_PYG_PURE_SCENE=1``
-forces the torch ops): a period is read through its attributes (a
-:class:`~lasil_pyg.data.cache.PeriodData` or anything with the same fields).
+but :mod:`lasil_pyg.constants` and :mod:`lasil_pyg.scene.kernel` (the optional compiled
+kernel, which :meth:`RouteArrays.advance` and the route gathers use on the CPU:
+bit-identical, ``LASIL_PYG_PURE_SCENE=1`` forces the torch ops): a period is read through
+its attributes (a :class:`~lasil_pyg.data.cache.PeriodData` or anything with the same
+fields).
 
 Route arrays (:class:`RouteArrays`) are ragged: row ``r``'s polyline is
 ``xy[start[r] : start[r] + length[r]]``, points ``route_ds`` metres apart; a route index
@@ -21,7 +22,6 @@ Route arrays (:class:`RouteArrays`) are ragged: row ``r``'s polyline is
 from __future__ import annotations
 
 import math
-import os
 import warnings
 from dataclasses import dataclass
 
@@ -31,22 +31,8 @@ from torch import Tensor
 
 from lasil_pyg.constants import LIGHT_CODES, LIGHT_GREEN, LIGHT_NONE, LIGHT_RED
 
-PURE_SCENE_ENV = "LASIL_PYG_PURE_SCENE"
-"""Set to ``1`` to make :func:`~lasil_pyg.scene.build.build_scene` and
-:meth:`RouteArrays.advance` use their torch ops, not the compiled kernel."""
-
-
-
-def scene_kernel_off() -> bool:
-    """Whether :data:`PURE_SCENE_ENV` switches the compiled scene kernel off (set to
-    anything but ``""`` or ``"0"``)."""
-    return os.environ.get(PURE_SCENE_ENV, "") not in ("", "0")
-
-
-try:  # the optional compiled route-progress rule (setup.py builds it where it can)
-    from lasil_pyg.scene import _frame_kernel as _KERNEL
-except ImportError:  # not built: the torch ops
-    _KERNEL = None
+# re-exported: callers and tests import the switch from here too
+from lasil_pyg.scene.kernel import PURE_SCENE_ENV, scene_kernel, scene_kernel_off  # noqa: F401
 
 _NORM_FUSED: list = []  # [fused_norm] once probed: which 2-vector norm torch computes
 
@@ -57,14 +43,15 @@ def norm2_rounding() -> bool | None:
     it as ``sqrt(fma(y, y, x * x))``, the scalar ones as ``sqrt(x * x + y * y)``), probed
     once; None when the kernel is not built or not exactly one of the two agrees (callers
     then use the torch ops)."""
-    if _KERNEL is None:
+    kernel = scene_kernel()
+    if kernel is None:
         return None
     if not _NORM_FUSED:
-        _NORM_FUSED.append(_probe_norm2())
+        _NORM_FUSED.append(_probe_norm2(kernel))
     return _NORM_FUSED[0]
 
 
-def _probe_norm2() -> bool | None:
+def _probe_norm2(kernel) -> bool | None:
     """The ``fused_norm`` flag whose norms equal torch's on a fixed probe (2-vectors of all
     magnitudes, batch sizes that exercise vector bodies and scalar tails), or None unless
     exactly one does."""
@@ -77,7 +64,7 @@ def _probe_norm2() -> bool | None:
                 xy = torch.randn(n, 2, generator=g) * torch.logspace(-3, 3, n).unsqueeze(1)
                 want = xy.norm(dim=1)
                 got = torch.empty(n)
-                _KERNEL.norm2(xy.numpy(), got.numpy(), fused)
+                kernel.norm2(xy.numpy(), got.numpy(), fused)
                 ok = ok and torch.equal(got.view(torch.int32), want.view(torch.int32))
             if ok:
                 agree.append(fused)
@@ -257,8 +244,9 @@ class RouteArrays:
         ``index_select`` on flat indices: much cheaper than 2-D advanced indexing on CPU;
         on the CPU the compiled kernel gathers them (the same bits).
         """
-        if self._gather_compiled(rows, prog, k):
-            return self._gather(rows, prog, k, with_edge=False)[:2]
+        kernel = self._gather_kernel(rows, prog, k)
+        if kernel is not None:
+            return self._gather(kernel, rows, prog, k, with_edge=False)[:2]
         flat = self.index(rows, prog, k)
         return self._xy_at(flat), self.width.index_select(0, flat.view(-1)).view(flat.shape)
 
@@ -283,8 +271,9 @@ class RouteArrays:
         Returns ``xy [N, n, 2]``, ``width [N, n]`` and ``edge [N]`` (the edge at ``prog``).
         """
         k = torch.arange(int(stride), (n + 1) * int(stride), int(stride), device=prog.device)
-        if self._gather_compiled(rows, prog, k):
-            return self._gather(rows, prog, k, with_edge=True)
+        kernel = self._gather_kernel(rows, prog, k)
+        if kernel is not None:
+            return self._gather(kernel, rows, prog, k, with_edge=True)
         first, last = self._bounds(rows)
         flat = self._flat(first, last, prog, k)
         here = torch.minimum(first + prog, last)
@@ -305,9 +294,10 @@ class RouteArrays:
         On the CPU without gradients (float32 points and positions, int64 indices) the
         compiled kernel computes it, bit-identical (``tests/test_frame_kernel.py``).
         """
-        if self._advance_compiled(rows, prog, pos, moved):
+        kernel = self._advance_kernel(rows, prog, pos, moved)
+        if kernel is not None:
             out = torch.empty(prog.shape[0], dtype=torch.long)
-            _KERNEL.advance(self.xy.numpy(), self.start.numpy(), self.length.numpy(),
+            kernel.advance(self.xy.numpy(), self.start.numpy(), self.length.numpy(),
                             rows.contiguous().numpy(), prog.contiguous().numpy(),
                             pos.contiguous().numpy(), moved.contiguous().numpy(),
                             float(route_ds), int(window), out.numpy())
@@ -325,42 +315,48 @@ class RouteArrays:
         # min(dim).indices = argmin's first least index (NaN as least), much cheaper on CPU
         return cand.gather(1, d.min(dim=1, keepdim=True).indices).squeeze(1).sub_(first)
 
-    def _gather_compiled(self, rows: Tensor, prog: Tensor, k: Tensor) -> bool:
-        """Whether :meth:`points` / :meth:`waypoints` gather in the compiled kernel: built,
-        not switched off, CPU tensors, float32 points and widths, int64 indices and edges."""
-        if _KERNEL is None or scene_kernel_off():
-            return False
+    def _gather_kernel(self, rows: Tensor, prog: Tensor, k: Tensor):
+        """The compiled kernel where :meth:`points` / :meth:`waypoints` gather in it (built,
+        not switched off, CPU tensors, float32 points and widths, int64 indices and edges),
+        else None."""
+        kernel = scene_kernel()
+        if kernel is None:
+            return None
         ts = (self.xy, self.width, self.edge, self.start, self.length, rows, prog, k)
-        return (all(t.device.type == "cpu" for t in ts)
-                and self.xy.dtype == self.width.dtype == torch.float32
-                and all(t.dtype == torch.long for t in ts[2:])
-                and all(t.is_contiguous() for t in ts[:5]))
+        ok = (all(t.device.type == "cpu" for t in ts)
+              and self.xy.dtype == self.width.dtype == torch.float32
+              and all(t.dtype == torch.long for t in ts[2:])
+              and all(t.is_contiguous() for t in ts[:5]))
+        return kernel if ok else None
 
-    def _gather(self, rows: Tensor, prog: Tensor, k: Tensor, with_edge: bool
+    def _gather(self, kernel, rows: Tensor, prog: Tensor, k: Tensor, with_edge: bool
                 ) -> tuple[Tensor, Tensor, Tensor | None]:
         """The compiled gather of :meth:`points` (+ the edge at ``prog``, :meth:`waypoints`)."""
         n, K = rows.shape[0], k.shape[0]
         xy = torch.empty(n, K, 2)
         width = torch.empty(n, K)
         edge = torch.empty(n, dtype=torch.long) if with_edge else None
-        _KERNEL.route_points(self.xy.numpy(), self.width.numpy(), self.edge.numpy(),
+        kernel.route_points(self.xy.numpy(), self.width.numpy(), self.edge.numpy(),
                              self.start.numpy(), self.length.numpy(), rows.contiguous().numpy(),
                              prog.contiguous().numpy(), k.contiguous().numpy(), xy.numpy(),
                              width.numpy(), None if edge is None else edge.numpy())
         return xy, width, edge
 
-    def _advance_compiled(self, rows: Tensor, prog: Tensor, pos: Tensor, moved: Tensor) -> bool:
-        """Whether :meth:`advance` runs in the compiled kernel (see there)."""
-        if _KERNEL is None or scene_kernel_off():
-            return False
+    def _advance_kernel(self, rows: Tensor, prog: Tensor, pos: Tensor, moved: Tensor):
+        """The compiled kernel where :meth:`advance` runs in it (see there), else None."""
+        kernel = scene_kernel()
+        if kernel is None:
+            return None
         ts = (self.xy, self.start, self.length, rows, prog, pos, moved)
         if any(t.device.type != "cpu" for t in ts) or not (
                 self.xy.dtype == pos.dtype == moved.dtype == torch.float32
                 and self.start.dtype == self.length.dtype == rows.dtype == prog.dtype
                 == torch.long and self.xy.is_contiguous() and self.start.is_contiguous()
                 and self.length.is_contiguous()):
-            return False
-        return not (torch.is_grad_enabled() and (pos.requires_grad or moved.requires_grad))
+            return None
+        if torch.is_grad_enabled() and (pos.requires_grad or moved.requires_grad):
+            return None
+        return kernel
 
     def follow(self, pos: Tensor, point_row: Tensor, first: Tensor, prog0: Tensor,
                route_ds: float, window: int) -> Tensor:

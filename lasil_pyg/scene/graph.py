@@ -22,22 +22,12 @@ import torch
 from torch import Tensor
 
 from lasil_pyg.scene.frames import _plain, _rot, world_to_frame
+from lasil_pyg.scene.kernel import scene_kernel
 
 try:  # optional GPU neighbour search
     import torch_cluster  # type: ignore[import-not-found]
 except ImportError:  # pragma: no cover - depends on the environment
     torch_cluster = None
-
-try:  # the optional compiled grid search and edge features (setup.py builds them)
-    from lasil_pyg.scene import _frame_kernel as _KERNEL
-except ImportError:  # not built: the KD-tree and the torch ops
-    _KERNEL = None
-
-
-def _kernel_on() -> bool:
-    from lasil_pyg.scene.gathers import scene_kernel_off
-
-    return _KERNEL is not None and not scene_kernel_off()
 
 
 # ------------------------------------------------------------------ neighbour search
@@ -137,8 +127,10 @@ def neighbour_graph(origin: Tensor, radius: float = 20.0, max_neighbors: int = 6
     device = origin.device
     n = origin.shape[0]
     k = int(max_neighbors) + 1  # + the agent itself
-    if torch_cluster is None and _kernel_on():
-        edges = _grid_edges(origin, batch, float(radius), int(max_neighbors), self_loop)
+    kernel = scene_kernel()
+    if torch_cluster is None and kernel is not None:
+        edges = _grid_edges(kernel, origin, batch, float(radius), int(max_neighbors),
+                            self_loop)
         if edges is not None:
             return edges.to(device)
     if torch_cluster is None:
@@ -159,8 +151,8 @@ def neighbour_graph(origin: Tensor, radius: float = 20.0, max_neighbors: int = 6
     return torch.stack([src, dst]).long()
 
 
-def _grid_edges(origin: Tensor, batch: Tensor | None, radius: float, max_neighbors: int,
-                self_loop: bool) -> Tensor | None:
+def _grid_edges(kernel, origin: Tensor, batch: Tensor | None, radius: float,
+                max_neighbors: int, self_loop: bool) -> Tensor | None:
     """[2, E] int64 CPU edges of the compiled grid search (the rule's edges, see the
     kernel's header), or None when it declines (a position not finite, a negative radius):
     the KD-tree then runs."""
@@ -171,8 +163,8 @@ def _grid_edges(origin: Tensor, batch: Tensor | None, radius: float, max_neighbo
         return None
     cap = n * (max_neighbors + 1)
     buf = torch.empty(2, cap, dtype=torch.int64)
-    e = _KERNEL.neighbours(pos.numpy(), b, radius, max_neighbors, self_loop, buf[0].numpy(),
-                           buf[1].numpy())
+    e = kernel.neighbours(pos.numpy(), b, radius, max_neighbors, self_loop, buf[0].numpy(),
+                          buf[1].numpy())
     return None if e is None else buf[:, :e].clone()
 
 
@@ -195,12 +187,13 @@ def edge_features(origin: Tensor, heading: Tensor, edge_index: Tensor, with_head
             cs, ss = _rot(heading[src])
             rel = torch.cat([rel, torch.stack([cd * cs + sd * ss, cd * ss - sd * cs], -1)], -1)
         return rel if dtype is None else rel.to(dtype)
-    if (_kernel_on() and origin.device.type == "cpu" and heading.device.type == "cpu"
+    kernel = scene_kernel()
+    if (kernel is not None and origin.device.type == "cpu" and heading.device.type == "cpu"
             and origin.dtype == heading.dtype == torch.float64 and dtype == torch.float32
             and src.dtype == dst.dtype == torch.int64):
         out = torch.empty(src.shape[0], 4 if with_heading else 2, dtype=dtype)
-        _KERNEL.edge_attr(origin.contiguous().numpy(), heading.contiguous().numpy(),
-                          src.contiguous().numpy(), dst.contiguous().numpy(), out.numpy())
+        kernel.edge_attr(origin.contiguous().numpy(), heading.contiguous().numpy(),
+                         src.contiguous().numpy(), dst.contiguous().numpy(), out.numpy())
         return out
     table = torch.cat([origin, heading], dim=1)  # [N, 4]
     a, b = table.index_select(0, src).T, table.index_select(0, dst).T  # [4, E] source, target

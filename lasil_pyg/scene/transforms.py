@@ -13,12 +13,8 @@ from __future__ import annotations
 from torch import Tensor
 from torch_geometric.transforms import BaseTransform
 
+from lasil_pyg.scene.kernel import scene_kernel
 from lasil_pyg.scene.layout import FeatureLayout
-
-try:  # the optional compiled inputs (setup.py builds them where it can)
-    from lasil_pyg.scene import _frame_kernel as _KERNEL
-except ImportError:  # not built: the torch ops
-    _KERNEL = None
 
 
 def node_inputs(data, layout: FeatureLayout | None = None, past: Tensor | None = None,
@@ -31,8 +27,9 @@ def node_inputs(data, layout: FeatureLayout | None = None, past: Tensor | None =
     past = data.past if past is None else past
     past_mask = data.past_mask if past_mask is None else past_mask
     ctx = data.ctx
-    if _inputs_kernel_applies(past, past_mask, ctx):
-        out = _node_inputs_compiled(lay, past, past_mask, ctx)
+    kernel = _inputs_kernel(past, past_mask, ctx)
+    if kernel is not None:
+        out = _node_inputs_compiled(kernel, lay, past, past_mask, ctx)
         if out is not None:
             return out
     # one concatenation of the three blocks (not past || ctx of a past already concatenated)
@@ -40,22 +37,22 @@ def node_inputs(data, layout: FeatureLayout | None = None, past: Tensor | None =
     return torch.cat([xy, mask, lay.normalise_ctx(ctx)], dim=1)
 
 
-def _inputs_kernel_applies(past: Tensor, past_mask: Tensor, ctx: Tensor) -> bool:
-    """Whether :func:`node_inputs` may use the compiled pass: built, not switched off
-    (``LASIL_PYG_PURE_SCENE``), no gradient recorded, float32 CPU tensors of the right
-    ranks (shapes are checked by the kernel)."""
+def _inputs_kernel(past: Tensor, past_mask: Tensor, ctx: Tensor):
+    """The compiled kernel where :func:`node_inputs` may use it (built, not switched off
+    by ``LASIL_PYG_PURE_SCENE``, no gradient recorded, float32 CPU tensors of the right
+    ranks; shapes are checked by the kernel), else None."""
     import torch
 
-    from lasil_pyg.scene.gathers import scene_kernel_off
+    kernel = scene_kernel()
+    if kernel is None or torch.is_grad_enabled():
+        return None
+    ok = (past.dtype == ctx.dtype == torch.float32 and past_mask.dtype == torch.bool
+          and past.device.type == ctx.device.type == past_mask.device.type == "cpu"
+          and past.dim() == 3 and ctx.dim() == 2)
+    return kernel if ok else None
 
-    if _KERNEL is None or scene_kernel_off() or torch.is_grad_enabled():
-        return False
-    return (past.dtype == ctx.dtype == torch.float32 and past_mask.dtype == torch.bool
-            and past.device.type == ctx.device.type == past_mask.device.type == "cpu"
-            and past.dim() == 3 and ctx.dim() == 2)
 
-
-def _node_inputs_compiled(lay: FeatureLayout, past: Tensor, past_mask: Tensor,
+def _node_inputs_compiled(kernel, lay: FeatureLayout, past: Tensor, past_mask: Tensor,
                           ctx: Tensor) -> Tensor | None:
     """:func:`node_inputs` in three calls (the compiled blocks, torch's ``log1p`` on the
     signed-log columns, their signs), the same values bit for bit
@@ -73,12 +70,12 @@ def _node_inputs_compiled(lay: FeatureLayout, past: Tensor, past_mask: Tensor,
     out = torch.empty(n, 3 * P + lay.ctx_dim, dtype=ctx.dtype)
     logs = torch.empty(n, log_cols.shape[0], dtype=ctx.dtype)
     ctx_np = ctx.contiguous().numpy()
-    if not _KERNEL.node_inputs(past.contiguous().numpy(), past_mask.contiguous().numpy(),
-                               ctx_np, div.numpy(), log_cols.numpy(), POS_SCALE_M,
-                               out.numpy(), logs.numpy()):
+    if not kernel.node_inputs(past.contiguous().numpy(), past_mask.contiguous().numpy(),
+                              ctx_np, div.numpy(), log_cols.numpy(), POS_SCALE_M,
+                              out.numpy(), logs.numpy()):
         return None
     torch.log1p(logs, out=logs)
-    _KERNEL.signed_logs(ctx_np, log_cols.numpy(), logs.numpy(), out.numpy(), 3 * P)
+    kernel.signed_logs(ctx_np, log_cols.numpy(), logs.numpy(), out.numpy(), 3 * P)
     return out
 
 

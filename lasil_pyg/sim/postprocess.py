@@ -33,12 +33,8 @@ import threading
 import torch
 from torch import Tensor
 
+from lasil_pyg.scene.kernel import scene_kernel
 from lasil_pyg.sim_config import PROJECTIONS  # noqa: F401  (re-exported)
-
-try:  # the optional compiled LQR input (setup.py builds it where it can)
-    from lasil_pyg.scene import _frame_kernel as _SCENE_KERNEL
-except ImportError:  # not built: the torch ops
-    _SCENE_KERNEL = None
 
 try:  # the optional compiled projection (setup.py builds it where it can)
     from lasil_pyg.sim import _corridor_kernel as _KERNEL
@@ -256,9 +252,9 @@ def _lqr_columns_kernel(plan: Tensor, current: Tensor, previous: Tensor,
     the torch ops are differentiable), an input not a float32 (``has_previous``
     bool) CPU tensor of ``[N, 2]`` / ``[N, F, 2]`` / ``[N]``, or the norm's rounding unknown
     (:func:`~lasil_pyg.scene.gathers.norm2_rounding`)."""
-    from lasil_pyg.scene.gathers import norm2_rounding, scene_kernel_off
+    from lasil_pyg.scene.gathers import norm2_rounding
 
-    if _SCENE_KERNEL is None or scene_kernel_off():
+    if scene_kernel() is None:
         return None
     ts = [plan, current, previous, *([] if speed is None else [speed])]
     if torch.is_grad_enabled() and any(t.requires_grad for t in ts):
@@ -327,12 +323,12 @@ class PlanPostprocessor:
         if fused is not None:  # v0 and the stacked columns in one compiled pass (bit-equal)
             n, k = plan.shape[0], plan.shape[1]
             cols = torch.empty(k + 2, 2 * n, dtype=plan.dtype)
-            _SCENE_KERNEL.lqr_columns(current.contiguous().numpy(),
-                                      previous.contiguous().numpy(),
-                                      has_previous.contiguous().numpy(),
-                                      plan.contiguous().numpy(),
-                                      None if speed is None else speed.contiguous().numpy(),
-                                      self.dt, fused, cols.numpy())
+            scene_kernel().lqr_columns(current.contiguous().numpy(),
+                                       previous.contiguous().numpy(),
+                                       has_previous.contiguous().numpy(),
+                                       plan.contiguous().numpy(),
+                                       None if speed is None else speed.contiguous().numpy(),
+                                       self.dt, fused, cols.numpy())
             return lqr.from_columns(cols)
         v0 = initial_velocity(current, previous, has_previous, plan[:, 0], speed, self.dt)
         return lqr(current, v0, plan)

@@ -60,15 +60,11 @@ from lasil_pyg.scene.gathers import (
     period_tensors,
     waypoint_stride,
 )
+from lasil_pyg.scene.kernel import scene_kernel
 from lasil_pyg.scene.layout import SceneConfig
 from lasil_pyg.sim.policies import Observation, Policy
 from lasil_pyg.sim.postprocess import PlanPostprocessor
 from lasil_pyg.sim_config import SimConfig
-
-try:  # the optional compiled move bookkeeping (setup.py builds it where it can)
-    from lasil_pyg.scene import _frame_kernel as _SCENE_KERNEL
-except ImportError:  # not built: the torch ops
-    _SCENE_KERNEL = None
 
 LIGHT_TABLE_BUDGET_MB = 64.0
 """Upper bound on a run's precomputed light states (:meth:`Simulator._light_table`); a
@@ -761,8 +757,9 @@ class Simulator:
         return self._arrived(k, s, idx, entering, exited, n_enter)
 
     def _arrive_kernel(self) -> bool | None:
-        """The compiled arrival's ``fused_norm`` flag for this run, or None (the torch ops)."""
-        return self._arrive_norm
+        """The compiled arrival's ``fused_norm`` flag for this run, or None (the torch ops;
+        also when ``LASIL_PYG_PURE_SCENE`` was set after the reset)."""
+        return None if scene_kernel() is None else self._arrive_norm
 
     def _arrive_compiled_applies(self) -> bool | None:
         """The arrival's flag, decided at reset: the move bookkeeping's (the shared state's
@@ -788,7 +785,7 @@ class Simulator:
         exited = torch.empty(v, dtype=torch.bool)
         slots = torch.empty(v, dtype=torch.long)
         start = None if self._slot_start is None else self._slot_start.numpy()
-        n_enter, n_idx = _SCENE_KERNEL.arrive(
+        n_enter, n_idx = scene_kernel().arrive(
             self.state.numpy(), self.enter_step.numpy(), start,
             k if start is not None else s, self.hist.numpy(), self.dest.numpy(),
             self._pos_out[k].numpy(), self._act_out[k].numpy(), self._removal_step.numpy(),
@@ -965,16 +962,16 @@ class Simulator:
         if n_bad:
             self._count("nan_guard", idx[bad])
         self._count("agent_steps", idx)
-        fused = self._move_norm  # idx is int64, new and cur float32 here, as the state
+        # idx is int64, new and cur float32 here, as the state
+        kernel = scene_kernel()
+        fused = None if kernel is None else self._move_norm
         if fused is not None:  # the same bookkeeping, compiled (bit-identical, tested)
             moved = torch.empty(idx.shape[0])
             is_stuck = torch.empty(idx.shape[0], dtype=torch.bool)
-            _SCENE_KERNEL.bookkeep(idx.numpy(), new.contiguous().numpy(),
-                                   cur.contiguous().numpy(), self.hist.numpy(),
-                                   self.hist_mask.numpy(), self.still_s.numpy(),
-                                   self._stuck_any.numpy(), moved.numpy(), is_stuck.numpy(), dt,
-                                   float(cfg.stuck_speed), float(cfg.stuck_after_s) - 1e-6,
-                                   fused)
+            kernel.bookkeep(idx.numpy(), new.contiguous().numpy(), cur.contiguous().numpy(),
+                            self.hist.numpy(), self.hist_mask.numpy(), self.still_s.numpy(),
+                            self._stuck_any.numpy(), moved.numpy(), is_stuck.numpy(), dt,
+                            float(cfg.stuck_speed), float(cfg.stuck_after_s) - 1e-6, fused)
             row, prog = self._update_progress(idx, new, moved)
         else:
             # move: shift the history, append the new position (idx is unique and ascending:
@@ -1019,9 +1016,9 @@ def bookkeeping_kernel(sim: Simulator) -> bool | None:
     vectorised kernels round it as ``sqrt(fma(y, y, x * x))``, the scalar ones as
     ``sqrt(x * x + y * y)``). The step's positions are float32 and its slots int64 by
     construction (the plan is cast, the history is the state)."""
-    from lasil_pyg.scene.gathers import norm2_rounding, scene_kernel_off
+    from lasil_pyg.scene.gathers import norm2_rounding
 
-    if _SCENE_KERNEL is None or scene_kernel_off():
+    if scene_kernel() is None:
         return None
     state = (sim.hist, sim.hist_mask, sim.still_s, sim._stuck_any)
     if not (sim.hist.device.type == "cpu"

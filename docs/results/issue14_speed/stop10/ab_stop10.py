@@ -1,6 +1,10 @@
 """Tenth stop A/B: the simulator step at 1,000 Athens vehicles with each of this stop's compiled
 pieces on, alternated in one process with all of them off (their torch ops, the KD-tree).
 
+Runs against the code of its stop, whose modules each held a handle on the compiled module;
+the eleventh stop replaced them by one accessor (``lasil_pyg.scene.kernel``): re-run it at
+``git checkout 9c74ee6``.
+
 Pieces (each a module's handle on ``lasil_pyg.scene._frame_kernel``, set to None for "off"):
 ``grid`` (neighbour search + edge features, scene/graph.py), ``plan`` (GaussianPolicy.
 world_plan), ``inputs`` (scene/transforms.node_inputs), ``attention`` (EGATConv's inference

@@ -1,6 +1,10 @@
 """The ninth stop's A/B runs, each alternated in one process on the demo's learned long-term
 rollouts (one seed, the test periods as episodes of one simulator state).
 
+Runs against the code of its stop, whose modules each held a handle on the compiled module;
+the eleventh stop replaced them by one accessor (``lasil_pyg.scene.kernel``): re-run it at
+``git checkout 78df679``.
+
 ``lights``: ``LIGHT_TABLE_BUDGET_MB = 0`` (the per-step ``light_state`` call) against the
 default budget (the run's light table): wall time in ``Simulator._light_of`` per step and
 the table's build time (``ab_lights.log``).
