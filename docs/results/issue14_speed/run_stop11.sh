@@ -1,0 +1,24 @@
+# Eleventh stop (issue 14): EGATConv's training matmul shapes, the one kernel accessor; the
+# measurements repeated at the final code on this 2-core machine. REPO = the checkout (with
+# .venv), BENCH = a scratch folder holding the demo (`lasil-pyg demo --out BENCH/demo
+# --no-ablations`, as in run_stop8.sh step 1).
+cd REPO
+# 1. the paper-size training step, 9c74ee6's EGATConv training path alternated with the
+#    working tree's in one run (stop11/ab_train.log)
+.venv/bin/python docs/results/issue14_speed/stop11/ab_train.py 9c74ee6 32
+# 2. training throughput and its matmul floor (training_stop11.log)
+.venv/bin/python benchmarks/bench_training.py --only paper --steps 8 --rollout off --threads 2 \
+    --count-flops
+# 3. the simulator against SUMO at 1,000 Athens vehicles, the demo's trained LASIL policy,
+#    rounds in turn (sim_athens_stop11_rounds.log)
+.venv/bin/python benchmarks/bench_sim.py --networks athens --agents 1000 --hidden 128 \
+    --plans trained --ckpt BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt --steps 10 \
+    --sumo-seconds 300 --repeats 5 --out BENCH/sim_rounds11
+# 4. evaluation speed, SUMO vs the learned policy, rounds in turn (eval_stop11.log)
+.venv/bin/python benchmarks/bench_eval.py --cache BENCH/demo/cache/town \
+    --ckpt BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt --scenes 4 --rollouts 20 \
+    --long-seconds 800 --long-seeds 3 --repeats 3 --skip-one-at-a-time --out BENCH/bench_eval_out
+# 5. no score changed (old.json: the evaluate dump at 49c7c25, see run_stop10.sh)
+.venv/bin/python docs/results/issue14_speed/dump_scores.py \
+    BENCH/demo/cache/town BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt BENCH/bench_eval_out new.json
+cmp old.json new.json
