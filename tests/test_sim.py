@@ -269,6 +269,37 @@ def test_learned_policy_wrapper_scenes_and_reproducible(toy_mod):
     assert not np.array_equal(np.nan_to_num(mean.run(20, 15).pos), np.nan_to_num(ro.pos))
 
 
+def test_neighbour_stage_clock_is_per_thread():
+    """The neighbour-stage clock counts the searches of its own thread only (the simulator's
+    stage split must not pick up, or hide from, a simulator running in another thread), and
+    an enclosing clock gets the inner one's seconds."""
+    import threading
+
+    from lasil_pyg.scene.graph import neighbour_graph, neighbour_search_clock
+
+    pos = torch.rand(3000, 2, dtype=torch.float64) * 500
+    started, done = threading.Event(), threading.Event()
+    seen = {}
+
+    def idle_clock():
+        with neighbour_search_clock() as seconds:
+            started.set()
+            done.wait(60)
+        seen["other"] = list(seconds)
+
+    t = threading.Thread(target=idle_clock)
+    t.start()
+    started.wait(60)
+    with neighbour_search_clock() as outer:
+        with neighbour_search_clock() as inner:
+            for _ in range(20):
+                neighbour_graph(pos, 20.0, 6)
+    done.set()
+    t.join()
+    assert seen["other"] == [0.0, 0.0]
+    assert inner[0] > 0 and inner[1] > 0 and outer == inner
+
+
 def test_bad_plan_shape_is_reported(toy_mod):
     period, road = toy_mod
 

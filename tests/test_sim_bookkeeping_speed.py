@@ -16,8 +16,9 @@ from test_sim import NoisyCV
 
 from lasil_pyg.data.toy import make_toy_period
 from lasil_pyg.scene import SceneConfig
+from lasil_pyg.scene.graph import neighbour_search_clock
 from lasil_pyg.sim.policies import ConstantVelocityPolicy, LearnedPolicy, Observation
-from lasil_pyg.sim.simulator import REASONS, SimConfig, SimState, Simulator, _time_neighbours
+from lasil_pyg.sim.simulator import REASONS, SimConfig, SimState, Simulator
 
 
 def _waypoints_reference(self, idx: torch.Tensor
@@ -118,7 +119,7 @@ def _move_reference(self, idx: torch.Tensor, s: int, obs: Observation,
     if plan is None:
         scene_cfg = getattr(self.policy, "scene_cfg", None)
         if scene_cfg is not None:
-            with _time_neighbours() as nb:
+            with neighbour_search_clock() as nb:
                 obs.scene(scene_cfg)
             timer.lap("scene")
             timer.move("scene", "neighbours", nb[0], nb[1])

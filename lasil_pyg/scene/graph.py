@@ -17,6 +17,11 @@ forces the KD-tree, as it forces the scene's other torch paths.
 
 from __future__ import annotations
 
+import contextlib
+import threading
+import time
+from collections.abc import Iterator
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -108,6 +113,26 @@ def _cluster_candidates(pos: Tensor, batch: Tensor | None, k: int):
     return idx, dd
 
 
+_SEARCH_CLOCK = threading.local()  # .seconds: [wall, cpu] of the innermost clock, if any
+
+
+@contextlib.contextmanager
+def neighbour_search_clock() -> Iterator[list[float]]:
+    """Yields ``[wall, cpu]``: the seconds this thread spends in :func:`neighbour_graph`
+    inside the block (the simulator's ``neighbours`` stage). Per thread, so simulators in
+    other threads neither add to it nor see it; an enclosing clock gets the same seconds."""
+    outer = getattr(_SEARCH_CLOCK, "seconds", None)
+    seconds = [0.0, 0.0]
+    _SEARCH_CLOCK.seconds = seconds
+    try:
+        yield seconds
+    finally:
+        _SEARCH_CLOCK.seconds = outer
+        if outer is not None:
+            outer[0] += seconds[0]
+            outer[1] += seconds[1]
+
+
 def neighbour_graph(origin: Tensor, radius: float = 20.0, max_neighbors: int = 6,
                     self_loop: bool = True, batch: Tensor | None = None) -> Tensor:
     """Directed k-nearest-within-radius graph over agents (see the module docstring).
@@ -123,6 +148,20 @@ def neighbour_graph(origin: Tensor, radius: float = 20.0, max_neighbors: int = 6
         edge_index [2, E] long on ``origin``'s device, row 0 = source j, row 1 = target i,
         sorted by target, then self loop, then increasing distance (ties: by source).
     """
+    seconds = getattr(_SEARCH_CLOCK, "seconds", None)
+    if seconds is None:
+        return _search(origin, radius, max_neighbors, self_loop, batch)
+    t0, c0 = time.perf_counter(), time.thread_time()
+    try:
+        return _search(origin, radius, max_neighbors, self_loop, batch)
+    finally:
+        seconds[0] += time.perf_counter() - t0
+        seconds[1] += time.thread_time() - c0
+
+
+def _search(origin: Tensor, radius: float, max_neighbors: int, self_loop: bool,
+            batch: Tensor | None) -> Tensor:
+    """:func:`neighbour_graph`'s search (see there)."""
     origin = torch.as_tensor(origin)
     device = origin.device
     n = origin.shape[0]

@@ -41,7 +41,6 @@ is how the evaluation runs its ``n_rollouts`` rollouts of a scene.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections.abc import Callable
@@ -60,6 +59,7 @@ from lasil_pyg.scene.gathers import (
     period_tensors,
     waypoint_stride,
 )
+from lasil_pyg.scene.graph import neighbour_search_clock
 from lasil_pyg.scene.kernel import scene_kernel
 from lasil_pyg.scene.layout import SceneConfig
 from lasil_pyg.sim.policies import Observation, Policy
@@ -224,34 +224,6 @@ def _split_scenes(recorded: list, n_replicas: int) -> list[list]:
         for r in torch.unique(batch).tolist():
             out[r].append(scene.subgraph(batch == r))
     return out
-
-
-@contextlib.contextmanager
-def _time_neighbours():
-    """Measure the time spent in ``lasil_pyg.scene.graph.neighbour_graph`` (the neighbour
-    search).
-
-    ``build_scene`` calls the module-level function, so a temporary timing wrapper around it
-    splits the scene stage into scene features and neighbour search without duplicating work.
-    """
-    from lasil_pyg.scene import graph as scene_mod
-
-    acc = [0.0, 0.0]  # wall, thread CPU (s)
-    orig = scene_mod.neighbour_graph
-
-    def timed(*args, **kwargs):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        try:
-            return orig(*args, **kwargs)
-        finally:
-            acc[0] += time.perf_counter() - t0
-            acc[1] += time.thread_time() - c0
-
-    scene_mod.neighbour_graph = timed
-    try:
-        yield acc
-    finally:
-        scene_mod.neighbour_graph = orig
 
 
 class _Timer:
@@ -922,7 +894,7 @@ class Simulator:
         if plan is None:
             scene_cfg = getattr(self.policy, "scene_cfg", None)
             if scene_cfg is not None:
-                with _time_neighbours() as nb:
+                with neighbour_search_clock() as nb:
                     obs.scene(scene_cfg)
                 timer.lap("scene")
                 timer.move("scene", "neighbours", nb[0], nb[1])
