@@ -172,6 +172,34 @@ def _keep_fused(optimizer: torch.optim.Optimizer) -> None:
         group["fused"], group["foreach"] = True, None
 
 
+def _cpu_has_native_bf16() -> bool:
+    """Whether oneDNN runs bfloat16 matmuls natively on this CPU (AVX512-BF16 or AMX)."""
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def warn_slow_precision(trainer) -> None:
+    """Warn when a ``bf16`` precision would run on a CPU without native bfloat16 matmuls
+    (no AVX512-BF16 / AMX: oneDNN emulates them): on this project's AVX2 machine a
+    [4260, 512] x [512, 512] product ran at 1 GFLOP/s in bfloat16 against 145 in float32,
+    so such a run is two orders of magnitude slower, not faster. A warning, not an error:
+    a correctness check in bf16 may still be wanted."""
+    precision = str(getattr(trainer, "precision", "") or "")
+    strategy = getattr(trainer, "strategy", None)
+    device = getattr(strategy, "root_device", None)
+    if not precision.startswith("bf16") or getattr(device, "type", None) != "cpu":
+        return
+    if _cpu_has_native_bf16():
+        return
+    import warnings
+
+    warnings.warn(
+        f"trainer.precision={precision!r} on a CPU without native bfloat16 matmuls "
+        f"(capability {torch.backends.cpu.get_cpu_capability()}; no AVX512-BF16 or AMX): "
+        "bfloat16 matmuls are emulated here and run ~100x slower than float32; use "
+        "precision 32-true on this machine, bf16-mixed on a GPU or a CPU that has them",
+        stacklevel=2)
+
+
 def check_scene_matches(data_cfg, model_cfg) -> None:
     """Raise ``ValueError`` when the data module's scene config (``data_cfg``; ``None``: not
     known, nothing to check) builds scenes other than the model's (``model_cfg``); the origin
@@ -321,9 +349,12 @@ class LASILModule(pl.LightningModule):
 
         Under ``lasil-pyg fit`` the link ``data.* -> model.*`` makes them equal; in Python
         the data module (its ``scene_cfg``) and this module are configured separately.
+        Also warns about a bf16 precision on a CPU without native bfloat16
+        (:func:`warn_slow_precision`).
         """
         dm = getattr(self.trainer, "datamodule", None)
         check_scene_matches(getattr(dm, "scene_cfg", None), self.expert_scene_cfg)
+        warn_slow_precision(self.trainer)
 
     # ------------------------------------------------------------------ properties
     @property

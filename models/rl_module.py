@@ -221,11 +221,13 @@ class RLModule(pl.LightningModule):
 
     def setup(self, stage: str) -> None:
         """Refuse a data module whose scenes are laid out differently from the networks'
-        (``lasil-pyg fit`` links them; in Python they are configured separately)."""
-        from lasil_pyg.models.lasil_module import check_scene_matches
+        (``lasil-pyg fit`` links them; in Python they are configured separately); warn about
+        a bf16 precision on a CPU without native bfloat16 (``warn_slow_precision``)."""
+        from lasil_pyg.models.lasil_module import check_scene_matches, warn_slow_precision
 
         dm = getattr(self.trainer, "datamodule", None)
         check_scene_matches(getattr(dm, "scene_cfg", None), self.expert_scene_cfg)
+        warn_slow_precision(self.trainer)
 
     # ----------------------------------------------------------------- networks
     def value(self, data) -> Tensor:

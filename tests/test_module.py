@@ -191,3 +191,26 @@ def test_fit_refuses_a_data_module_with_other_scene_settings(cache_dir):
                    enable_model_summary=False, enable_checkpointing=False)
     with pytest.raises(ValueError, match="n_past: data 10 vs model 8"):
         t.fit(m, datamodule=dm)
+
+
+@pytest.mark.parametrize("precision", ["bf16-mixed", "bf16-true", "32-true"])
+def test_bf16_on_a_cpu_without_native_bfloat16_warns(monkeypatch, recwarn, precision):
+    """A bf16 precision on a CPU whose bfloat16 matmuls are emulated (~100x slower than
+    float32 on an AVX2 machine) warns at setup; float32, or a CPU with native bf16, does not."""
+    from lasil_pyg.models import lasil_module
+
+    trainer = pl.Trainer(accelerator="cpu", precision=precision, logger=False,
+                         enable_checkpointing=False, enable_progress_bar=False)
+    for native in (False, True):
+        monkeypatch.setattr(lasil_module, "_cpu_has_native_bf16", lambda native=native: native)
+        recwarn.clear()
+        lasil_module.warn_slow_precision(trainer)
+        slow = [w for w in recwarn if "bfloat16 matmuls" in str(w.message)]
+        assert len(slow) == (1 if precision.startswith("bf16") and not native else 0)
+    monkeypatch.setattr(lasil_module, "_cpu_has_native_bf16", lambda: False)
+    model = LASILModule(variant="bc", hidden=16)
+    monkeypatch.setattr(LASILModule, "trainer", property(lambda self: trainer))
+    recwarn.clear()
+    model.setup("fit")  # no data module: only the precision check has anything to say
+    assert sum("bfloat16 matmuls" in str(w.message) for w in recwarn) == (
+        1 if precision.startswith("bf16") else 0)
