@@ -22,3 +22,18 @@ cd REPO
 .venv/bin/python docs/results/issue14_speed/dump_scores.py \
     BENCH/demo/cache/town BENCH/demo/runs/demo_lasil/checkpoints/last.ckpt BENCH/bench_eval_out new.json
 cmp old.json new.json
+# 6. a bfloat16 matmul on this CPU (AVX2, no native bf16) against float32, same shapes, same
+#    run (stop11/bf16_matmul.log; why LASILModule warns about bf16 precisions here)
+.venv/bin/python -c "
+import torch,time
+torch.set_num_threads(2)
+for dt in (torch.float32, torch.bfloat16, torch.float32):
+    a=torch.randn(4260,512).to(dt); b=torch.randn(512,512).to(dt)
+    for _ in range(3): a@b
+    n = 20 if dt==torch.float32 else 3
+    t=time.perf_counter()
+    for _ in range(n): a@b
+    dtm=(time.perf_counter()-t)/n
+    print(dt, f'{dtm*1e3:.2f} ms', f'{2*4260*512*512/dtm/1e9:.1f} GFLOP/s')
+print(torch.backends.cpu.get_cpu_capability(), torch.ops.mkldnn._is_mkldnn_bf16_supported())
+"
