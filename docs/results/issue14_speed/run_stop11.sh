@@ -6,7 +6,8 @@ cd REPO
 # 1. the paper-size training step, 9c74ee6's EGATConv training path alternated with the
 #    working tree's in one run (stop11/ab_train.log)
 .venv/bin/python docs/results/issue14_speed/stop11/ab_train.py 9c74ee6 32
-# 2. training throughput and its matmul floor (training_stop11.log)
+# 2. training throughput and its matmul floor (training_stop11.log; the same command at the
+#    start of the stop, 9c74ee6: training_stop11_start.log)
 .venv/bin/python benchmarks/bench_training.py --only paper --steps 8 --rollout off --threads 2 \
     --count-flops
 # 3. the simulator against SUMO at 1,000 Athens vehicles, the demo's trained LASIL policy,
