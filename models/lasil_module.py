@@ -181,8 +181,8 @@ def warn_slow_precision(trainer) -> None:
     """Warn when a ``bf16`` precision would run on a CPU without native bfloat16 matmuls
     (no AVX512-BF16 / AMX: oneDNN emulates them): on this project's AVX2 machine a
     [4260, 512] x [512, 512] product ran at 1.2 GFLOP/s in bfloat16 against 115-119 in
-    float32 in the same run, so such a run is two orders of magnitude slower, not faster. A warning, not an error:
-    a correctness check in bf16 may still be wanted."""
+    float32 in the same run, so such a run is two orders of magnitude slower, not faster.
+    A warning, not an error: a correctness check in bf16 may still be wanted."""
     precision = str(getattr(trainer, "precision", "") or "")
     strategy = getattr(trainer, "strategy", None)
     device = getattr(strategy, "root_device", None)
