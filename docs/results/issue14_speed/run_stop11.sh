@@ -38,3 +38,6 @@ for dt in (torch.float32, torch.bfloat16, torch.float32):
     print(dt, f'{dtm*1e3:.2f} ms', f'{2*4260*512*512/dtm/1e9:.1f} GFLOP/s')
 print(torch.backends.cpu.get_cpu_capability(), torch.ops.mkldnn._is_mkldnn_bf16_supported())
 "
+# 7. the raw pNEUMA reader against the plain loop (parse_stop11.log)
+.venv/bin/python benchmarks/bench_pneuma_parse.py --mb 400 --repeats 3 \
+    --sample ../shared/data/pneuma_sample/sample_long.csv
