@@ -41,3 +41,10 @@ print(torch.backends.cpu.get_cpu_capability(), torch.ops.mkldnn._is_mkldnn_bf16_
 # 7. the raw pNEUMA reader against the plain loop (parse_stop11.log)
 .venv/bin/python benchmarks/bench_pneuma_parse.py --mb 400 --repeats 3 \
     --sample ../shared/data/pneuma_sample/sample_long.csv
+# 8. prepare's CPU per track and its projection to 500k tracks (prepare_stop11.log), then the
+#    eighth stop's code (3840974, in a worktree WT with its extensions built) alternated with
+#    this stop's on the same data (stop11/ab_prepare.log)
+.venv/bin/lasil-pyg synth --preset bench --out BENCH/bench_raw --quiet
+.venv/bin/python benchmarks/bench_prepare.py BENCH/bench_raw --workers 1 --lights-from-net
+git worktree add WT 3840974 && (cd WT && ../REPO/.venv/bin/python setup.py -q build_ext --inplace)
+.venv/bin/python docs/results/issue14_speed/stop11/ab_prepare.py BENCH/bench_raw 3 3840974=WT HEAD=.
