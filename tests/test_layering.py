@@ -263,6 +263,17 @@ def test_importing_models_loads_neither_sim_nor_datamodules():
     assert out.strip() == "[]"
 
 
+def test_lasil_training_imports_no_torchrl():
+    """TorchRL (and tensordict) load only with the RL baselines: LASIL's training module,
+    data module, callbacks and simulator import neither (~1 s of start-up per command)."""
+    code = ("import sys, lasil_pyg.models.lasil_module, lasil_pyg.callbacks, "
+            "lasil_pyg.datamodules.pneuma, lasil_pyg.sim.simulator, lasil_pyg.rl; "
+            "print(sorted(m for m in ('torchrl', 'tensordict') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]"
+
+
 def test_moved_names_importable_from_their_old_places():
     from lasil_pyg.baselines import calibration
     from lasil_pyg.baselines.cli import calibrate_cache

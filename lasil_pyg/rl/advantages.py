@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor
-from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 
 def agent_gae(reward: Tensor, value: Tensor, next_value: Tensor, acted: Tensor,
@@ -37,6 +36,10 @@ def agent_gae(reward: Tensor, value: Tensor, next_value: Tensor, acted: Tensor,
     Returns:
         advantage [V, T] and value target (``advantage + value``) [V, T]; 0 on padding.
     """
+    # imported here: only the RL baselines need TorchRL, and importing it costs ~1 s that
+    # every LASIL command (which imports the callbacks package) would otherwise pay
+    from torchrl.objectives.value.functional import generalized_advantage_estimate
+
     acted = acted.bool()
     if reward.shape != value.shape or reward.shape != acted.shape or reward.dim() != 2:
         raise ValueError(f"agent_gae: reward {tuple(reward.shape)}, value "
