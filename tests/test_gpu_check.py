@@ -56,3 +56,15 @@ def test_quick_cpu_mode_end_to_end(tmp_path, capsys):
     assert out["train"]["steps"] >= 1 and out["train"]["s_per_step"] > 0
     assert out["fit"]["finite"] and math.isfinite(out["fit"]["last_loss"])
     assert (tmp_path / "g.json").exists()
+
+
+def test_device_launcher_parses_and_refuses_an_unknown_step():
+    """benchmarks/gpu_check_device.sh (fetch here, run on the lent machine) is valid bash and
+    answers a missing or unknown step with its usage and exit status 2."""
+    import subprocess
+
+    script = ROOT / "benchmarks" / "gpu_check_device.sh"
+    subprocess.run(["bash", "-n", str(script)], check=True)
+    for args in ([], ["install"]):
+        proc = subprocess.run(["bash", str(script), *args], capture_output=True, text=True)
+        assert proc.returncode == 2 and "usage" in proc.stderr
