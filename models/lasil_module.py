@@ -44,6 +44,7 @@ learning rate (Adam's update is per parameter).
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
@@ -190,8 +191,6 @@ def warn_slow_precision(trainer) -> None:
         return
     if _cpu_has_native_bf16():
         return
-    import warnings
-
     warnings.warn(
         f"trainer.precision={precision!r} on a CPU without native bfloat16 matmuls "
         f"(capability {torch.backends.cpu.get_cpu_capability()}; no AVX512-BF16 or AMX): "

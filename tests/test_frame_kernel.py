@@ -415,7 +415,7 @@ def test_compiled_bookkeeping_rollouts_are_the_torch_rollouts(monkeypatch, count
 
 @needs_kernel
 def test_norm_probe_picks_the_rounding_torch_uses():
-    fused = gathers._probe_norm2(K)
+    fused = scene_kernel_module._probe_norm2(K)
     assert fused is not None and gathers.norm2_rounding() == fused
     xy = torch.randn(333, 2) * 50
     out = torch.empty(333)

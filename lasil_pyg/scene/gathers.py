@@ -32,44 +32,12 @@ from torch import Tensor
 from lasil_pyg.constants import LIGHT_CODES, LIGHT_GREEN, LIGHT_NONE, LIGHT_RED
 
 # re-exported: callers and tests import the switch from here too
-from lasil_pyg.scene.kernel import PURE_SCENE_ENV, scene_kernel, scene_kernel_off  # noqa: F401
-
-_NORM_FUSED: list = []  # [fused_norm] once probed: which 2-vector norm torch computes
-
-
-def norm2_rounding() -> bool | None:
-    """The compiled kernel's ``fused_norm`` flag whose 2-vector norms equal torch's
-    ``xy.norm(dim=1)`` of float32 ``[N, 2]`` in this process (ATen's vectorised kernels round
-    it as ``sqrt(fma(y, y, x * x))``, the scalar ones as ``sqrt(x * x + y * y)``), probed
-    once; None when the kernel is not built or not exactly one of the two agrees (callers
-    then use the torch ops)."""
-    kernel = scene_kernel()
-    if kernel is None:
-        return None
-    if not _NORM_FUSED:
-        _NORM_FUSED.append(_probe_norm2(kernel))
-    return _NORM_FUSED[0]
-
-
-def _probe_norm2(kernel) -> bool | None:
-    """The ``fused_norm`` flag whose norms equal torch's on a fixed probe (2-vectors of all
-    magnitudes, batch sizes that exercise vector bodies and scalar tails), or None unless
-    exactly one does."""
-    g = torch.Generator().manual_seed(0)
-    with torch.inference_mode(False), torch.no_grad():
-        agree = []
-        for fused in (True, False):
-            ok = True
-            for n in (1, 3, 7, 8, 17, 64, 257, 1000):
-                xy = torch.randn(n, 2, generator=g) * torch.logspace(-3, 3, n).unsqueeze(1)
-                want = xy.norm(dim=1)
-                got = torch.empty(n)
-                kernel.norm2(xy.numpy(), got.numpy(), fused)
-                ok = ok and torch.equal(got.view(torch.int32), want.view(torch.int32))
-            if ok:
-                agree.append(fused)
-    return agree[0] if len(agree) == 1 else None
-
+from lasil_pyg.scene.kernel import (  # noqa: F401
+    PURE_SCENE_ENV,
+    norm2_rounding,
+    scene_kernel,
+    scene_kernel_off,
+)
 
 __all__ = ["LightArrays", "PeriodTensors", "RouteArrays", "as_tensor", "light_block",
            "light_state", "period_tensors", "waypoint_stride"]
@@ -298,9 +266,9 @@ class RouteArrays:
         if kernel is not None:
             out = torch.empty(prog.shape[0], dtype=torch.long)
             kernel.advance(self.xy.numpy(), self.start.numpy(), self.length.numpy(),
-                            rows.contiguous().numpy(), prog.contiguous().numpy(),
-                            pos.contiguous().numpy(), moved.contiguous().numpy(),
-                            float(route_ds), int(window), out.numpy())
+                           rows.contiguous().numpy(), prog.contiguous().numpy(),
+                           pos.contiguous().numpy(), moved.contiguous().numpy(),
+                           float(route_ds), int(window), out.numpy())
             return out
         first, last = self._bounds(rows)
         k = torch.arange(0, int(window) + 1, device=prog.device)
@@ -337,9 +305,9 @@ class RouteArrays:
         width = torch.empty(n, K)
         edge = torch.empty(n, dtype=torch.long) if with_edge else None
         kernel.route_points(self.xy.numpy(), self.width.numpy(), self.edge.numpy(),
-                             self.start.numpy(), self.length.numpy(), rows.contiguous().numpy(),
-                             prog.contiguous().numpy(), k.contiguous().numpy(), xy.numpy(),
-                             width.numpy(), None if edge is None else edge.numpy())
+                            self.start.numpy(), self.length.numpy(), rows.contiguous().numpy(),
+                            prog.contiguous().numpy(), k.contiguous().numpy(), xy.numpy(),
+                            width.numpy(), None if edge is None else edge.numpy())
         return xy, width, edge
 
     def _advance_kernel(self, rows: Tensor, prog: Tensor, pos: Tensor, moved: Tensor):

@@ -195,11 +195,11 @@ def _grid_edges(kernel, origin: Tensor, batch: Tensor | None, radius: float,
     """[2, E] int64 CPU edges of the compiled grid search (the rule's edges, see the
     kernel's header), or None when it declines (a position not finite, a negative radius):
     the KD-tree then runs."""
+    if max_neighbors < 0:
+        return None
     pos = origin.detach().cpu().to(torch.float64).contiguous()
     b = None if batch is None else batch.detach().cpu().to(torch.int64).contiguous().numpy()
     n = pos.shape[0]
-    if max_neighbors < 0:
-        return None
     cap = n * (max_neighbors + 1)
     buf = torch.empty(2, cap, dtype=torch.int64)
     e = kernel.neighbours(pos.numpy(), b, radius, max_neighbors, self_loop, buf[0].numpy(),

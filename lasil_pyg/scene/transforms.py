@@ -10,19 +10,18 @@ functions (a replacement past, e.g. a VAE-augmented one, can be given).
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor
 from torch_geometric.transforms import BaseTransform
 
 from lasil_pyg.scene.kernel import scene_kernel
-from lasil_pyg.scene.layout import FeatureLayout
+from lasil_pyg.scene.layout import POS_SCALE_M, FeatureLayout, _ctx_scales
 
 
 def node_inputs(data, layout: FeatureLayout | None = None, past: Tensor | None = None,
                 past_mask: Tensor | None = None) -> Tensor:
     """[N, 3P + C] normalised past (``past`` / ``past_mask`` default to the scene's) ||
     normalised context."""
-    import torch
-
     lay = FeatureLayout.of_scene(data) if layout is None else layout
     past = data.past if past is None else past
     past_mask = data.past_mask if past_mask is None else past_mask
@@ -41,8 +40,6 @@ def _inputs_kernel(past: Tensor, past_mask: Tensor, ctx: Tensor):
     """The compiled kernel where :func:`node_inputs` may use it (built, not switched off
     by ``LASIL_PYG_PURE_SCENE``, no gradient recorded, float32 CPU tensors of the right
     ranks; shapes are checked by the kernel), else None."""
-    import torch
-
     kernel = scene_kernel()
     if kernel is None or torch.is_grad_enabled():
         return None
@@ -58,10 +55,6 @@ def _node_inputs_compiled(kernel, lay: FeatureLayout, past: Tensor, past_mask: T
     signed-log columns, their signs), the same values bit for bit
     (tests/test_policy_inference_speed.py); None when a signed-log column is not finite or
     a shape is off (the torch ops then run, and name the problem)."""
-    import torch
-
-    from lasil_pyg.scene.layout import POS_SCALE_M, _ctx_scales
-
     if ctx.shape[1] != lay.ctx_dim or past.shape[1:] != (lay.n_past, 2) \
             or past_mask.shape != past.shape[:2] or ctx.shape[0] != past.shape[0]:
         return None

@@ -33,7 +33,7 @@ import threading
 import torch
 from torch import Tensor
 
-from lasil_pyg.scene.kernel import scene_kernel
+from lasil_pyg.scene.kernel import norm2_rounding, scene_kernel
 from lasil_pyg.sim_config import PROJECTIONS  # noqa: F401  (re-exported)
 
 try:  # the optional compiled projection (setup.py builds it where it can)
@@ -251,9 +251,7 @@ def _lqr_columns_kernel(plan: Tensor, current: Tensor, previous: Tensor,
     (``LASIL_PYG_PURE_SCENE``), gradients needed (an input requiring them under grad mode:
     the torch ops are differentiable), an input not a float32 (``has_previous``
     bool) CPU tensor of ``[N, 2]`` / ``[N, F, 2]`` / ``[N]``, or the norm's rounding unknown
-    (:func:`~lasil_pyg.scene.gathers.norm2_rounding`)."""
-    from lasil_pyg.scene.gathers import norm2_rounding
-
+    (:func:`~lasil_pyg.scene.kernel.norm2_rounding`)."""
     if scene_kernel() is None:
         return None
     ts = [plan, current, previous, *([] if speed is None else [speed])]

@@ -60,7 +60,7 @@ from lasil_pyg.scene.gathers import (
     waypoint_stride,
 )
 from lasil_pyg.scene.graph import neighbour_search_clock
-from lasil_pyg.scene.kernel import scene_kernel
+from lasil_pyg.scene.kernel import norm2_rounding, scene_kernel
 from lasil_pyg.scene.layout import SceneConfig
 from lasil_pyg.sim.policies import Observation, Policy
 from lasil_pyg.sim.postprocess import PlanPostprocessor
@@ -988,8 +988,6 @@ def bookkeeping_kernel(sim: Simulator) -> bool | None:
     vectorised kernels round it as ``sqrt(fma(y, y, x * x))``, the scalar ones as
     ``sqrt(x * x + y * y)``). The step's positions are float32 and its slots int64 by
     construction (the plan is cast, the history is the state)."""
-    from lasil_pyg.scene.gathers import norm2_rounding
-
     if scene_kernel() is None:
         return None
     state = (sim.hist, sim.hist_mask, sim.still_s, sim._stuck_any)
